@@ -1,0 +1,383 @@
+//! Adaptive multiplexed illumination (Section 3.2) and hierarchical assembly
+//! (Section 3.3, Appendix B): quad-tree subdivision from the floodlit frame,
+//! candidate blocks per camera pixel, frames from a colouring of the conflict graph.
+//!
+//! The tracker improves on Appendix B in one place: a pixel that stored a coarse
+//! block's energy still receives light from that block's descendants whenever
+//! other pixels have them lit, and the paper's pseudocode adds that stray light to
+//! whatever the pixel measures next. The tracker subtracts it (`leak correction`):
+//! the stored coarse energy times the fraction of the stored block that the frame
+//! lights. This keeps the energy of dense inter-reflection from being counted twice.
+
+use super::{
+    peak, split_at_bounds, LevelEntries, LevelOutput, LevelPlan, LevelSummary, PixelTracker,
+    Planner, Rgb, TransportEntry, CHUNK,
+};
+use crate::colouring::{split_dense, Colouring, ConflictGraph, PAIR_BUDGET};
+use crate::geometry::{quad, BlockGrid, ProjectorSize, Rect};
+use crate::pattern::Pattern;
+use rayon::prelude::*;
+use std::collections::HashSet;
+
+/// Plans quad-tree levels from the cameras' summaries.
+pub struct AdaptivePlanner {
+    projector: ProjectorSize,
+    colouring: Colouring,
+    next_index: u32,
+    /// Conflict graph size of the last level planned (for reports and benches).
+    pub last_graph: (usize, usize),
+}
+
+impl AdaptivePlanner {
+    pub fn new(projector: ProjectorSize, colouring: Colouring) -> Self {
+        AdaptivePlanner { projector, colouring, next_index: 0, last_graph: (0, 0) }
+    }
+
+    /// Colours the children of the subdivided blocks into frames.
+    pub fn plan_children(&mut self, parent_level: u8, summaries: &[LevelSummary]) -> Vec<Vec<u32>> {
+        let p = self.projector;
+        let mut parents: Vec<u32> = summaries.iter().flat_map(|s| s.subdivided.iter().copied()).collect();
+        parents.sort_unstable();
+        parents.dedup();
+        let mut kids = Vec::new();
+        let mut children = Vec::with_capacity(parents.len() * 4);
+        for &b in &parents {
+            kids.clear();
+            quad::children(parent_level, b, p, &mut kids);
+            children.extend_from_slice(&kids);
+        }
+        children.sort_unstable();
+        let index_of = |id: u32| children.binary_search(&id).expect("child of a subdivided block") as u32;
+        // Cliques: the children of each parent, and the children of each conflict set.
+        let mut cliques: Vec<Vec<u32>> = Vec::new();
+        for &b in &parents {
+            kids.clear();
+            quad::children(parent_level, b, p, &mut kids);
+            cliques.push(kids.iter().map(|&c| index_of(c)).collect());
+        }
+        let mut seen: HashSet<&[u32]> = HashSet::new();
+        for s in summaries {
+            for set in &s.conflict_sets {
+                if !seen.insert(&set[..]) {
+                    continue;
+                }
+                let mut c = Vec::with_capacity(set.len() * 4);
+                for &b in set {
+                    kids.clear();
+                    quad::children(parent_level, b, p, &mut kids);
+                    c.extend(kids.iter().map(|&k| index_of(k)));
+                }
+                cliques.push(c);
+            }
+        }
+        let (cliques, dense) = split_dense(cliques, PAIR_BUDGET);
+        let graph = ConflictGraph::from_cliques(children.len(), cliques.iter().map(|c| &c[..]));
+        self.last_graph = (graph.vertex_count(), graph.edge_count());
+        let (colour, count) = graph.colour_with_dense(&dense, self.colouring);
+        let mut frames = vec![Vec::new(); count as usize];
+        for (i, &c) in colour.iter().enumerate() {
+            frames[c as usize].push(children[i]);
+        }
+        frames
+    }
+}
+
+impl Planner for AdaptivePlanner {
+    fn next_level(&mut self, summaries: &[LevelSummary]) -> Option<LevelPlan> {
+        let parent_level = match summaries.iter().find_map(|s| s.grid) {
+            Some(BlockGrid::Quad { level }) => level,
+            _ => return None,
+        };
+        let finest = self.projector.finest_level();
+        if parent_level >= finest || summaries.iter().all(|s| s.subdivided.is_empty()) {
+            return None;
+        }
+        let level = parent_level + 1;
+        let grid = BlockGrid::Quad { level };
+        let frames = self
+            .plan_children(parent_level, summaries)
+            .into_iter()
+            .map(|ids| Pattern::Blocks { grid, ids })
+            .collect();
+        let index = self.next_index;
+        self.next_index += 1;
+        Some(LevelPlan { index, grid, frames, last: level == finest })
+    }
+}
+
+/// Per camera pixel candidate blocks, the paper's `B_k`, and the measurements.
+pub struct AdaptiveTracker {
+    projector: ProjectorSize,
+    pixels: usize,
+    noise_floor: f32,
+    /// `Some(t)`: hierarchical, store below `t`; `None`: plain adaptive.
+    store_below: Option<f32>,
+    level: u8,
+    cand_offsets: Vec<u32>,
+    cand: Vec<u32>,
+    meas: Vec<Rgb>,
+    frame_of_block: Vec<u16>,
+    frames: Vec<Pattern>,
+    last: bool,
+    /// Coarse entries stored per pixel (level, block, value), for leak correction.
+    stored_offsets: Vec<u32>,
+    stored: Vec<(u8, u32, Rgb)>,
+    /// Subtract light from stored blocks' descendants (see the module comment).
+    pub leak_correction: bool,
+}
+
+impl AdaptiveTracker {
+    pub fn new(projector: ProjectorSize, pixels: usize, noise_floor: f32, store_below: Option<f32>) -> Self {
+        AdaptiveTracker {
+            projector,
+            pixels,
+            noise_floor,
+            store_below,
+            level: 0,
+            cand_offsets: vec![0; pixels + 1],
+            cand: Vec::new(),
+            meas: Vec::new(),
+            frame_of_block: Vec::new(),
+            frames: Vec::new(),
+            last: false,
+            stored_offsets: vec![0; pixels + 1],
+            stored: Vec::new(),
+            leak_correction: store_below.is_some(),
+        }
+    }
+
+    /// The candidate blocks of camera pixel `k` at the current level.
+    pub fn candidates(&self, k: usize) -> &[u32] {
+        &self.cand[self.cand_offsets[k] as usize..self.cand_offsets[k + 1] as usize]
+    }
+
+    fn chunk_bounds(&self) -> Vec<usize> {
+        (0..self.pixels.div_ceil(CHUNK)).map(|c| c * CHUNK).chain([self.pixels]).collect()
+    }
+
+    /// Decides every candidate of every pixel: cull, store, or subdivide.
+    fn decide(&mut self, last: bool) -> LevelOutput {
+        let p = self.projector;
+        let level = self.level;
+        let grid = BlockGrid::Quad { level };
+        let floor = self.noise_floor;
+        let store_below = self.store_below;
+        let bounds = self.chunk_bounds();
+        struct Part {
+            offsets: Vec<u32>,
+            cand: Vec<u32>,
+            entries: Vec<TransportEntry>,
+            stored_counts: Vec<u32>,
+            sets: HashSet<Vec<u32>>,
+            subdivided: Vec<u32>,
+        }
+        let parts: Vec<Part> = bounds
+            .par_windows(2)
+            .map(|w| {
+                let mut part = Part {
+                    offsets: Vec::with_capacity(w[1] - w[0]),
+                    cand: Vec::new(),
+                    entries: Vec::new(),
+                    stored_counts: Vec::with_capacity(w[1] - w[0]),
+                    sets: HashSet::new(),
+                    subdivided: Vec::new(),
+                };
+                let mut split = Vec::new();
+                for k in w[0]..w[1] {
+                    split.clear();
+                    let mut stored_here = 0;
+                    let (a, b) = (self.cand_offsets[k] as usize, self.cand_offsets[k + 1] as usize);
+                    for c in a..b {
+                        let m = self.meas[c];
+                        let v = peak(m);
+                        if v < floor {
+                            continue;
+                        }
+                        let store = last || store_below.is_some_and(|t| v < t);
+                        if store {
+                            part.entries.push(TransportEntry { block: self.cand[c], pixel: k as u32, rgb: m });
+                            stored_here += 1;
+                        } else {
+                            split.push(self.cand[c]);
+                        }
+                    }
+                    part.stored_counts.push(stored_here);
+                    let start = part.cand.len();
+                    for &b in &split {
+                        quad::children(level, b, p, &mut part.cand);
+                    }
+                    part.cand[start..].sort_unstable();
+                    part.offsets.push((part.cand.len() - start) as u32);
+                    if split.len() >= 2 {
+                        split.sort_unstable();
+                        if !part.sets.contains(&split) {
+                            part.sets.insert(split.clone());
+                        }
+                    }
+                    part.subdivided.extend_from_slice(&split);
+                }
+                part.subdivided.sort_unstable();
+                part.subdivided.dedup();
+                part
+            })
+            .collect();
+
+        // Stitch the chunks together.
+        let mut offsets = Vec::with_capacity(self.pixels + 1);
+        offsets.push(0u32);
+        let mut cand = Vec::with_capacity(parts.iter().map(|p| p.cand.len()).sum());
+        let mut entries = Vec::with_capacity(parts.iter().map(|p| p.entries.len()).sum());
+        let mut sets: HashSet<Vec<u32>> = HashSet::new();
+        let mut subdivided = Vec::new();
+        let mut stored_counts = Vec::with_capacity(self.pixels);
+        for part in parts {
+            for n in part.offsets {
+                offsets.push(offsets.last().unwrap() + n);
+            }
+            cand.extend_from_slice(&part.cand);
+            entries.extend_from_slice(&part.entries);
+            sets.extend(part.sets);
+            subdivided.extend_from_slice(&part.subdivided);
+            stored_counts.extend_from_slice(&part.stored_counts);
+        }
+        subdivided.sort_unstable();
+        subdivided.dedup();
+        let mut conflict_sets: Vec<Vec<u32>> = sets.into_iter().collect();
+        conflict_sets.sort_unstable();
+
+        if self.leak_correction && !last {
+            self.append_stored(&entries, &stored_counts, level);
+        }
+        self.cand_offsets = offsets;
+        self.cand = cand;
+        self.meas = vec![[0.0; 3]; self.cand.len()];
+        LevelOutput {
+            entries: Some(LevelEntries { grid, entries }),
+            summary: LevelSummary { grid: Some(grid), subdivided, conflict_sets },
+        }
+    }
+
+    fn append_stored(&mut self, entries: &[TransportEntry], counts: &[u32], level: u8) {
+        if entries.is_empty() {
+            return;
+        }
+        let mut offsets = Vec::with_capacity(self.pixels + 1);
+        let mut stored = Vec::with_capacity(self.stored.len() + entries.len());
+        offsets.push(0u32);
+        let mut e = 0usize;
+        for k in 0..self.pixels {
+            let (a, b) = (self.stored_offsets[k] as usize, self.stored_offsets[k + 1] as usize);
+            stored.extend_from_slice(&self.stored[a..b]);
+            for entry in &entries[e..e + counts[k] as usize] {
+                stored.push((level, entry.block, entry.rgb));
+            }
+            e += counts[k] as usize;
+            offsets.push(stored.len() as u32);
+        }
+        self.stored_offsets = offsets;
+        self.stored = stored;
+    }
+}
+
+/// Summed-area table of a binary pattern: lit pixels in any rectangle in O(1).
+struct LitTable {
+    w: usize,
+    sums: Vec<u32>,
+}
+
+impl LitTable {
+    fn new(pattern: &Pattern, p: ProjectorSize) -> Self {
+        let (w, h) = (p.width as usize, p.height as usize);
+        let mut raster = vec![0u8; w * h];
+        pattern.rasterize(p, &mut raster);
+        let mut sums = vec![0u32; (w + 1) * (h + 1)];
+        for y in 0..h {
+            let mut row = 0u32;
+            for x in 0..w {
+                row += raster[y * w + x] as u32;
+                sums[(y + 1) * (w + 1) + x + 1] = sums[y * (w + 1) + x + 1] + row;
+            }
+        }
+        LitTable { w: w + 1, sums }
+    }
+
+    fn lit(&self, r: Rect) -> u32 {
+        let s = |x: u32, y: u32| self.sums[y as usize * self.w + x as usize];
+        s(r.x1, r.y1) + s(r.x0, r.y0) - s(r.x0, r.y1) - s(r.x1, r.y0)
+    }
+}
+
+impl PixelTracker for AdaptiveTracker {
+    fn calibrate(&mut self, flood: &[Rgb]) -> LevelOutput {
+        assert_eq!(flood.len(), self.pixels);
+        self.level = 0;
+        self.cand_offsets = (0..=self.pixels as u32).collect();
+        self.cand = vec![0; self.pixels];
+        self.meas = flood.to_vec();
+        let last = self.projector.finest_level() == 0;
+        self.decide(last)
+    }
+
+    fn begin_level(&mut self, plan: &LevelPlan) {
+        let BlockGrid::Quad { level } = plan.grid else {
+            panic!("adaptive tracker given a {:?} level", plan.grid);
+        };
+        self.level = level;
+        self.last = plan.last;
+        self.frames = plan.frames.clone();
+        let ids = plan.grid.id_count(self.projector) as usize;
+        self.frame_of_block.clear();
+        self.frame_of_block.resize(ids, u16::MAX);
+        assert!(plan.frames.len() < u16::MAX as usize, "level with {} frames", plan.frames.len());
+        for (f, frame) in plan.frames.iter().enumerate() {
+            if let Pattern::Blocks { ids, .. } = frame {
+                for &id in ids {
+                    self.frame_of_block[id as usize] = f as u16;
+                }
+            }
+        }
+    }
+
+    fn observe(&mut self, frame: usize, image: &[Rgb]) {
+        assert_eq!(image.len(), self.pixels);
+        let p = self.projector;
+        let lit = (self.leak_correction && !self.stored.is_empty())
+            .then(|| LitTable::new(&self.frames[frame], p));
+        let bounds = self.chunk_bounds();
+        let cbounds: Vec<usize> = bounds.iter().map(|&k| self.cand_offsets[k] as usize).collect();
+        let mut meas = std::mem::take(&mut self.meas);
+        let pieces = split_at_bounds(&mut meas, &cbounds);
+        let this = &*self;
+        pieces.into_par_iter().zip(bounds.par_windows(2)).for_each(|(piece, w)| {
+            let base = this.cand_offsets[w[0]] as usize;
+            for k in w[0]..w[1] {
+                let (a, b) = (this.cand_offsets[k] as usize, this.cand_offsets[k + 1] as usize);
+                for c in a..b {
+                    if this.frame_of_block[this.cand[c] as usize] as usize != frame {
+                        continue;
+                    }
+                    let mut m = image[k];
+                    if let Some(lit) = &lit {
+                        let (sa, sb) = (this.stored_offsets[k] as usize, this.stored_offsets[k + 1] as usize);
+                        for &(l, id, v) in &this.stored[sa..sb] {
+                            let r = BlockGrid::Quad { level: l }.rect(id, p);
+                            let f = lit.lit(r) as f32 / r.area() as f32;
+                            if f > 0.0 {
+                                for ch in 0..3 {
+                                    m[ch] -= v[ch] * f;
+                                }
+                            }
+                        }
+                    }
+                    piece[c - base] = m;
+                }
+            }
+        });
+        self.meas = meas;
+    }
+
+    fn end_level(&mut self) -> LevelOutput {
+        let last = self.last;
+        self.decide(last)
+    }
+}

@@ -1,0 +1,300 @@
+//! A whole capture in one process, with no network: the planner, one tracker per
+//! camera and the simulated cameras, driven frame by frame. This is the
+//! reference the networked runtime must reproduce, and what the capture-core tests
+//! and the in-process demo run. Also the evaluation of a measured T against the
+//! simulated scene's ground truth.
+
+use crate::acquisition::{LevelPlan, LevelSummary, Rgb, Scheme};
+use crate::geometry::BlockGrid;
+use crate::hdr::{merge, Bracket, DarkReference, MergeParams, RawFrame};
+use crate::pattern::Pattern;
+use crate::relight::{self, Reconstruction};
+use crate::sim::{Region, Rng, SimCamera, SimScene};
+use crate::transport::{CameraTransport, Transport};
+use serde::{Deserialize, Serialize};
+use std::time::Instant;
+
+/// How a capture measures.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CaptureSettings {
+    pub scheme: Scheme,
+    pub bracket: Bracket,
+    /// Noise floor, in standard deviations of the dark frame's temporal noise.
+    #[serde(default = "default_noise_sigmas")]
+    pub noise_sigmas: f32,
+    /// Dark brackets averaged into the dark reference (two or more give the noise).
+    #[serde(default = "default_dark_repeats")]
+    pub dark_repeats: u32,
+    /// Energy renormalisation against the floodlit frame (Section 3.4).
+    #[serde(default)]
+    pub renormalise: bool,
+    /// Samples within this many DN of saturation get zero HDR weight.
+    #[serde(default = "default_headroom")]
+    pub headroom_dn: f32,
+}
+
+fn default_noise_sigmas() -> f32 {
+    5.0
+}
+fn default_dark_repeats() -> u32 {
+    2
+}
+fn default_headroom() -> f32 {
+    16.0
+}
+
+impl CaptureSettings {
+    pub fn new(scheme: Scheme, bracket: Bracket) -> Self {
+        CaptureSettings {
+            scheme,
+            bracket,
+            noise_sigmas: default_noise_sigmas(),
+            dark_repeats: default_dark_repeats(),
+            renormalise: false,
+            headroom_dn: default_headroom(),
+        }
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        self.bracket.validate()?;
+        if !(self.noise_sigmas > 0.0) {
+            return Err(format!("noise_sigmas {} must be positive", self.noise_sigmas));
+        }
+        if self.dark_repeats == 0 {
+            return Err("dark_repeats must be at least 1".into());
+        }
+        Ok(())
+    }
+}
+
+/// Figures of one level.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LevelStats {
+    pub index: u32,
+    pub grid: BlockGrid,
+    pub frames: usize,
+    pub blocks_lit: usize,
+    pub nnz: usize,
+    pub wall_s: f64,
+}
+
+/// Figures of a whole capture.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct CaptureStats {
+    /// Distinct projector patterns shown, dark and floodlit included.
+    pub patterns: u64,
+    /// Camera exposures taken per camera.
+    pub frames: u64,
+    pub levels: Vec<LevelStats>,
+    pub dark_noise_dn: Vec<f32>,
+    pub noise_floor: Vec<f32>,
+    pub wall_s: f64,
+}
+
+/// What a running capture reports to its observer.
+pub enum CaptureEvent<'a> {
+    /// A level is planned and about to be shown.
+    LevelPlanned { plan: &'a LevelPlan },
+    /// Camera `camera`'s HDR measurement of frame `frame`, before its tracker sees
+    /// it (tests may alter it to inject faults).
+    Measured { plan: &'a LevelPlan, frame: usize, camera: usize, image: &'a mut Vec<Rgb> },
+    /// Frame `frame` (1-based) of `frames` of level `level` is done.
+    Progress { level: u32, frame: usize, frames: usize, nnz: usize },
+    /// A level is done; `summaries` are what the planner plans the next one from.
+    LevelDone { plan: &'a LevelPlan, summaries: &'a [LevelSummary], stats: &'a LevelStats },
+}
+
+/// The result of a capture: T, the floodlit images, and the figures.
+pub struct Capture {
+    pub transport: Transport,
+    pub flood: Vec<Vec<Rgb>>,
+    pub stats: CaptureStats,
+}
+
+/// Runs a whole capture on simulated cameras that share one projector.
+pub fn capture_in_process(
+    cameras: &mut [SimCamera],
+    settings: &CaptureSettings,
+    observer: &mut dyn FnMut(CaptureEvent),
+) -> Capture {
+    let start = Instant::now();
+    let scene = cameras[0].scene.clone();
+    let p = scene.projector();
+    let bracket = &settings.bracket;
+    let mut stats = CaptureStats::default();
+    let mut raster = vec![0u8; p.pixels()];
+
+    // Shows one pattern and exposes every camera's bracket.
+    // `new_pattern` is false for repeats of the pattern already on screen.
+    let mut shoot = |pattern: &Pattern, new_pattern: bool, cams: &mut [SimCamera], stats: &mut CaptureStats| {
+        pattern.rasterize(p, &mut raster);
+        stats.patterns += new_pattern as u64;
+        stats.frames += bracket.exposures_us.len() as u64;
+        cams.iter_mut()
+            .map(|c| {
+                let radiance = c.render(&raster);
+                c.expose_bracket(&radiance, &bracket.exposures_us, bracket.gain)
+            })
+            .collect::<Vec<Vec<RawFrame>>>()
+    };
+
+    // Calibration: dark reference (repeats share one pattern), then floodlight.
+    let mut darks: Vec<Vec<Vec<RawFrame>>> = vec![Vec::new(); cameras.len()];
+    for r in 0..settings.dark_repeats {
+        let shots = shoot(&Pattern::Dark, r == 0, cameras, &mut stats);
+        for (d, s) in darks.iter_mut().zip(shots) {
+            d.push(s);
+        }
+    }
+    let responses: Vec<_> = cameras.iter().map(|c| c.sensor.response()).collect();
+    let dark_refs: Vec<DarkReference> =
+        darks.iter().zip(&responses).map(|(d, r)| DarkReference::from_frames(d, r)).collect();
+    let merge_params: Vec<MergeParams> = dark_refs
+        .iter()
+        .map(|d| MergeParams { floor_dn: settings.noise_sigmas * d.noise_dn.max(0.29), headroom_dn: settings.headroom_dn })
+        .collect();
+    stats.dark_noise_dn = dark_refs.iter().map(|d| d.noise_dn).collect();
+    stats.noise_floor = dark_refs
+        .iter()
+        .zip(&responses)
+        .map(|(d, r)| d.noise_floor(settings.noise_sigmas, bracket.gain, r))
+        .collect();
+    let hdr = |i: usize, frames: &[RawFrame]| merge(frames, &dark_refs[i], &responses[i], &merge_params[i]);
+
+    let flood_raw = shoot(&Pattern::Flood, true, cameras, &mut stats);
+    let flood: Vec<Vec<Rgb>> = flood_raw.iter().enumerate().map(|(i, f)| hdr(i, f)).collect();
+
+    let mut planner = settings.scheme.planner(p);
+    let mut trackers: Vec<_> = cameras
+        .iter()
+        .enumerate()
+        .map(|(i, c)| settings.scheme.tracker(p, (c.width() * c.height()) as usize, stats.noise_floor[i]))
+        .collect();
+    let mut transport = Transport {
+        projector: p,
+        cameras: cameras.iter().map(|c| CameraTransport::new(c.width(), c.height())).collect(),
+    };
+    let mut summaries: Vec<LevelSummary> = Vec::new();
+    for (i, t) in trackers.iter_mut().enumerate() {
+        let out = t.calibrate(&flood[i]);
+        if let Some(e) = out.entries {
+            transport.cameras[i].push(e);
+        }
+        summaries.push(out.summary);
+    }
+
+    while let Some(plan) = planner.next_level(&summaries) {
+        let level_start = Instant::now();
+        observer(CaptureEvent::LevelPlanned { plan: &plan });
+        for t in trackers.iter_mut() {
+            t.begin_level(&plan);
+        }
+        for (f, pattern) in plan.frames.iter().enumerate() {
+            let shots = shoot(pattern, true, cameras, &mut stats);
+            for (i, s) in shots.iter().enumerate() {
+                let mut image = hdr(i, s);
+                observer(CaptureEvent::Measured { plan: &plan, frame: f, camera: i, image: &mut image });
+                trackers[i].observe(f, &image);
+            }
+            observer(CaptureEvent::Progress { level: plan.index, frame: f + 1, frames: plan.frames.len(), nnz: transport.nnz() });
+        }
+        summaries.clear();
+        let mut nnz = 0;
+        for (i, t) in trackers.iter_mut().enumerate() {
+            let out = t.end_level();
+            if let Some(e) = out.entries {
+                nnz += e.entries.len();
+                transport.cameras[i].push(e);
+            }
+            summaries.push(out.summary);
+        }
+        let level_stats = LevelStats {
+            index: plan.index,
+            grid: plan.grid,
+            frames: plan.frames.len(),
+            blocks_lit: plan
+                .frames
+                .iter()
+                .map(|f| if let Pattern::Blocks { ids, .. } = f { ids.len() } else { 0 })
+                .sum(),
+            nnz,
+            wall_s: level_start.elapsed().as_secs_f64(),
+        };
+        observer(CaptureEvent::LevelDone { plan: &plan, summaries: &summaries, stats: &level_stats });
+        stats.levels.push(level_stats);
+    }
+    if settings.renormalise {
+        for (cam, f) in transport.cameras.iter_mut().zip(&flood) {
+            cam.renormalise(f);
+        }
+    }
+    stats.wall_s = start.elapsed().as_secs_f64();
+    Capture { transport, flood, stats }
+}
+
+/// Errors of a measured T against the ground truth.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Evaluation {
+    /// Dual image under `c'' = 1` against `T_true^T 1`.
+    pub dual_rel_rmse: f64,
+    /// Mean over seeded random patterns of `||T p - T_true p|| / ||T_true p||`.
+    pub relight_rel_rmse: f64,
+    /// Sum of T over sum of T_true.
+    pub energy_ratio: f64,
+    /// `relight_rel_rmse` per camera.
+    pub relight_rel_rmse_per_camera: Vec<f64>,
+    /// `relight_rel_rmse` over the camera pixels of each region (all cameras).
+    pub relight_rel_rmse_per_region: Vec<(Region, f64)>,
+}
+
+/// Compares a measured T with the scene's ground truth.
+pub fn evaluate(scene: &SimScene, t: &Transport, recon: Reconstruction, patterns: usize, seed: u64) -> Evaluation {
+    let p = scene.projector();
+    let truth_dual = scene.dual_of_ones();
+    let dual = relight::dual_of_ones(t, recon);
+    let dual_rel_rmse = relight::rel_rmse(&dual, &truth_dual);
+    let true_energy: f64 = truth_dual.iter().map(|v| (v[0] + v[1] + v[2]) as f64).sum();
+    let energy: f64 = t.cameras.iter().map(|c| c.energy().iter().sum::<f64>()).sum();
+
+    let regions = [Region::Floor, Region::Card, Region::Shadow, Region::Mirror, Region::Caustic];
+    let ncam = t.cameras.len();
+    let mut per_camera = vec![0.0; ncam];
+    let mut region_err = vec![(0.0f64, 0.0f64); regions.len()];
+    let mut total = 0.0;
+    for i in 0..patterns {
+        let mut rng = Rng::derive(seed, 77, i as u64);
+        let pattern: Vec<Rgb> = (0..p.pixels()).map(|_| [rng.uniform(), rng.uniform(), rng.uniform()]).collect();
+        let (mut all_m, mut all_t) = (Vec::new(), Vec::new());
+        for (c, (cam, truth)) in t.cameras.iter().zip(&scene.cameras).enumerate() {
+            let m = relight::primal(cam, &pattern, p, recon);
+            let tr = truth.apply(p, &pattern);
+            per_camera[c] += relight::rel_rmse(&m, &tr) / patterns as f64;
+            for (r, region) in regions.iter().enumerate() {
+                for k in 0..m.len() {
+                    if truth.regions[k] == *region {
+                        for ch in 0..3 {
+                            region_err[r].0 += ((m[k][ch] - tr[k][ch]) as f64).powi(2);
+                            region_err[r].1 += (tr[k][ch] as f64).powi(2);
+                        }
+                    }
+                }
+            }
+            all_m.extend(m);
+            all_t.extend(tr);
+        }
+        total += relight::rel_rmse(&all_m, &all_t) / patterns as f64;
+    }
+    Evaluation {
+        dual_rel_rmse,
+        relight_rel_rmse: total,
+        energy_ratio: if true_energy > 0.0 { energy / true_energy } else { f64::NAN },
+        relight_rel_rmse_per_camera: per_camera,
+        relight_rel_rmse_per_region: regions
+            .iter()
+            .zip(&region_err)
+            .filter(|(_, e)| e.1 > 0.0)
+            .map(|(r, e)| (*r, (e.0 / e.1).sqrt()))
+            .collect(),
+    }
+}

@@ -1,0 +1,240 @@
+//! The conflict graph of a level and its colouring into frames.
+//!
+//! Vertices are projector blocks; two blocks conflict when some camera pixel (of
+//! any camera) may receive light from both. Conflicts arrive as cliques (one per
+//! distinct candidate set), never as pair lists. A colour is a frame: blocks of one
+//! colour are lit together. The number of colours is the number of frames the
+//! level costs, so the heuristic matters. Pure and deterministic: equal inputs
+//! give equal frames.
+
+use serde::{Deserialize, Serialize};
+use std::collections::BinaryHeap;
+
+/// How a level's conflict graph is coloured.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Colouring {
+    /// First fit in block order: the paper's plain greedy colouring.
+    Greedy,
+    /// DSATUR (Brelaz 1979): always colour the vertex with the most distinct
+    /// neighbour colours next. Optimal on the unions of cliques that typical
+    /// levels produce, and never worse than greedy by much elsewhere.
+    #[default]
+    Dsatur,
+}
+
+/// An undirected graph in compressed adjacency form over vertices `0..n`.
+#[derive(Clone, Debug, Default)]
+pub struct ConflictGraph {
+    offsets: Vec<u32>,
+    neighbours: Vec<u32>,
+}
+
+impl ConflictGraph {
+    /// Builds the graph on `n` vertices whose edges are all pairs within each clique.
+    /// Duplicate edges (the same pair from several cliques) are merged.
+    pub fn from_cliques<'a>(n: usize, cliques: impl Iterator<Item = &'a [u32]>) -> Self {
+        let mut pairs: Vec<u64> = Vec::new();
+        for c in cliques {
+            for (i, &a) in c.iter().enumerate() {
+                for &b in &c[i + 1..] {
+                    if a != b {
+                        pairs.push(((a as u64) << 32) | b as u64);
+                        pairs.push(((b as u64) << 32) | a as u64);
+                    }
+                }
+            }
+        }
+        pairs.sort_unstable();
+        pairs.dedup();
+        let mut offsets = vec![0u32; n + 1];
+        for &e in &pairs {
+            offsets[(e >> 32) as usize + 1] += 1;
+        }
+        for i in 0..n {
+            offsets[i + 1] += offsets[i];
+        }
+        let neighbours = pairs.iter().map(|&e| e as u32).collect();
+        ConflictGraph { offsets, neighbours }
+    }
+
+    pub fn vertex_count(&self) -> usize {
+        self.offsets.len().saturating_sub(1)
+    }
+
+    pub fn edge_count(&self) -> usize {
+        self.neighbours.len() / 2
+    }
+
+    pub fn neighbours(&self, v: usize) -> &[u32] {
+        &self.neighbours[self.offsets[v] as usize..self.offsets[v + 1] as usize]
+    }
+
+    /// Colours the graph: `colour[v]` for every vertex, colours `0..count`.
+    pub fn colour(&self, how: Colouring) -> (Vec<u32>, u32) {
+        self.colour_with_dense(&[], how)
+    }
+
+    /// Colours the graph where the vertices of `dense` also form one clique that is
+    /// not in the adjacency (a clique too large to list as pairs): they get colours
+    /// `0..dense.len()` first, the rest is coloured around them.
+    pub fn colour_with_dense(&self, dense: &[u32], how: Colouring) -> (Vec<u32>, u32) {
+        let mut colour = vec![u32::MAX; self.vertex_count()];
+        for (c, &v) in dense.iter().enumerate() {
+            colour[v as usize] = c as u32;
+        }
+        match how {
+            Colouring::Greedy => self.greedy(colour, dense.len() as u32),
+            Colouring::Dsatur => self.dsatur(colour, dense),
+        }
+    }
+
+    fn smallest_free(used: &mut Vec<u32>) -> u32 {
+        used.sort_unstable();
+        used.dedup();
+        let mut c = 0;
+        for &u in used.iter() {
+            if u == c {
+                c += 1;
+            } else if u > c {
+                break;
+            }
+        }
+        c
+    }
+
+    fn greedy(&self, mut colour: Vec<u32>, mut count: u32) -> (Vec<u32>, u32) {
+        let n = self.vertex_count();
+        let mut used = Vec::new();
+        for v in 0..n {
+            if colour[v] != u32::MAX {
+                continue;
+            }
+            used.clear();
+            used.extend(
+                self.neighbours(v).iter().map(|&u| colour[u as usize]).filter(|&c| c != u32::MAX),
+            );
+            let c = Self::smallest_free(&mut used);
+            colour[v] = c;
+            count = count.max(c + 1);
+        }
+        (colour, count)
+    }
+
+    fn dsatur(&self, mut colour: Vec<u32>, dense: &[u32]) -> (Vec<u32>, u32) {
+        let n = self.vertex_count();
+        // Distinct colours seen among each vertex's neighbours, kept sorted.
+        let mut seen: Vec<Vec<u32>> = vec![Vec::new(); n];
+        for &v in dense {
+            let c = colour[v as usize];
+            for &u in self.neighbours(v as usize) {
+                if colour[u as usize] == u32::MAX {
+                    if let Err(pos) = seen[u as usize].binary_search(&c) {
+                        seen[u as usize].insert(pos, c);
+                    }
+                }
+            }
+        }
+        let mut heap: BinaryHeap<(u32, u32, std::cmp::Reverse<u32>)> = (0..n)
+            .filter(|&v| colour[v] == u32::MAX)
+            .map(|v| (seen[v].len() as u32, self.neighbours(v).len() as u32, std::cmp::Reverse(v as u32)))
+            .collect();
+        let mut count = dense.len() as u32;
+        let mut used = Vec::new();
+        while let Some((sat, _, std::cmp::Reverse(v))) = heap.pop() {
+            let v = v as usize;
+            if colour[v] != u32::MAX || sat as usize != seen[v].len() {
+                continue; // stale entry
+            }
+            used.clear();
+            used.extend_from_slice(&seen[v]);
+            let c = Self::smallest_free(&mut used);
+            colour[v] = c;
+            count = count.max(c + 1);
+            seen[v] = Vec::new();
+            for &u in self.neighbours(v) {
+                let u = u as usize;
+                if colour[u] != u32::MAX {
+                    continue;
+                }
+                if let Err(pos) = seen[u].binary_search(&c) {
+                    seen[u].insert(pos, c);
+                    heap.push((seen[u].len() as u32, self.neighbours(u).len() as u32, std::cmp::Reverse(u as u32)));
+                }
+            }
+        }
+        (colour, count)
+    }
+}
+
+/// Upper bound on the conflict pairs a level lists explicitly; beyond it the
+/// largest cliques are merged into one dense clique (see `colour_with_dense`).
+pub const PAIR_BUDGET: u64 = 8_000_000;
+
+/// Splits cliques into those listed as pairs and the vertices of one dense clique
+/// (the union of the largest ones), so that the pairs stay within `budget`.
+/// Merging over-constrains (more frames), never under-constrains.
+pub fn split_dense(cliques: Vec<Vec<u32>>, budget: u64) -> (Vec<Vec<u32>>, Vec<u32>) {
+    let pairs = |c: &Vec<u32>| (c.len() as u64) * (c.len() as u64).saturating_sub(1) / 2;
+    let mut total: u64 = cliques.iter().map(pairs).sum();
+    if total <= budget {
+        return (cliques, Vec::new());
+    }
+    let mut cliques = cliques;
+    cliques.sort_by_key(|c| std::cmp::Reverse(c.len()));
+    let mut dense = Vec::new();
+    let mut split = 0;
+    while split < cliques.len() && total > budget {
+        total -= pairs(&cliques[split]);
+        dense.extend_from_slice(&cliques[split]);
+        split += 1;
+    }
+    dense.sort_unstable();
+    dense.dedup();
+    (cliques.split_off(split), dense)
+}
+
+/// Checks a colouring: no edge joins two vertices of one colour.
+pub fn is_proper(graph: &ConflictGraph, colour: &[u32]) -> bool {
+    (0..graph.vertex_count()).all(|v| graph.neighbours(v).iter().all(|&u| colour[u as usize] != colour[v]))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn union_of_cliques_gets_its_clique_number() {
+        // Two K4 joined into a K8 plus two separate K4: chromatic number 8.
+        let k8: Vec<u32> = (0..8).collect();
+        let a: Vec<u32> = (8..12).collect();
+        let b: Vec<u32> = (12..16).collect();
+        let g = ConflictGraph::from_cliques(16, [&k8[..], &a[..], &b[..]].into_iter());
+        for how in [Colouring::Greedy, Colouring::Dsatur] {
+            let (c, n) = g.colour(how);
+            assert!(is_proper(&g, &c));
+            assert_eq!(n, 8, "{how:?}");
+        }
+    }
+
+    #[test]
+    fn dsatur_beats_greedy_on_a_crown_graph() {
+        // Crown graph: u_i ~ v_j for i != j. Greedy in the order u0 v0 u1 v1 ...
+        // uses n colours; the graph is bipartite, and DSATUR finds 2.
+        let n = 6u32;
+        let mut cliques = Vec::new();
+        for i in 0..n {
+            for j in 0..n {
+                if i != j {
+                    cliques.push(vec![2 * i, 2 * j + 1]);
+                }
+            }
+        }
+        let g = ConflictGraph::from_cliques(2 * n as usize, cliques.iter().map(|c| &c[..]));
+        let (cg, ng) = g.colour(Colouring::Greedy);
+        let (cd, nd) = g.colour(Colouring::Dsatur);
+        assert!(is_proper(&g, &cg) && is_proper(&g, &cd));
+        assert_eq!(ng, n);
+        assert_eq!(nd, 2);
+    }
+}

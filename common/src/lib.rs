@@ -1,0 +1,33 @@
+//! `common`: everything the coordinator and the node agents share, and
+//! everything that does no I/O of its own.
+//!
+//! Map of the modules, in the order data flows through a capture:
+//!
+//! - [`geometry`]: projector blocks: the quad-tree (any projector size) and square grids.
+//! - [`pattern`]: what the projector shows, described compactly, and its raster.
+//! - [`hamming`]: error-correcting block labels of the fixed block scan.
+//! - [`colouring`]: the conflict graph of a level and its colouring into frames.
+//! - [`acquisition`]: the four schemes as sans-IO planners and pixel trackers.
+//! - [`hdr`]: brackets, the dark reference, the HDR merge.
+//! - [`transport`]: the measured T, per camera and level, CSC over blocks.
+//! - [`relight`]: dual images and primal relighting from the hierarchical T.
+//! - [`sim`]: simulated scenes with exact ground truth, the sensor model.
+//! - [`capture`]: a whole capture in one process, and its evaluation.
+//! - [`config`]: the rig config.
+//! - [`io`]: images (PNG, EXR, npy) and transport files.
+
+pub mod acquisition;
+pub mod capture;
+pub mod colouring;
+pub mod config;
+pub mod geometry;
+pub mod hamming;
+pub mod hdr;
+pub mod io;
+pub mod pattern;
+pub mod relight;
+pub mod sim;
+pub mod transport;
+
+/// The software version, recorded in reports and stores.
+pub const VERSION: &str = env!("CARGO_PKG_VERSION");

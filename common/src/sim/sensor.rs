@@ -1,0 +1,174 @@
+//! The sensor model of a simulated camera and the simulated camera itself: it
+//! renders its view of the scene for the pattern the projector shows (with the
+//! projector's dark level), then exposes it through the sensor model.
+//!
+//! Sensor model: electrons = radiance x exposure x sensitivity, with photon shot
+//! noise (Gaussian approximation of Poisson); DN = black + gain x conversion x
+//! electrons + read noise; quantised to `bits` and clipped (saturation). Seeded:
+//! the noise of an exposure depends only on (seed, camera, exposure sequence
+//! number), never on thread scheduling.
+
+use super::rng::Rng;
+use super::scene::SimScene;
+use crate::acquisition::Rgb;
+use crate::hdr::{RawFrame, SensorResponse};
+use crate::pattern::Pattern;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::sync::Arc;
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SensorModel {
+    pub bits: u8,
+    pub black_level_dn: f32,
+    pub read_noise_dn: f32,
+    pub full_well_e: f32,
+    /// Electrons per unit of scene radiance per microsecond.
+    pub sensitivity: f32,
+    /// Photon shot noise on or off (off only for noise-free unit tests).
+    pub shot_noise: bool,
+}
+
+impl Default for SensorModel {
+    fn default() -> Self {
+        SensorModel {
+            bits: 12,
+            black_level_dn: 64.0,
+            read_noise_dn: 1.5,
+            full_well_e: 12000.0,
+            sensitivity: 8.0,
+            shot_noise: true,
+        }
+    }
+}
+
+impl SensorModel {
+    pub fn max_dn(&self) -> u16 {
+        ((1u32 << self.bits) - 1) as u16
+    }
+
+    /// DN per electron at unity gain: full well maps to the top of the range.
+    pub fn conversion(&self) -> f32 {
+        (self.max_dn() as f32 - self.black_level_dn) / self.full_well_e
+    }
+
+    pub fn response(&self) -> SensorResponse {
+        SensorResponse {
+            max_dn: self.max_dn(),
+            radiometric_scale: self.conversion() * self.sensitivity,
+            linearise: Vec::new(),
+        }
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        if !(8..=16).contains(&self.bits) {
+            return Err(format!("sensor bits {} must be 8..=16", self.bits));
+        }
+        if !(self.full_well_e > 0.0 && self.sensitivity > 0.0 && self.read_noise_dn >= 0.0) {
+            return Err("sensor full_well_e and sensitivity must be positive, read_noise_dn >= 0".into());
+        }
+        if !(self.black_level_dn >= 0.0 && self.black_level_dn < self.max_dn() as f32 / 2.0) {
+            return Err(format!("sensor black_level_dn {} out of range", self.black_level_dn));
+        }
+        Ok(())
+    }
+
+    /// One exposure of a radiance image.
+    pub fn expose(&self, radiance: &[Rgb], exposure_us: u32, gain: f32, noise: Rng) -> RawFrame {
+        let conv = self.conversion() * gain;
+        let max = self.max_dn() as f32;
+        const CHUNK: usize = 8192;
+        let mut data = vec![[0u16; 3]; radiance.len()];
+        data.par_chunks_mut(CHUNK).enumerate().for_each(|(c, out)| {
+            let mut rng = noise.clone();
+            rng = Rng::derive(rng.next_u64(), c as u64, 0);
+            for (i, o) in out.iter_mut().enumerate() {
+                let r = radiance[c * CHUNK + i];
+                for ch in 0..3 {
+                    let e = (r[ch].max(0.0) * exposure_us as f32 * self.sensitivity).min(self.full_well_e * 4.0);
+                    let e = if self.shot_noise { (e + e.sqrt() * rng.normal()).max(0.0) } else { e };
+                    let dn = self.black_level_dn + conv * e + self.read_noise_dn * rng.normal();
+                    o[ch] = dn.round().clamp(0.0, max) as u16;
+                }
+            }
+        });
+        RawFrame { exposure_us, gain, data }
+    }
+}
+
+/// All simulated cameras of a rig looking at one scene.
+pub struct SimCamera {
+    pub scene: Arc<SimScene>,
+    pub camera: usize,
+    pub sensor: SensorModel,
+    pub seed: u64,
+    exposures: u64,
+}
+
+impl SimCamera {
+    pub fn new(scene: Arc<SimScene>, camera: usize, sensor: SensorModel, seed: u64) -> Self {
+        SimCamera { scene, camera, sensor, seed, exposures: 0 }
+    }
+
+    pub fn width(&self) -> u32 {
+        self.scene.cameras[self.camera].width
+    }
+    pub fn height(&self) -> u32 {
+        self.scene.cameras[self.camera].height
+    }
+
+    /// Scene radiance at this camera for a projector raster (1 = lit), including
+    /// the projector's dark level.
+    pub fn render(&self, raster: &[u8]) -> Vec<Rgb> {
+        let dark = self.scene.params.projector_dark_level;
+        let emitted: Vec<Rgb> = raster.iter().map(|&v| [v as f32 + dark; 3]).collect();
+        self.scene.cameras[self.camera].apply(self.scene.projector(), &emitted)
+    }
+
+    /// Renders the pattern and exposes it once per bracket entry.
+    pub fn capture(&mut self, pattern: &Pattern, exposures_us: &[u32], gain: f32) -> Vec<RawFrame> {
+        let mut raster = vec![0u8; self.scene.projector().pixels()];
+        pattern.rasterize(self.scene.projector(), &mut raster);
+        let radiance = self.render(&raster);
+        self.expose_bracket(&radiance, exposures_us, gain)
+    }
+
+    /// Exposes an already rendered radiance image once per bracket entry.
+    pub fn expose_bracket(&mut self, radiance: &[Rgb], exposures_us: &[u32], gain: f32) -> Vec<RawFrame> {
+        exposures_us
+            .iter()
+            .map(|&t| {
+                self.exposures += 1;
+                let rng = Rng::derive(self.seed, self.camera as u64, self.exposures);
+                self.sensor.expose(radiance, t, gain, rng)
+            })
+            .collect()
+    }
+
+    pub fn exposures_taken(&self) -> u64 {
+        self.exposures
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sensor_is_linear_in_exposure_and_saturates() {
+        let s = SensorModel { shot_noise: false, read_noise_dn: 0.0, ..Default::default() };
+        let r = [[0.5f32, 1.0, 2.0]];
+        let a = s.expose(&r, 100, 1.0, Rng::new(1));
+        let b = s.expose(&r, 200, 1.0, Rng::new(1));
+        let scale = s.response().radiometric_scale;
+        for c in 0..3 {
+            let va = (a.data[0][c] as f32 - s.black_level_dn) / (100.0 * scale);
+            let vb = (b.data[0][c] as f32 - s.black_level_dn) / (200.0 * scale);
+            assert!((va - r[0][c]).abs() / r[0][c] < 0.02, "{va} vs {}", r[0][c]);
+            assert!((vb - r[0][c]).abs() / r[0][c] < 0.01);
+        }
+        let sat = s.expose(&r, 1_000_000, 1.0, Rng::new(1));
+        assert_eq!(sat.data[0], [4095; 3]);
+    }
+}
