@@ -59,7 +59,10 @@ impl CaptureSettings {
     pub fn validate(&self) -> Result<(), String> {
         self.bracket.validate()?;
         if !(self.noise_sigmas > 0.0) {
-            return Err(format!("noise_sigmas {} must be positive", self.noise_sigmas));
+            return Err(format!(
+                "noise_sigmas {} must be positive",
+                self.noise_sigmas
+            ));
         }
         if self.dark_repeats == 0 {
             return Err("dark_repeats must be at least 1".into());
@@ -98,11 +101,25 @@ pub enum CaptureEvent<'a> {
     LevelPlanned { plan: &'a LevelPlan },
     /// Camera `camera`'s HDR measurement of frame `frame`, before its tracker sees
     /// it (tests may alter it to inject faults).
-    Measured { plan: &'a LevelPlan, frame: usize, camera: usize, image: &'a mut Vec<Rgb> },
+    Measured {
+        plan: &'a LevelPlan,
+        frame: usize,
+        camera: usize,
+        image: &'a mut Vec<Rgb>,
+    },
     /// Frame `frame` (1-based) of `frames` of level `level` is done.
-    Progress { level: u32, frame: usize, frames: usize, nnz: usize },
+    Progress {
+        level: u32,
+        frame: usize,
+        frames: usize,
+        nnz: usize,
+    },
     /// A level is done; `summaries` are what the planner plans the next one from.
-    LevelDone { plan: &'a LevelPlan, summaries: &'a [LevelSummary], stats: &'a LevelStats },
+    LevelDone {
+        plan: &'a LevelPlan,
+        summaries: &'a [LevelSummary],
+        stats: &'a LevelStats,
+    },
 }
 
 /// The result of a capture: T, the floodlit images, and the figures.
@@ -127,17 +144,18 @@ pub fn capture_in_process(
 
     // Shows one pattern and exposes every camera's bracket.
     // `new_pattern` is false for repeats of the pattern already on screen.
-    let mut shoot = |pattern: &Pattern, new_pattern: bool, cams: &mut [SimCamera], stats: &mut CaptureStats| {
-        pattern.rasterize(p, &mut raster);
-        stats.patterns += new_pattern as u64;
-        stats.frames += bracket.exposures_us.len() as u64;
-        cams.iter_mut()
-            .map(|c| {
-                let radiance = c.render(&raster);
-                c.expose_bracket(&radiance, &bracket.exposures_us, bracket.gain)
-            })
-            .collect::<Vec<Vec<RawFrame>>>()
-    };
+    let mut shoot =
+        |pattern: &Pattern, new_pattern: bool, cams: &mut [SimCamera], stats: &mut CaptureStats| {
+            pattern.rasterize(p, &mut raster);
+            stats.patterns += new_pattern as u64;
+            stats.frames += bracket.exposures_us.len() as u64;
+            cams.iter_mut()
+                .map(|c| {
+                    let radiance = c.render(&raster);
+                    c.expose_bracket(&radiance, &bracket.exposures_us, bracket.gain)
+                })
+                .collect::<Vec<Vec<RawFrame>>>()
+        };
 
     // Calibration: dark reference (repeats share one pattern), then floodlight.
     let mut darks: Vec<Vec<Vec<RawFrame>>> = vec![Vec::new(); cameras.len()];
@@ -148,11 +166,17 @@ pub fn capture_in_process(
         }
     }
     let responses: Vec<_> = cameras.iter().map(|c| c.sensor.response()).collect();
-    let dark_refs: Vec<DarkReference> =
-        darks.iter().zip(&responses).map(|(d, r)| DarkReference::from_frames(d, r)).collect();
+    let dark_refs: Vec<DarkReference> = darks
+        .iter()
+        .zip(&responses)
+        .map(|(d, r)| DarkReference::from_frames(d, r))
+        .collect();
     let merge_params: Vec<MergeParams> = dark_refs
         .iter()
-        .map(|d| MergeParams { floor_dn: settings.noise_sigmas * d.noise_dn.max(0.29), headroom_dn: settings.headroom_dn })
+        .map(|d| MergeParams {
+            floor_dn: settings.noise_sigmas * d.noise_dn.max(0.29),
+            headroom_dn: settings.headroom_dn,
+        })
         .collect();
     stats.dark_noise_dn = dark_refs.iter().map(|d| d.noise_dn).collect();
     stats.noise_floor = dark_refs
@@ -160,20 +184,33 @@ pub fn capture_in_process(
         .zip(&responses)
         .map(|(d, r)| d.noise_floor(settings.noise_sigmas, bracket.gain, r))
         .collect();
-    let hdr = |i: usize, frames: &[RawFrame]| merge(frames, &dark_refs[i], &responses[i], &merge_params[i]);
+    let hdr = |i: usize, frames: &[RawFrame]| {
+        merge(frames, &dark_refs[i], &responses[i], &merge_params[i])
+    };
 
     let flood_raw = shoot(&Pattern::Flood, true, cameras, &mut stats);
-    let flood: Vec<Vec<Rgb>> = flood_raw.iter().enumerate().map(|(i, f)| hdr(i, f)).collect();
+    let flood: Vec<Vec<Rgb>> = flood_raw
+        .iter()
+        .enumerate()
+        .map(|(i, f)| hdr(i, f))
+        .collect();
 
     let mut planner = settings.scheme.planner(p);
     let mut trackers: Vec<_> = cameras
         .iter()
         .enumerate()
-        .map(|(i, c)| settings.scheme.tracker(p, (c.width() * c.height()) as usize, stats.noise_floor[i]))
+        .map(|(i, c)| {
+            settings
+                .scheme
+                .tracker(p, (c.width() * c.height()) as usize, stats.noise_floor[i])
+        })
         .collect();
     let mut transport = Transport {
         projector: p,
-        cameras: cameras.iter().map(|c| CameraTransport::new(c.width(), c.height())).collect(),
+        cameras: cameras
+            .iter()
+            .map(|c| CameraTransport::new(c.width(), c.height()))
+            .collect(),
     };
     let mut summaries: Vec<LevelSummary> = Vec::new();
     for (i, t) in trackers.iter_mut().enumerate() {
@@ -194,10 +231,20 @@ pub fn capture_in_process(
             let shots = shoot(pattern, true, cameras, &mut stats);
             for (i, s) in shots.iter().enumerate() {
                 let mut image = hdr(i, s);
-                observer(CaptureEvent::Measured { plan: &plan, frame: f, camera: i, image: &mut image });
+                observer(CaptureEvent::Measured {
+                    plan: &plan,
+                    frame: f,
+                    camera: i,
+                    image: &mut image,
+                });
                 trackers[i].observe(f, &image);
             }
-            observer(CaptureEvent::Progress { level: plan.index, frame: f + 1, frames: plan.frames.len(), nnz: transport.nnz() });
+            observer(CaptureEvent::Progress {
+                level: plan.index,
+                frame: f + 1,
+                frames: plan.frames.len(),
+                nnz: transport.nnz(),
+            });
         }
         summaries.clear();
         let mut nnz = 0;
@@ -216,12 +263,22 @@ pub fn capture_in_process(
             blocks_lit: plan
                 .frames
                 .iter()
-                .map(|f| if let Pattern::Blocks { ids, .. } = f { ids.len() } else { 0 })
+                .map(|f| {
+                    if let Pattern::Blocks { ids, .. } = f {
+                        ids.len()
+                    } else {
+                        0
+                    }
+                })
                 .sum(),
             nnz,
             wall_s: level_start.elapsed().as_secs_f64(),
         };
-        observer(CaptureEvent::LevelDone { plan: &plan, summaries: &summaries, stats: &level_stats });
+        observer(CaptureEvent::LevelDone {
+            plan: &plan,
+            summaries: &summaries,
+            stats: &level_stats,
+        });
         stats.levels.push(level_stats);
     }
     if settings.renormalise {
@@ -230,7 +287,11 @@ pub fn capture_in_process(
         }
     }
     stats.wall_s = start.elapsed().as_secs_f64();
-    Capture { transport, flood, stats }
+    Capture {
+        transport,
+        flood,
+        stats,
+    }
 }
 
 /// Errors of a measured T against the ground truth.
@@ -249,22 +310,40 @@ pub struct Evaluation {
 }
 
 /// Compares a measured T with the scene's ground truth.
-pub fn evaluate(scene: &SimScene, t: &Transport, recon: Reconstruction, patterns: usize, seed: u64) -> Evaluation {
+pub fn evaluate(
+    scene: &SimScene,
+    t: &Transport,
+    recon: Reconstruction,
+    patterns: usize,
+    seed: u64,
+) -> Evaluation {
     let p = scene.projector();
     let truth_dual = scene.dual_of_ones();
     let dual = relight::dual_of_ones(t, recon);
     let dual_rel_rmse = relight::rel_rmse(&dual, &truth_dual);
     let true_energy: f64 = truth_dual.iter().map(|v| (v[0] + v[1] + v[2]) as f64).sum();
-    let energy: f64 = t.cameras.iter().map(|c| c.energy().iter().sum::<f64>()).sum();
+    let energy: f64 = t
+        .cameras
+        .iter()
+        .map(|c| c.energy().iter().sum::<f64>())
+        .sum();
 
-    let regions = [Region::Floor, Region::Card, Region::Shadow, Region::Mirror, Region::Caustic];
+    let regions = [
+        Region::Floor,
+        Region::Card,
+        Region::Shadow,
+        Region::Mirror,
+        Region::Caustic,
+    ];
     let ncam = t.cameras.len();
     let mut per_camera = vec![0.0; ncam];
     let mut region_err = vec![(0.0f64, 0.0f64); regions.len()];
     let mut total = 0.0;
     for i in 0..patterns {
         let mut rng = Rng::derive(seed, 77, i as u64);
-        let pattern: Vec<Rgb> = (0..p.pixels()).map(|_| [rng.uniform(), rng.uniform(), rng.uniform()]).collect();
+        let pattern: Vec<Rgb> = (0..p.pixels())
+            .map(|_| [rng.uniform(), rng.uniform(), rng.uniform()])
+            .collect();
         let (mut all_m, mut all_t) = (Vec::new(), Vec::new());
         for (c, (cam, truth)) in t.cameras.iter().zip(&scene.cameras).enumerate() {
             let m = relight::primal(cam, &pattern, p, recon);
@@ -288,7 +367,11 @@ pub fn evaluate(scene: &SimScene, t: &Transport, recon: Reconstruction, patterns
     Evaluation {
         dual_rel_rmse,
         relight_rel_rmse: total,
-        energy_ratio: if true_energy > 0.0 { energy / true_energy } else { f64::NAN },
+        energy_ratio: if true_energy > 0.0 {
+            energy / true_energy
+        } else {
+            f64::NAN
+        },
         relight_rel_rmse_per_camera: per_camera,
         relight_rel_rmse_per_region: regions
             .iter()

@@ -23,51 +23,87 @@ pub enum Colouring {
     Dsatur,
 }
 
-/// An undirected graph in compressed adjacency form over vertices `0..n`.
+/// A conflict graph given as cliques over vertices `0..n`: two vertices are
+/// adjacent when some clique holds both. Stored as cliques and per-vertex
+/// memberships (memory linear in the clique sizes, never in the pairs).
 #[derive(Clone, Debug, Default)]
 pub struct ConflictGraph {
-    offsets: Vec<u32>,
-    neighbours: Vec<u32>,
+    n: usize,
+    clique_offsets: Vec<u32>,
+    clique_members: Vec<u32>,
+    member_offsets: Vec<u32>,
+    memberships: Vec<u32>,
 }
 
 impl ConflictGraph {
-    /// Builds the graph on `n` vertices whose edges are all pairs within each clique.
-    /// Duplicate edges (the same pair from several cliques) are merged.
+    /// Builds the graph on `n` vertices from cliques (duplicates are harmless).
     pub fn from_cliques<'a>(n: usize, cliques: impl Iterator<Item = &'a [u32]>) -> Self {
-        let mut pairs: Vec<u64> = Vec::new();
+        let mut clique_offsets = vec![0u32];
+        let mut clique_members = Vec::new();
         for c in cliques {
-            for (i, &a) in c.iter().enumerate() {
-                for &b in &c[i + 1..] {
-                    if a != b {
-                        pairs.push(((a as u64) << 32) | b as u64);
-                        pairs.push(((b as u64) << 32) | a as u64);
-                    }
-                }
+            if c.len() < 2 {
+                continue;
             }
+            clique_members.extend_from_slice(c);
+            clique_offsets.push(clique_members.len() as u32);
         }
-        pairs.sort_unstable();
-        pairs.dedup();
-        let mut offsets = vec![0u32; n + 1];
-        for &e in &pairs {
-            offsets[(e >> 32) as usize + 1] += 1;
+        let mut member_offsets = vec![0u32; n + 1];
+        for &v in &clique_members {
+            member_offsets[v as usize + 1] += 1;
         }
         for i in 0..n {
-            offsets[i + 1] += offsets[i];
+            member_offsets[i + 1] += member_offsets[i];
         }
-        let neighbours = pairs.iter().map(|&e| e as u32).collect();
-        ConflictGraph { offsets, neighbours }
+        let mut fill = member_offsets.clone();
+        let mut memberships = vec![0u32; clique_members.len()];
+        for c in 0..clique_offsets.len() - 1 {
+            for &v in &clique_members[clique_offsets[c] as usize..clique_offsets[c + 1] as usize] {
+                memberships[fill[v as usize] as usize] = c as u32;
+                fill[v as usize] += 1;
+            }
+        }
+        ConflictGraph {
+            n,
+            clique_offsets,
+            clique_members,
+            member_offsets,
+            memberships,
+        }
     }
 
     pub fn vertex_count(&self) -> usize {
-        self.offsets.len().saturating_sub(1)
+        self.n
     }
 
-    pub fn edge_count(&self) -> usize {
-        self.neighbours.len() / 2
+    pub fn clique_count(&self) -> usize {
+        self.clique_offsets.len() - 1
     }
 
-    pub fn neighbours(&self, v: usize) -> &[u32] {
-        &self.neighbours[self.offsets[v] as usize..self.offsets[v + 1] as usize]
+    fn clique(&self, c: u32) -> &[u32] {
+        &self.clique_members
+            [self.clique_offsets[c as usize] as usize..self.clique_offsets[c as usize + 1] as usize]
+    }
+
+    /// Calls `f` for every neighbour of `v` (a neighbour in several cliques is
+    /// visited once per clique).
+    pub fn for_each_neighbour(&self, v: usize, mut f: impl FnMut(u32)) {
+        for &c in
+            &self.memberships[self.member_offsets[v] as usize..self.member_offsets[v + 1] as usize]
+        {
+            for &u in self.clique(c) {
+                if u as usize != v {
+                    f(u);
+                }
+            }
+        }
+    }
+
+    /// Sum over `v`'s cliques of their other members: an upper bound on its degree.
+    fn degree_bound(&self, v: usize) -> u32 {
+        self.memberships[self.member_offsets[v] as usize..self.member_offsets[v + 1] as usize]
+            .iter()
+            .map(|&c| self.clique(c).len() as u32 - 1)
+            .sum()
     }
 
     /// Colours the graph: `colour[v]` for every vertex, colours `0..count`.
@@ -111,9 +147,11 @@ impl ConflictGraph {
                 continue;
             }
             used.clear();
-            used.extend(
-                self.neighbours(v).iter().map(|&u| colour[u as usize]).filter(|&c| c != u32::MAX),
-            );
+            self.for_each_neighbour(v, |u| {
+                if colour[u as usize] != u32::MAX {
+                    used.push(colour[u as usize]);
+                }
+            });
             let c = Self::smallest_free(&mut used);
             colour[v] = c;
             count = count.max(c + 1);
@@ -127,17 +165,23 @@ impl ConflictGraph {
         let mut seen: Vec<Vec<u32>> = vec![Vec::new(); n];
         for &v in dense {
             let c = colour[v as usize];
-            for &u in self.neighbours(v as usize) {
+            self.for_each_neighbour(v as usize, |u| {
                 if colour[u as usize] == u32::MAX {
                     if let Err(pos) = seen[u as usize].binary_search(&c) {
                         seen[u as usize].insert(pos, c);
                     }
                 }
-            }
+            });
         }
         let mut heap: BinaryHeap<(u32, u32, std::cmp::Reverse<u32>)> = (0..n)
             .filter(|&v| colour[v] == u32::MAX)
-            .map(|v| (seen[v].len() as u32, self.neighbours(v).len() as u32, std::cmp::Reverse(v as u32)))
+            .map(|v| {
+                (
+                    seen[v].len() as u32,
+                    self.degree_bound(v),
+                    std::cmp::Reverse(v as u32),
+                )
+            })
             .collect();
         let mut count = dense.len() as u32;
         let mut used = Vec::new();
@@ -152,30 +196,36 @@ impl ConflictGraph {
             colour[v] = c;
             count = count.max(c + 1);
             seen[v] = Vec::new();
-            for &u in self.neighbours(v) {
+            self.for_each_neighbour(v, |u| {
                 let u = u as usize;
                 if colour[u] != u32::MAX {
-                    continue;
+                    return;
                 }
                 if let Err(pos) = seen[u].binary_search(&c) {
                     seen[u].insert(pos, c);
-                    heap.push((seen[u].len() as u32, self.neighbours(u).len() as u32, std::cmp::Reverse(u as u32)));
+                    heap.push((
+                        seen[u].len() as u32,
+                        self.degree_bound(u),
+                        std::cmp::Reverse(u as u32),
+                    ));
                 }
-            }
+            });
         }
         (colour, count)
     }
 }
 
-/// Upper bound on the conflict pairs a level lists explicitly; beyond it the
-/// largest cliques are merged into one dense clique (see `colour_with_dense`).
-pub const PAIR_BUDGET: u64 = 8_000_000;
+/// Upper bound on the work of colouring a level, in sum of squared clique sizes
+/// (DSATUR visits every clique of a vertex when colouring it). Beyond it, the
+/// largest cliques, those of a level that degenerates towards a brute-force scan,
+/// are merged into one dense clique (see `colour_with_dense`).
+pub const PAIR_BUDGET: u64 = 400_000_000;
 
 /// Splits cliques into those listed as pairs and the vertices of one dense clique
 /// (the union of the largest ones), so that the pairs stay within `budget`.
 /// Merging over-constrains (more frames), never under-constrains.
 pub fn split_dense(cliques: Vec<Vec<u32>>, budget: u64) -> (Vec<Vec<u32>>, Vec<u32>) {
-    let pairs = |c: &Vec<u32>| (c.len() as u64) * (c.len() as u64).saturating_sub(1) / 2;
+    let pairs = |c: &Vec<u32>| (c.len() as u64) * (c.len() as u64);
     let mut total: u64 = cliques.iter().map(pairs).sum();
     if total <= budget {
         return (cliques, Vec::new());
@@ -196,7 +246,11 @@ pub fn split_dense(cliques: Vec<Vec<u32>>, budget: u64) -> (Vec<Vec<u32>>, Vec<u
 
 /// Checks a colouring: no edge joins two vertices of one colour.
 pub fn is_proper(graph: &ConflictGraph, colour: &[u32]) -> bool {
-    (0..graph.vertex_count()).all(|v| graph.neighbours(v).iter().all(|&u| colour[u as usize] != colour[v]))
+    (0..graph.vertex_count()).all(|v| {
+        let mut ok = true;
+        graph.for_each_neighbour(v, |u| ok &= colour[u as usize] != colour[v]);
+        ok
+    })
 }
 
 #[cfg(test)]

@@ -63,7 +63,11 @@ fn default_seed() -> u64 {
 
 impl Default for SceneConfig {
     fn default() -> Self {
-        SceneConfig { kind: SceneKind::MirrorCaustic, seed: 1, transport_files: Vec::new() }
+        SceneConfig {
+            kind: SceneKind::MirrorCaustic,
+            seed: 1,
+            transport_files: Vec::new(),
+        }
     }
 }
 
@@ -108,7 +112,11 @@ impl RigConfig {
                 *f = base.join(&*f);
             }
         }
-        cfg.validate().map_err(|(key, problem)| ConfigError { file: name, key, problem })?;
+        cfg.validate().map_err(|(key, problem)| ConfigError {
+            file: name,
+            key,
+            problem,
+        })?;
         Ok(cfg)
     }
 
@@ -122,30 +130,52 @@ impl RigConfig {
     }
 
     pub fn demo() -> RigConfig {
-        Self::parse(DEMO_CONFIG, Path::new("configs/demo.toml")).expect("the embedded demo config is valid")
+        Self::parse(DEMO_CONFIG, Path::new("configs/demo.toml"))
+            .expect("the embedded demo config is valid")
     }
 
     fn validate(&self) -> Result<(), (String, String)> {
         let e = |k: &str, p: String| Err((k.to_string(), p));
         let p = &self.projector;
         if p.width == 0 || p.height == 0 || p.width > 16384 || p.height > 16384 {
-            return e("projector", format!("size {}x{} must be 1..=16384 on each side", p.width, p.height));
+            return e(
+                "projector",
+                format!(
+                    "size {}x{} must be 1..=16384 on each side",
+                    p.width, p.height
+                ),
+            );
         }
         if !(0.0..0.5).contains(&p.dark_level) {
-            return e("projector.dark_level", format!("{} must be in [0, 0.5)", p.dark_level));
+            return e(
+                "projector.dark_level",
+                format!("{} must be in [0, 0.5)", p.dark_level),
+            );
         }
         if !(p.psf_sigma_px > 0.05 && p.psf_sigma_px <= 8.0) {
-            return e("projector.psf_sigma_px", format!("{} must be in (0.05, 8]", p.psf_sigma_px));
+            return e(
+                "projector.psf_sigma_px",
+                format!("{} must be in (0.05, 8]", p.psf_sigma_px),
+            );
         }
         if self.cameras.is_empty() {
             return e("cameras", "at least one camera is needed".into());
         }
         for (i, c) in self.cameras.iter().enumerate() {
             if c.width == 0 || c.height == 0 || c.width > 16384 || c.height > 16384 {
-                return e(&format!("cameras[{i}]"), format!("size {}x{} must be 1..=16384 on each side", c.width, c.height));
+                return e(
+                    &format!("cameras[{i}]"),
+                    format!(
+                        "size {}x{} must be 1..=16384 on each side",
+                        c.width, c.height
+                    ),
+                );
             }
             if self.cameras[..i].iter().any(|o| o.name == c.name) {
-                return e(&format!("cameras[{i}].name"), format!("'{}' is used twice", c.name));
+                return e(
+                    &format!("cameras[{i}].name"),
+                    format!("'{}' is used twice", c.name),
+                );
             }
         }
         if let Err(m) = self.capture.scheme.validate(self.projector_size()) {
@@ -157,10 +187,16 @@ impl RigConfig {
         if let Err(m) = self.sensor.validate() {
             return e("sensor", m);
         }
-        if self.scene.kind == SceneKind::File && self.scene.transport_files.len() != self.cameras.len() {
+        if self.scene.kind == SceneKind::File
+            && self.scene.transport_files.len() != self.cameras.len()
+        {
             return e(
                 "scene.transport_files",
-                format!("{} files for {} cameras: one per camera", self.scene.transport_files.len(), self.cameras.len()),
+                format!(
+                    "{} files for {} cameras: one per camera",
+                    self.scene.transport_files.len(),
+                    self.cameras.len()
+                ),
             );
         }
         Ok(())
@@ -195,7 +231,14 @@ impl RigConfig {
 
     /// Replaces the cameras with `n` cameras of one size, named `cam0..`.
     pub fn set_cameras(&mut self, n: usize, width: u32, height: u32) {
-        self.cameras = (0..n).map(|i| CameraConfig { name: format!("cam{i}"), width, height, pose: None }).collect();
+        self.cameras = (0..n)
+            .map(|i| CameraConfig {
+                name: format!("cam{i}"),
+                width,
+                height,
+                pose: None,
+            })
+            .collect();
     }
 
     pub fn set_scheme(&mut self, scheme: Scheme) {
@@ -219,14 +262,23 @@ mod tests {
 
     #[test]
     fn errors_name_file_key_and_problem() {
-        let bad = DEMO_CONFIG.replace("width = 512", "width = 0");
-        let err = RigConfig::parse(&bad, Path::new("rig.toml")).unwrap_err().to_string();
+        let bad = DEMO_CONFIG.replacen("width = 256", "width = 0", 1);
+        let err = RigConfig::parse(&bad, Path::new("rig.toml"))
+            .unwrap_err()
+            .to_string();
         assert!(err.starts_with("rig.toml: projector: "), "{err}");
         let bad = DEMO_CONFIG.replace("[projector]", "[projector]\nbrightness = 3");
-        let err = RigConfig::parse(&bad, Path::new("rig.toml")).unwrap_err().to_string();
-        assert!(err.contains("rig.toml") && err.contains("brightness"), "{err}");
+        let err = RigConfig::parse(&bad, Path::new("rig.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("rig.toml") && err.contains("brightness"),
+            "{err}"
+        );
         let bad = DEMO_CONFIG.replace("exposures_us = [", "exposures_us = [0, ");
-        let err = RigConfig::parse(&bad, Path::new("rig.toml")).unwrap_err().to_string();
+        let err = RigConfig::parse(&bad, Path::new("rig.toml"))
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("capture") && err.contains("0 us"), "{err}");
     }
 }

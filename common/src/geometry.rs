@@ -176,7 +176,9 @@ mod tests {
     fn finest_level_reaches_single_pixels() {
         for &(w, h) in &[(1, 1), (8, 8), (32, 24), (1024, 768), (3, 5), (1, 7)] {
             let p = ProjectorSize::new(w, h);
-            let g = BlockGrid::Quad { level: p.finest_level() };
+            let g = BlockGrid::Quad {
+                level: p.finest_level(),
+            };
             let mut seen = 0u64;
             for id in 0..g.id_count(p) as u32 {
                 let r = g.rect(id, p);
@@ -220,8 +222,24 @@ mod tests {
         let p = ProjectorSize::new(10, 7);
         let g = BlockGrid::Square { size: 3 };
         assert_eq!(g.dims(p), (4, 3));
-        assert_eq!(g.rect(3, p), Rect { x0: 9, y0: 0, x1: 10, y1: 3 });
-        assert_eq!(g.rect(11, p), Rect { x0: 9, y0: 6, x1: 10, y1: 7 });
+        assert_eq!(
+            g.rect(3, p),
+            Rect {
+                x0: 9,
+                y0: 0,
+                x1: 10,
+                y1: 3
+            }
+        );
+        assert_eq!(
+            g.rect(11, p),
+            Rect {
+                x0: 9,
+                y0: 6,
+                x1: 10,
+                y1: 7
+            }
+        );
         assert_eq!(g.block_of_pixel(9, 6, p), 11);
     }
 }

@@ -21,7 +21,10 @@ impl HammingCode {
         while (1u32 << r) < data_bits + r + 1 {
             r += 1;
         }
-        HammingCode { data_bits, parity_bits: r }
+        HammingCode {
+            data_bits,
+            parity_bits: r,
+        }
     }
 
     /// The code for labels `0..count`.

@@ -35,7 +35,10 @@ impl Bracket {
             return Err("bracket exposure of 0 us".into());
         }
         if !self.exposures_us.windows(2).all(|w| w[0] < w[1]) {
-            return Err(format!("bracket exposures {:?} must increase strictly", self.exposures_us));
+            return Err(format!(
+                "bracket exposures {:?} must increase strictly",
+                self.exposures_us
+            ));
         }
         if !(self.gain > 0.0 && self.gain.is_finite()) {
             return Err(format!("bracket gain {} must be positive", self.gain));
@@ -121,7 +124,9 @@ impl DarkReference {
                 .iter()
                 .zip(b)
                 .map(|(x, y)| {
-                    (0..3).map(|c| ((response.lin(x[c]) - response.lin(y[c])) as f64).powi(2)).sum::<f64>()
+                    (0..3)
+                        .map(|c| ((response.lin(x[c]) - response.lin(y[c])) as f64).powi(2))
+                        .sum::<f64>()
                 })
                 .sum::<f64>()
                 / (3 * n) as f64
@@ -130,7 +135,11 @@ impl DarkReference {
         } else {
             0.0
         };
-        DarkReference { exposures_us, mean, noise_dn }
+        DarkReference {
+            exposures_us,
+            mean,
+            noise_dn,
+        }
     }
 
     fn for_exposure(&self, exposure_us: u32) -> &[[f32; 3]] {
@@ -162,12 +171,23 @@ pub struct MergeParams {
 }
 
 /// Merges one bracket into radiometric RGB values.
-pub fn merge(frames: &[RawFrame], dark: &DarkReference, response: &SensorResponse, params: &MergeParams) -> Vec<Rgb> {
+pub fn merge(
+    frames: &[RawFrame],
+    dark: &DarkReference,
+    response: &SensorResponse,
+    params: &MergeParams,
+) -> Vec<Rgb> {
     assert!(!frames.is_empty());
     let n = frames[0].data.len();
-    let darks: Vec<&[[f32; 3]]> = frames.iter().map(|f| dark.for_exposure(f.exposure_us)).collect();
+    let darks: Vec<&[[f32; 3]]> = frames
+        .iter()
+        .map(|f| dark.for_exposure(f.exposure_us))
+        .collect();
     let top = response.lin(response.max_dn) - params.headroom_dn;
-    let scale: Vec<f32> = frames.iter().map(|f| f.exposure_us as f32 * f.gain * response.radiometric_scale).collect();
+    let scale: Vec<f32> = frames
+        .iter()
+        .map(|f| f.exposure_us as f32 * f.gain * response.radiometric_scale)
+        .collect();
     (0..n)
         .into_par_iter()
         .map(|k| {
@@ -196,7 +216,11 @@ pub fn merge(frames: &[RawFrame], dark: &DarkReference, response: &SensorRespons
                     num += w * signal;
                     den += w * scale[i];
                 }
-                out[c] = if den > 0.0 { num / den } else { fallback.unwrap_or(0.0) };
+                out[c] = if den > 0.0 {
+                    num / den
+                } else {
+                    fallback.unwrap_or(0.0)
+                };
             }
             out
         })
@@ -208,18 +232,29 @@ mod tests {
     use super::*;
 
     fn frame(exposure_us: u32, z: u16) -> RawFrame {
-        RawFrame { exposure_us, gain: 1.0, data: vec![[z, z, z]] }
+        RawFrame {
+            exposure_us,
+            gain: 1.0,
+            data: vec![[z, z, z]],
+        }
     }
 
     #[test]
     fn merge_divides_out_exposure_and_skips_saturation() {
-        let resp = SensorResponse { max_dn: 4095, radiometric_scale: 2.0, linearise: vec![] };
+        let resp = SensorResponse {
+            max_dn: 4095,
+            radiometric_scale: 2.0,
+            linearise: vec![],
+        };
         let dark = DarkReference {
             exposures_us: vec![100, 400, 1600],
             mean: vec![vec![[64.0; 3]]; 3],
             noise_dn: 2.0,
         };
-        let params = MergeParams { floor_dn: 10.0, headroom_dn: 20.0 };
+        let params = MergeParams {
+            floor_dn: 10.0,
+            headroom_dn: 20.0,
+        };
         // Radiance 5: 100us -> 64 + 1000, 400us -> 64 + 4000 (near top), 1600us saturated.
         let frames = [frame(100, 1064), frame(400, 4064), frame(1600, 4095)];
         let v = merge(&frames, &dark, &resp, &params);
@@ -233,8 +268,16 @@ mod tests {
 
     #[test]
     fn noise_floor_scales_with_the_longest_exposure() {
-        let resp = SensorResponse { max_dn: 4095, radiometric_scale: 0.5, linearise: vec![] };
-        let dark = DarkReference { exposures_us: vec![10, 1000], mean: vec![], noise_dn: 3.0 };
+        let resp = SensorResponse {
+            max_dn: 4095,
+            radiometric_scale: 0.5,
+            linearise: vec![],
+        };
+        let dark = DarkReference {
+            exposures_us: vec![10, 1000],
+            mean: vec![],
+            noise_dn: 3.0,
+        };
         assert!((dark.noise_floor(4.0, 2.0, &resp) - 4.0 * 3.0 / 1000.0).abs() < 1e-9);
     }
 }

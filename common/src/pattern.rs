@@ -104,8 +104,7 @@ impl Pattern {
                 for &id in ids {
                     let r = grid.rect(id, p);
                     for y in r.y0..r.y1 {
-                        out[y as usize * w + r.x0 as usize..y as usize * w + r.x1 as usize]
-                            .fill(1);
+                        out[y as usize * w + r.x0 as usize..y as usize * w + r.x1 as usize].fill(1);
                     }
                 }
             }
@@ -143,7 +142,11 @@ mod tests {
     fn offset_grid_locates_and_places_pixels_consistently() {
         let p = ProjectorSize::new(37, 21);
         for (sx, sy) in [(0, 0), (4, 0), (0, 4), (4, 4)] {
-            let g = OffsetGrid { block: 8, shift_x: sx, shift_y: sy };
+            let g = OffsetGrid {
+                block: 8,
+                shift_x: sx,
+                shift_y: sy,
+            };
             for y in 0..p.height {
                 for x in 0..p.width {
                     let (label, u, v) = g.locate(x, y, p);
@@ -156,7 +159,11 @@ mod tests {
     #[test]
     fn scan_positions_light_every_pixel_exactly_once_per_grid() {
         let p = ProjectorSize::new(20, 13);
-        let g = OffsetGrid { block: 4, shift_x: 2, shift_y: 2 };
+        let g = OffsetGrid {
+            block: 4,
+            shift_x: 2,
+            shift_y: 2,
+        };
         let mut count = vec![0u32; p.pixels()];
         let mut r = vec![0u8; p.pixels()];
         for v in 0..4 {

@@ -97,7 +97,11 @@ impl Axis {
             }
             taps.push(tap);
         }
-        Axis { compact, width: spans.iter().map(|s| s.1 - s.0).collect(), taps }
+        Axis {
+            compact,
+            width: spans.iter().map(|s| s.1 - s.0).collect(),
+            taps,
+        }
     }
 
     fn len(&self) -> usize {
@@ -116,13 +120,20 @@ pub struct LevelBasis {
 impl LevelBasis {
     pub fn new(grid: BlockGrid, p: ProjectorSize, recon: Reconstruction) -> Self {
         let (cols, _) = grid.dims(p);
-        LevelBasis { x: Axis::new(grid, p.width, recon), y: Axis::new(grid, p.height, recon), cols }
+        LevelBasis {
+            x: Axis::new(grid, p.width, recon),
+            y: Axis::new(grid, p.height, recon),
+            cols,
+        }
     }
 
     /// Compact (x, y) of a block id.
     fn cell(&self, id: u32) -> (usize, usize) {
         let (bx, by) = (id % self.cols, id / self.cols);
-        (self.x.compact[bx as usize] as usize, self.y.compact[by as usize] as usize)
+        (
+            self.x.compact[bx as usize] as usize,
+            self.y.compact[by as usize] as usize,
+        )
     }
 
     fn area(&self, cx: usize, cy: usize) -> f32 {
@@ -214,7 +225,13 @@ impl LevelBasis {
 }
 
 /// Adds camera `cam`'s dual image under light `light` (one value per camera pixel) to `out`.
-pub fn add_dual(cam: &CameraTransport, light: &[Rgb], p: ProjectorSize, recon: Reconstruction, out: &mut [Rgb]) {
+pub fn add_dual(
+    cam: &CameraTransport,
+    light: &[Rgb],
+    p: ProjectorSize,
+    recon: Reconstruction,
+    out: &mut [Rgb],
+) {
     assert_eq!(light.len(), cam.pixels());
     for level in &cam.levels {
         let basis = LevelBasis::new(level.grid(), p, recon);
@@ -254,13 +271,22 @@ pub fn dual_image(t: &Transport, lights: &[Option<&[Rgb]>], recon: Reconstructio
 
 /// The dual image with every camera a uniform white light (`c'' = 1`).
 pub fn dual_of_ones(t: &Transport, recon: Reconstruction) -> Vec<Rgb> {
-    let ones: Vec<Vec<Rgb>> = t.cameras.iter().map(|c| vec![[1.0; 3]; c.pixels()]).collect();
+    let ones: Vec<Vec<Rgb>> = t
+        .cameras
+        .iter()
+        .map(|c| vec![[1.0; 3]; c.pixels()])
+        .collect();
     let lights: Vec<Option<&[Rgb]>> = ones.iter().map(|v| Some(&v[..])).collect();
     dual_image(t, &lights, recon)
 }
 
 /// Primal relighting `T p` of one camera for an RGB projector pattern.
-pub fn primal(cam: &CameraTransport, pattern: &[Rgb], p: ProjectorSize, recon: Reconstruction) -> Vec<Rgb> {
+pub fn primal(
+    cam: &CameraTransport,
+    pattern: &[Rgb],
+    p: ProjectorSize,
+    recon: Reconstruction,
+) -> Vec<Rgb> {
     assert_eq!(pattern.len(), p.pixels());
     let mut out = vec![[0.0f32; 3]; cam.pixels()];
     for level in &cam.levels {
@@ -269,7 +295,13 @@ pub fn primal(cam: &CameraTransport, pattern: &[Rgb], p: ProjectorSize, recon: R
     out
 }
 
-fn add_primal_level(level: &LevelMatrix, pattern: &[Rgb], p: ProjectorSize, recon: Reconstruction, out: &mut [Rgb]) {
+fn add_primal_level(
+    level: &LevelMatrix,
+    pattern: &[Rgb],
+    p: ProjectorSize,
+    recon: Reconstruction,
+    out: &mut [Rgb],
+) {
     let basis = LevelBasis::new(level.grid(), p, recon);
     let q = basis.downsample(pattern, p);
     let n = out.len();
@@ -342,25 +374,52 @@ mod tests {
     fn primal_and_dual_are_adjoint_for_every_grid() {
         let p = ProjectorSize::new(13, 9);
         let mut cam = CameraTransport::new(3, 2);
-        let grids = [BlockGrid::Quad { level: 0 }, BlockGrid::Quad { level: 2 }, BlockGrid::Quad { level: 4 }, BlockGrid::Square { size: 3 }];
+        let grids = [
+            BlockGrid::Quad { level: 0 },
+            BlockGrid::Quad { level: 2 },
+            BlockGrid::Quad { level: 4 },
+            BlockGrid::Square { size: 3 },
+        ];
         for (g, grid) in grids.iter().enumerate() {
             let n = grid.id_count(p) as u32;
             let entries = (0..n)
                 .filter(|&id| !grid.rect(id, p).is_empty())
-                .map(|id| TransportEntry { block: id, pixel: (id + g as u32) % 6, rgb: [1.0 + id as f32, 0.5, 0.25 * g as f32] })
+                .map(|id| TransportEntry {
+                    block: id,
+                    pixel: (id + g as u32) % 6,
+                    rgb: [1.0 + id as f32, 0.5, 0.25 * g as f32],
+                })
                 .collect();
-            cam.push(LevelEntries { grid: *grid, entries });
+            cam.push(LevelEntries {
+                grid: *grid,
+                entries,
+            });
         }
-        let pattern: Vec<Rgb> = (0..p.pixels()).map(|i| [(i % 7) as f32, (i % 3) as f32, 1.0]).collect();
-        let light: Vec<Rgb> = (0..6).map(|i| [i as f32 + 1.0, 2.0, (i % 2) as f32]).collect();
+        let pattern: Vec<Rgb> = (0..p.pixels())
+            .map(|i| [(i % 7) as f32, (i % 3) as f32, 1.0])
+            .collect();
+        let light: Vec<Rgb> = (0..6)
+            .map(|i| [i as f32 + 1.0, 2.0, (i % 2) as f32])
+            .collect();
         for recon in [Reconstruction::Bicubic, Reconstruction::Box] {
             let c = primal(&cam, &pattern, p, recon);
             let mut d = vec![[0.0; 3]; p.pixels()];
             add_dual(&cam, &light, p, recon, &mut d);
             for ch in 0..3 {
-                let lhs: f64 = c.iter().zip(&light).map(|(a, b)| (a[ch] * b[ch]) as f64).sum();
-                let rhs: f64 = d.iter().zip(&pattern).map(|(a, b)| (a[ch] * b[ch]) as f64).sum();
-                assert!((lhs - rhs).abs() < 1e-3 * lhs.abs().max(1.0), "{recon:?}: {lhs} vs {rhs}");
+                let lhs: f64 = c
+                    .iter()
+                    .zip(&light)
+                    .map(|(a, b)| (a[ch] * b[ch]) as f64)
+                    .sum();
+                let rhs: f64 = d
+                    .iter()
+                    .zip(&pattern)
+                    .map(|(a, b)| (a[ch] * b[ch]) as f64)
+                    .sum();
+                assert!(
+                    (lhs - rhs).abs() < 1e-3 * lhs.abs().max(1.0),
+                    "{recon:?}: {lhs} vs {rhs}"
+                );
             }
         }
     }
@@ -374,7 +433,11 @@ mod tests {
             let entries: Vec<TransportEntry> = (0..grid.id_count(p) as u32)
                 .filter_map(|id| {
                     let a = grid.rect(id, p).area();
-                    (a > 0).then(|| TransportEntry { block: id, pixel: 0, rgb: [a as f32; 3] })
+                    (a > 0).then(|| TransportEntry {
+                        block: id,
+                        pixel: 0,
+                        rgb: [a as f32; 3],
+                    })
                 })
                 .collect();
             let mut cam = CameraTransport::new(1, 1);

@@ -28,7 +28,11 @@ impl LevelMatrix {
     pub fn from_entries(level: LevelEntries) -> LevelMatrix {
         let mut e = level.entries;
         e.sort_unstable_by_key(|x| ((x.block as u64) << 32) | x.pixel as u64);
-        let mut m = LevelMatrix { grid: Some(level.grid), indptr: vec![0], ..Default::default() };
+        let mut m = LevelMatrix {
+            grid: Some(level.grid),
+            indptr: vec![0],
+            ..Default::default()
+        };
         for x in e {
             if m.blocks.last() != Some(&x.block) {
                 if !m.blocks.is_empty() {
@@ -87,7 +91,11 @@ pub struct CameraTransport {
 
 impl CameraTransport {
     pub fn new(width: u32, height: u32) -> Self {
-        CameraTransport { width, height, levels: Vec::new() }
+        CameraTransport {
+            width,
+            height,
+            levels: Vec::new(),
+        }
     }
 
     pub fn pixels(&self) -> usize {
@@ -130,7 +138,15 @@ impl CameraTransport {
         let scale: Vec<[f32; 3]> = sums
             .iter()
             .zip(flood)
-            .map(|(s, f)| [0, 1, 2].map(|c| if s[c] > 0.0 && f[c] > 0.0 { (f[c] as f64 / s[c]) as f32 } else { 1.0 }))
+            .map(|(s, f)| {
+                [0, 1, 2].map(|c| {
+                    if s[c] > 0.0 && f[c] > 0.0 {
+                        (f[c] as f64 / s[c]) as f32
+                    } else {
+                        1.0
+                    }
+                })
+            })
             .collect();
         for l in &mut self.levels {
             for (k, v) in l.pixels.iter().zip(l.values.iter_mut()) {

@@ -49,10 +49,15 @@ pub struct DemoArgs {
     /// Energy renormalisation against the floodlit frame (Section 3.4).
     #[arg(long)]
     pub renormalise: bool,
+    /// Exposure bracket in microseconds, e.g. 1000,4000,16000,64000.
+    #[arg(long, value_delimiter = ',')]
+    pub bracket: Vec<u32>,
 }
 
 pub fn parse_size(s: &str) -> Result<(u32, u32), String> {
-    let (w, h) = s.split_once(['x', 'X']).ok_or_else(|| format!("'{s}' is not WxH"))?;
+    let (w, h) = s
+        .split_once(['x', 'X'])
+        .ok_or_else(|| format!("'{s}' is not WxH"))?;
     let w: u32 = w.trim().parse().map_err(|_| format!("'{s}': bad width"))?;
     let h: u32 = h.trim().parse().map_err(|_| format!("'{s}': bad height"))?;
     if w == 0 || h == 0 {
@@ -95,8 +100,9 @@ fn build_config(args: &DemoArgs) -> Result<RigConfig> {
         None => RigConfig::demo(),
     };
     if let Some(s) = &args.scene {
-        cfg.scene.kind = SceneKind::from_name(s)
-            .with_context(|| format!("--scene '{s}': expected plane, mirror-caustic, diffuse-box or file"))?;
+        cfg.scene.kind = SceneKind::from_name(s).with_context(|| {
+            format!("--scene '{s}': expected plane, mirror-caustic, diffuse-box or file")
+        })?;
     }
     if !args.transport.is_empty() {
         cfg.scene.kind = SceneKind::File;
@@ -106,12 +112,16 @@ fn build_config(args: &DemoArgs) -> Result<RigConfig> {
         cfg.projector.width = w;
         cfg.projector.height = h;
     }
-    let n = args.cameras.unwrap_or(if cfg.scene.kind == SceneKind::File {
-        cfg.scene.transport_files.len()
-    } else {
-        cfg.cameras.len()
-    });
-    let (cw, ch) = args.camera.unwrap_or((cfg.cameras[0].width, cfg.cameras[0].height));
+    let n = args
+        .cameras
+        .unwrap_or(if cfg.scene.kind == SceneKind::File {
+            cfg.scene.transport_files.len()
+        } else {
+            cfg.cameras.len()
+        });
+    let (cw, ch) = args
+        .camera
+        .unwrap_or((cfg.cameras[0].width, cfg.cameras[0].height));
     if n != cfg.cameras.len() || args.camera.is_some() {
         cfg.set_cameras(n, cw, ch);
     }
@@ -120,6 +130,12 @@ fn build_config(args: &DemoArgs) -> Result<RigConfig> {
     }
     if args.renormalise {
         cfg.capture.renormalise = true;
+    }
+    if !args.bracket.is_empty() {
+        cfg.capture.bracket.exposures_us = args.bracket.clone();
+        if let Err(e) = cfg.capture.bracket.validate() {
+            bail!("--bracket: {e}");
+        }
     }
     if cfg.scene.kind == SceneKind::File && cfg.scene.transport_files.len() != cfg.cameras.len() {
         bail!(
@@ -135,28 +151,53 @@ fn build_config(args: &DemoArgs) -> Result<RigConfig> {
 }
 
 fn to_image(w: u32, h: u32, data: Vec<Rgb>) -> RgbImage {
-    RgbImage { width: w, height: h, data }
+    RgbImage {
+        width: w,
+        height: h,
+        data,
+    }
 }
 
 /// Runs one capture and evaluates it; writes images when `out` is given.
 fn run_one(cfg: &RigConfig, scene: &Arc<SimScene>, out: Option<&Path>) -> Result<Report> {
     let start = Instant::now();
     let mut cams: Vec<SimCamera> = (0..cfg.cameras.len())
-        .map(|i| SimCamera::new(scene.clone(), i, cfg.sensor.clone(), cfg.scene.seed.wrapping_add(1000 + i as u64)))
+        .map(|i| {
+            SimCamera::new(
+                scene.clone(),
+                i,
+                cfg.sensor.clone(),
+                cfg.scene.seed.wrapping_add(1000 + i as u64),
+            )
+        })
         .collect();
     let scheme_name = cfg.capture.scheme.name();
     let mut last_draw = Instant::now();
     let mut stderr = std::io::stderr();
     let tty = std::io::IsTerminal::is_terminal(&stderr);
     let capture = capture_in_process(&mut cams, &cfg.capture, &mut |ev| match ev {
-        CaptureEvent::Progress { level, frame, frames, nnz } => {
+        CaptureEvent::Progress {
+            level,
+            frame,
+            frames,
+            nnz,
+        } => {
             if tty && (last_draw.elapsed().as_millis() > 200 || frame == frames) {
                 last_draw = Instant::now();
                 let _ = write!(stderr, "\r  {scheme_name} level {level}: frame {frame}/{frames}, {nnz} entries stored   ");
                 let _ = stderr.flush();
             }
         }
-        CaptureEvent::LevelDone { stats, .. } => {
+        CaptureEvent::LevelDone {
+            stats, summaries, ..
+        } => {
+            if std::env::var_os("DEMO_DEBUG").is_some() {
+                for (c, s) in summaries.iter().enumerate() {
+                    let max = s.conflict_sets.iter().map(|x| x.len()).max().unwrap_or(0);
+                    let big = s.conflict_sets.iter().filter(|x| x.len() > 16).count();
+                    let _ = writeln!(stderr, "    camera {c}: {} subdivided, {} sets, largest {max}, {big} larger than 16", s.subdivided.len(), s.conflict_sets.len());
+                }
+            }
             let _ = writeln!(
                 stderr,
                 "\r  {scheme_name} level {} ({:?}): {} frames, {} blocks lit, {} entries, {:.1} s",
@@ -171,7 +212,11 @@ fn run_one(cfg: &RigConfig, scene: &Arc<SimScene>, out: Option<&Path>) -> Result
     let p = scene.projector();
     if let Some(out) = out {
         let opts = PngOptions::default();
-        let dual = to_image(p.width, p.height, relight::dual_of_ones(&capture.transport, recon));
+        let dual = to_image(
+            p.width,
+            p.height,
+            relight::dual_of_ones(&capture.transport, recon),
+        );
         write_png(&out.join("dual.png"), &dual, &opts)?;
         write_exr(&out.join("dual.exr"), &dual)?;
         write_npy_image(&out.join("dual.npy"), &dual)?;
@@ -195,10 +240,24 @@ fn run_one(cfg: &RigConfig, scene: &Arc<SimScene>, out: Option<&Path>) -> Result
         let relit = to_image(c0.width, c0.height, relight::primal(c0, &stripes, p, recon));
         write_png(&out.join("relit.png"), &relit, &opts)?;
     }
-    Ok(make_report(cfg, &capture.stats, &eval, capture.transport.nnz(), capture_wall_s, start.elapsed().as_secs_f64()))
+    Ok(make_report(
+        cfg,
+        &capture.stats,
+        &eval,
+        capture.transport.nnz(),
+        capture_wall_s,
+        start.elapsed().as_secs_f64(),
+    ))
 }
 
-fn make_report(cfg: &RigConfig, stats: &CaptureStats, eval: &Evaluation, nnz: usize, capture_wall_s: f64, wall_s: f64) -> Report {
+fn make_report(
+    cfg: &RigConfig,
+    stats: &CaptureStats,
+    eval: &Evaluation,
+    nnz: usize,
+    capture_wall_s: f64,
+    wall_s: f64,
+) -> Report {
     let p = cfg.projector_size();
     Report {
         scene: cfg.scene.kind.name().to_string(),
@@ -220,7 +279,16 @@ fn make_report(cfg: &RigConfig, stats: &CaptureStats, eval: &Evaluation, nnz: us
         relight_rel_rmse_per_region: eval
             .relight_rel_rmse_per_region
             .iter()
-            .map(|(r, e)| (serde_json::to_value(r).unwrap().as_str().unwrap_or("?").to_string(), *e))
+            .map(|(r, e)| {
+                (
+                    serde_json::to_value(r)
+                        .unwrap()
+                        .as_str()
+                        .unwrap_or("?")
+                        .to_string(),
+                    *e,
+                )
+            })
             .collect(),
         noise_floor: stats.noise_floor.clone(),
         per_level: stats.levels.clone(),
@@ -231,12 +299,20 @@ fn make_report(cfg: &RigConfig, stats: &CaptureStats, eval: &Evaluation, nnz: us
 
 pub fn run(args: DemoArgs) -> Result<()> {
     let mut cfg = build_config(&args)?;
-    std::fs::create_dir_all(&args.out).with_context(|| format!("creating output directory {}", args.out.display()))?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating output directory {}", args.out.display()))?;
     let schemes: Vec<Scheme> = match args.scheme.as_deref() {
         None => vec![cfg.capture.scheme.clone()],
-        Some("all") => Scheme::NAMES.iter().map(|n| Scheme::from_name(n).unwrap()).collect(),
-        Some(name) => vec![Scheme::from_name(name)
-            .with_context(|| format!("--scheme '{name}': expected one of {:?} or all", Scheme::NAMES))?],
+        Some("all") => Scheme::NAMES
+            .iter()
+            .map(|n| Scheme::from_name(n).unwrap())
+            .collect(),
+        Some(name) => vec![Scheme::from_name(name).with_context(|| {
+            format!(
+                "--scheme '{name}': expected one of {:?} or all",
+                Scheme::NAMES
+            )
+        })?],
     };
     let p = cfg.projector_size();
     eprintln!(
@@ -266,7 +342,11 @@ pub fn run(args: DemoArgs) -> Result<()> {
     let mut report = reports.remove(0);
     report.compare = reports;
     let path = args.out.join("report.json");
-    std::fs::write(&path, serde_json::to_string_pretty(&report)?).with_context(|| format!("writing {}", path.display()))?;
-    eprintln!("wrote {}/{{dual,dual_truth,primal,relit}}.png, dual.exr, dual.npy, report.json", args.out.display());
+    std::fs::write(&path, serde_json::to_string_pretty(&report)?)
+        .with_context(|| format!("writing {}", path.display()))?;
+    eprintln!(
+        "wrote {}/{{dual,dual_truth,primal,relit}}.png, dual.exr, dual.npy, report.json",
+        args.out.display()
+    );
     Ok(())
 }

@@ -5,11 +5,18 @@
 use clap::Parser;
 
 #[derive(Parser, Debug)]
-#[command(name = "node-agent", version, about = "Dual photography rig node agent (networked runtime not built yet)")]
+#[command(
+    name = "node-agent",
+    version,
+    about = "Dual photography rig node agent (networked runtime not built yet)"
+)]
 struct Cli {}
 
 fn main() {
     let _ = Cli::parse();
-    eprintln!("node-agent {}: the networked runtime is not implemented yet; run `coordinator demo`", common::VERSION);
+    eprintln!(
+        "node-agent {}: the networked runtime is not implemented yet; run `coordinator demo`",
+        common::VERSION
+    );
     std::process::exit(2);
 }

@@ -24,19 +24,27 @@ pub struct AdaptivePlanner {
     projector: ProjectorSize,
     colouring: Colouring,
     next_index: u32,
-    /// Conflict graph size of the last level planned (for reports and benches).
+    /// Vertices and cliques of the last level's conflict graph (for reports and benches).
     pub last_graph: (usize, usize),
 }
 
 impl AdaptivePlanner {
     pub fn new(projector: ProjectorSize, colouring: Colouring) -> Self {
-        AdaptivePlanner { projector, colouring, next_index: 0, last_graph: (0, 0) }
+        AdaptivePlanner {
+            projector,
+            colouring,
+            next_index: 0,
+            last_graph: (0, 0),
+        }
     }
 
     /// Colours the children of the subdivided blocks into frames.
     pub fn plan_children(&mut self, parent_level: u8, summaries: &[LevelSummary]) -> Vec<Vec<u32>> {
         let p = self.projector;
-        let mut parents: Vec<u32> = summaries.iter().flat_map(|s| s.subdivided.iter().copied()).collect();
+        let mut parents: Vec<u32> = summaries
+            .iter()
+            .flat_map(|s| s.subdivided.iter().copied())
+            .collect();
         parents.sort_unstable();
         parents.dedup();
         let mut kids = Vec::new();
@@ -47,7 +55,11 @@ impl AdaptivePlanner {
             children.extend_from_slice(&kids);
         }
         children.sort_unstable();
-        let index_of = |id: u32| children.binary_search(&id).expect("child of a subdivided block") as u32;
+        let index_of = |id: u32| {
+            children
+                .binary_search(&id)
+                .expect("child of a subdivided block") as u32
+        };
         // Cliques: the children of each parent, and the children of each conflict set.
         let mut cliques: Vec<Vec<u32>> = Vec::new();
         for &b in &parents {
@@ -72,7 +84,7 @@ impl AdaptivePlanner {
         }
         let (cliques, dense) = split_dense(cliques, PAIR_BUDGET);
         let graph = ConflictGraph::from_cliques(children.len(), cliques.iter().map(|c| &c[..]));
-        self.last_graph = (graph.vertex_count(), graph.edge_count());
+        self.last_graph = (graph.vertex_count(), graph.clique_count());
         let (colour, count) = graph.colour_with_dense(&dense, self.colouring);
         let mut frames = vec![Vec::new(); count as usize];
         for (i, &c) in colour.iter().enumerate() {
@@ -101,7 +113,36 @@ impl Planner for AdaptivePlanner {
             .collect();
         let index = self.next_index;
         self.next_index += 1;
-        Some(LevelPlan { index, grid, frames, last: level == finest })
+        Some(LevelPlan {
+            index,
+            grid,
+            frames,
+            last: level == finest,
+        })
+    }
+}
+
+/// When the hierarchical tracker stores a measurement at its level instead of
+/// subdividing the block.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct StoreRule {
+    /// Store measurements below this (radiometric units).
+    pub below: f32,
+    /// Store measurements below this share of the pixel's floodlit value...
+    pub min_share: f32,
+    /// ...unless their energy per projector pixel is at least this multiple of
+    /// their parent block's (0: off).
+    pub concentration: f32,
+}
+
+impl StoreRule {
+    /// The paper's rule: a threshold alone.
+    pub fn threshold(below: f32) -> Self {
+        StoreRule {
+            below,
+            min_share: 0.0,
+            concentration: 0.0,
+        }
     }
 }
 
@@ -110,8 +151,12 @@ pub struct AdaptiveTracker {
     projector: ProjectorSize,
     pixels: usize,
     noise_floor: f32,
-    /// `Some(t)`: hierarchical, store below `t`; `None`: plain adaptive.
-    store_below: Option<f32>,
+    /// `Some(rule)`: hierarchical; `None`: plain adaptive.
+    store_below: Option<StoreRule>,
+    /// Peak floodlit value per pixel.
+    flood_peak: Vec<f32>,
+    /// Per candidate: its parent's measured peak per projector pixel.
+    parent_density: Vec<f32>,
     level: u8,
     cand_offsets: Vec<u32>,
     cand: Vec<u32>,
@@ -127,12 +172,19 @@ pub struct AdaptiveTracker {
 }
 
 impl AdaptiveTracker {
-    pub fn new(projector: ProjectorSize, pixels: usize, noise_floor: f32, store_below: Option<f32>) -> Self {
+    pub fn new(
+        projector: ProjectorSize,
+        pixels: usize,
+        noise_floor: f32,
+        store_below: Option<StoreRule>,
+    ) -> Self {
         AdaptiveTracker {
             projector,
             pixels,
             noise_floor,
             store_below,
+            flood_peak: Vec::new(),
+            parent_density: Vec::new(),
             level: 0,
             cand_offsets: vec![0; pixels + 1],
             cand: Vec::new(),
@@ -152,7 +204,10 @@ impl AdaptiveTracker {
     }
 
     fn chunk_bounds(&self) -> Vec<usize> {
-        (0..self.pixels.div_ceil(CHUNK)).map(|c| c * CHUNK).chain([self.pixels]).collect()
+        (0..self.pixels.div_ceil(CHUNK))
+            .map(|c| c * CHUNK)
+            .chain([self.pixels])
+            .collect()
     }
 
     /// Decides every candidate of every pixel: cull, store, or subdivide.
@@ -166,6 +221,7 @@ impl AdaptiveTracker {
         struct Part {
             offsets: Vec<u32>,
             cand: Vec<u32>,
+            parent_density: Vec<f32>,
             entries: Vec<TransportEntry>,
             stored_counts: Vec<u32>,
             sets: HashSet<Vec<u32>>,
@@ -177,36 +233,61 @@ impl AdaptiveTracker {
                 let mut part = Part {
                     offsets: Vec::with_capacity(w[1] - w[0]),
                     cand: Vec::new(),
+                    parent_density: Vec::new(),
                     entries: Vec::new(),
                     stored_counts: Vec::with_capacity(w[1] - w[0]),
                     sets: HashSet::new(),
                     subdivided: Vec::new(),
                 };
                 let mut split = Vec::new();
+                let mut split_density = Vec::new();
+                let mut kids: Vec<(u32, f32)> = Vec::new();
                 for k in w[0]..w[1] {
                     split.clear();
+                    split_density.clear();
                     let mut stored_here = 0;
-                    let (a, b) = (self.cand_offsets[k] as usize, self.cand_offsets[k + 1] as usize);
+                    let (a, b) = (
+                        self.cand_offsets[k] as usize,
+                        self.cand_offsets[k + 1] as usize,
+                    );
                     for c in a..b {
                         let m = self.meas[c];
                         let v = peak(m);
                         if v < floor {
                             continue;
                         }
-                        let store = last || store_below.is_some_and(|t| v < t);
+                        let store = last
+                            || store_below.is_some_and(|rule| {
+                                v < rule.below
+                                    || (v < rule.min_share * self.flood_peak[k] && {
+                                        let area = grid.rect(self.cand[c], p).area() as f32;
+                                        v < rule.concentration * area * self.parent_density[c]
+                                    })
+                            });
                         if store {
-                            part.entries.push(TransportEntry { block: self.cand[c], pixel: k as u32, rgb: m });
+                            part.entries.push(TransportEntry {
+                                block: self.cand[c],
+                                pixel: k as u32,
+                                rgb: m,
+                            });
                             stored_here += 1;
                         } else {
                             split.push(self.cand[c]);
+                            split_density.push(v / grid.rect(self.cand[c], p).area() as f32);
                         }
                     }
                     part.stored_counts.push(stored_here);
                     let start = part.cand.len();
-                    for &b in &split {
+                    kids.clear();
+                    for (&b, &d) in split.iter().zip(&split_density) {
                         quad::children(level, b, p, &mut part.cand);
+                        kids.extend(part.cand.drain(start..).map(|child| (child, d)));
                     }
-                    part.cand[start..].sort_unstable();
+                    kids.sort_unstable_by_key(|x| x.0);
+                    for &(child, d) in &kids {
+                        part.cand.push(child);
+                        part.parent_density.push(d);
+                    }
                     part.offsets.push((part.cand.len() - start) as u32);
                     if split.len() >= 2 {
                         split.sort_unstable();
@@ -226,6 +307,7 @@ impl AdaptiveTracker {
         let mut offsets = Vec::with_capacity(self.pixels + 1);
         offsets.push(0u32);
         let mut cand = Vec::with_capacity(parts.iter().map(|p| p.cand.len()).sum());
+        let mut parent_density = Vec::with_capacity(cand.capacity());
         let mut entries = Vec::with_capacity(parts.iter().map(|p| p.entries.len()).sum());
         let mut sets: HashSet<Vec<u32>> = HashSet::new();
         let mut subdivided = Vec::new();
@@ -235,6 +317,7 @@ impl AdaptiveTracker {
                 offsets.push(offsets.last().unwrap() + n);
             }
             cand.extend_from_slice(&part.cand);
+            parent_density.extend_from_slice(&part.parent_density);
             entries.extend_from_slice(&part.entries);
             sets.extend(part.sets);
             subdivided.extend_from_slice(&part.subdivided);
@@ -250,10 +333,15 @@ impl AdaptiveTracker {
         }
         self.cand_offsets = offsets;
         self.cand = cand;
+        self.parent_density = parent_density;
         self.meas = vec![[0.0; 3]; self.cand.len()];
         LevelOutput {
             entries: Some(LevelEntries { grid, entries }),
-            summary: LevelSummary { grid: Some(grid), subdivided, conflict_sets },
+            summary: LevelSummary {
+                grid: Some(grid),
+                subdivided,
+                conflict_sets,
+            },
         }
     }
 
@@ -266,7 +354,10 @@ impl AdaptiveTracker {
         offsets.push(0u32);
         let mut e = 0usize;
         for k in 0..self.pixels {
-            let (a, b) = (self.stored_offsets[k] as usize, self.stored_offsets[k + 1] as usize);
+            let (a, b) = (
+                self.stored_offsets[k] as usize,
+                self.stored_offsets[k + 1] as usize,
+            );
             stored.extend_from_slice(&self.stored[a..b]);
             for entry in &entries[e..e + counts[k] as usize] {
                 stored.push((level, entry.block, entry.rgb));
@@ -314,6 +405,8 @@ impl PixelTracker for AdaptiveTracker {
         self.cand_offsets = (0..=self.pixels as u32).collect();
         self.cand = vec![0; self.pixels];
         self.meas = flood.to_vec();
+        self.flood_peak = flood.iter().map(|&v| peak(v)).collect();
+        self.parent_density = vec![0.0; self.pixels];
         let last = self.projector.finest_level() == 0;
         self.decide(last)
     }
@@ -328,7 +421,11 @@ impl PixelTracker for AdaptiveTracker {
         let ids = plan.grid.id_count(self.projector) as usize;
         self.frame_of_block.clear();
         self.frame_of_block.resize(ids, u16::MAX);
-        assert!(plan.frames.len() < u16::MAX as usize, "level with {} frames", plan.frames.len());
+        assert!(
+            plan.frames.len() < u16::MAX as usize,
+            "level with {} frames",
+            plan.frames.len()
+        );
         for (f, frame) in plan.frames.iter().enumerate() {
             if let Pattern::Blocks { ids, .. } = frame {
                 for &id in ids {
@@ -344,35 +441,47 @@ impl PixelTracker for AdaptiveTracker {
         let lit = (self.leak_correction && !self.stored.is_empty())
             .then(|| LitTable::new(&self.frames[frame], p));
         let bounds = self.chunk_bounds();
-        let cbounds: Vec<usize> = bounds.iter().map(|&k| self.cand_offsets[k] as usize).collect();
+        let cbounds: Vec<usize> = bounds
+            .iter()
+            .map(|&k| self.cand_offsets[k] as usize)
+            .collect();
         let mut meas = std::mem::take(&mut self.meas);
         let pieces = split_at_bounds(&mut meas, &cbounds);
         let this = &*self;
-        pieces.into_par_iter().zip(bounds.par_windows(2)).for_each(|(piece, w)| {
-            let base = this.cand_offsets[w[0]] as usize;
-            for k in w[0]..w[1] {
-                let (a, b) = (this.cand_offsets[k] as usize, this.cand_offsets[k + 1] as usize);
-                for c in a..b {
-                    if this.frame_of_block[this.cand[c] as usize] as usize != frame {
-                        continue;
-                    }
-                    let mut m = image[k];
-                    if let Some(lit) = &lit {
-                        let (sa, sb) = (this.stored_offsets[k] as usize, this.stored_offsets[k + 1] as usize);
-                        for &(l, id, v) in &this.stored[sa..sb] {
-                            let r = BlockGrid::Quad { level: l }.rect(id, p);
-                            let f = lit.lit(r) as f32 / r.area() as f32;
-                            if f > 0.0 {
-                                for ch in 0..3 {
-                                    m[ch] -= v[ch] * f;
+        pieces
+            .into_par_iter()
+            .zip(bounds.par_windows(2))
+            .for_each(|(piece, w)| {
+                let base = this.cand_offsets[w[0]] as usize;
+                for k in w[0]..w[1] {
+                    let (a, b) = (
+                        this.cand_offsets[k] as usize,
+                        this.cand_offsets[k + 1] as usize,
+                    );
+                    for c in a..b {
+                        if this.frame_of_block[this.cand[c] as usize] as usize != frame {
+                            continue;
+                        }
+                        let mut m = image[k];
+                        if let Some(lit) = &lit {
+                            let (sa, sb) = (
+                                this.stored_offsets[k] as usize,
+                                this.stored_offsets[k + 1] as usize,
+                            );
+                            for &(l, id, v) in &this.stored[sa..sb] {
+                                let r = BlockGrid::Quad { level: l }.rect(id, p);
+                                let f = lit.lit(r) as f32 / r.area() as f32;
+                                if f > 0.0 {
+                                    for ch in 0..3 {
+                                        m[ch] -= v[ch] * f;
+                                    }
                                 }
                             }
                         }
+                        piece[c - base] = m;
                     }
-                    piece[c - base] = m;
                 }
-            }
-        });
+            });
         self.meas = meas;
     }
 

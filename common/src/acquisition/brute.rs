@@ -18,7 +18,11 @@ pub struct BruteForcePlanner {
 
 impl BruteForcePlanner {
     pub fn new(projector: ProjectorSize, square: u32) -> Self {
-        BruteForcePlanner { grid: BlockGrid::Square { size: square }, projector, done: false }
+        BruteForcePlanner {
+            grid: BlockGrid::Square { size: square },
+            projector,
+            done: false,
+        }
     }
 }
 
@@ -28,8 +32,18 @@ impl Planner for BruteForcePlanner {
             return None;
         }
         let n = self.grid.id_count(self.projector) as u32;
-        let frames = (0..n).map(|id| Pattern::Blocks { grid: self.grid, ids: vec![id] }).collect();
-        Some(LevelPlan { index: 0, grid: self.grid, frames, last: true })
+        let frames = (0..n)
+            .map(|id| Pattern::Blocks {
+                grid: self.grid,
+                ids: vec![id],
+            })
+            .collect();
+        Some(LevelPlan {
+            index: 0,
+            grid: self.grid,
+            frames,
+            last: true,
+        })
     }
 }
 
@@ -43,14 +57,23 @@ pub struct BruteForceTracker {
 
 impl BruteForceTracker {
     pub fn new(pixels: usize, noise_floor: f32) -> Self {
-        BruteForceTracker { pixels, noise_floor, grid: None, frame_block: Vec::new(), entries: Vec::new() }
+        BruteForceTracker {
+            pixels,
+            noise_floor,
+            grid: None,
+            frame_block: Vec::new(),
+            entries: Vec::new(),
+        }
     }
 }
 
 impl PixelTracker for BruteForceTracker {
     fn calibrate(&mut self, flood: &[Rgb]) -> LevelOutput {
         assert_eq!(flood.len(), self.pixels);
-        LevelOutput { entries: None, summary: LevelSummary::default() }
+        LevelOutput {
+            entries: None,
+            summary: LevelSummary::default(),
+        }
     }
 
     fn begin_level(&mut self, plan: &LevelPlan) {
@@ -72,7 +95,11 @@ impl PixelTracker for BruteForceTracker {
             .par_iter()
             .enumerate()
             .filter(|(_, v)| peak(**v) >= floor)
-            .map(|(k, &rgb)| TransportEntry { block, pixel: k as u32, rgb })
+            .map(|(k, &rgb)| TransportEntry {
+                block,
+                pixel: k as u32,
+                rgb,
+            })
             .collect();
         self.entries.extend_from_slice(&found);
     }
@@ -80,7 +107,10 @@ impl PixelTracker for BruteForceTracker {
     fn end_level(&mut self) -> LevelOutput {
         let grid = self.grid.expect("end_level before begin_level");
         LevelOutput {
-            entries: Some(LevelEntries { grid, entries: std::mem::take(&mut self.entries) }),
+            entries: Some(LevelEntries {
+                grid,
+                entries: std::mem::take(&mut self.entries),
+            }),
             summary: LevelSummary::default(),
         }
     }

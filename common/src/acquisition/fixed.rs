@@ -20,7 +20,11 @@ use rayon::prelude::*;
 /// The four grids: unshifted, half a block right, down, and diagonally.
 pub fn offset_grids(block: u32) -> [OffsetGrid; 4] {
     let h = block / 2;
-    [(0, 0), (h, 0), (0, h), (h, h)].map(|(shift_x, shift_y)| OffsetGrid { block, shift_x, shift_y })
+    [(0, 0), (h, 0), (0, h), (h, h)].map(|(shift_x, shift_y)| OffsetGrid {
+        block,
+        shift_x,
+        shift_y,
+    })
 }
 
 pub struct FixedBlockPlanner {
@@ -31,7 +35,11 @@ pub struct FixedBlockPlanner {
 
 impl FixedBlockPlanner {
     pub fn new(projector: ProjectorSize, block: u32) -> Self {
-        FixedBlockPlanner { projector, grids: offset_grids(block), next: 0 }
+        FixedBlockPlanner {
+            projector,
+            grids: offset_grids(block),
+            next: 0,
+        }
     }
 }
 
@@ -41,13 +49,20 @@ impl Planner for FixedBlockPlanner {
         let index = self.next as u32;
         self.next += 1;
         let code = grid.code(self.projector);
-        let mut frames: Vec<Pattern> = (0..code.code_bits()).map(|bit| Pattern::LabelBit { grid, bit }).collect();
+        let mut frames: Vec<Pattern> = (0..code.code_bits())
+            .map(|bit| Pattern::LabelBit { grid, bit })
+            .collect();
         for v in 0..grid.block {
             for u in 0..grid.block {
                 frames.push(Pattern::ScanPosition { grid, u, v });
             }
         }
-        Some(LevelPlan { index, grid: BlockGrid::Square { size: 1 }, frames, last: self.next == 4 })
+        Some(LevelPlan {
+            index,
+            grid: BlockGrid::Square { size: 1 },
+            frames,
+            last: self.next == 4,
+        })
     }
 }
 
@@ -94,7 +109,10 @@ impl PixelTracker for FixedBlockTracker {
     fn calibrate(&mut self, flood: &[Rgb]) -> LevelOutput {
         assert_eq!(flood.len(), self.pixels);
         self.flood = flood.iter().map(|&v| luminance(v)).collect();
-        LevelOutput { entries: None, summary: LevelSummary::default() }
+        LevelOutput {
+            entries: None,
+            summary: LevelSummary::default(),
+        }
     }
 
     fn begin_level(&mut self, plan: &LevelPlan) {
@@ -114,16 +132,20 @@ impl PixelTracker for FixedBlockTracker {
         let code_bits = grid.code(self.projector).code_bits() as usize;
         if frame < code_bits {
             let flood = &self.flood;
-            self.bits.par_iter_mut().zip(self.margin.par_iter_mut()).enumerate().for_each(|(k, (bits, margin))| {
-                if flood[k] <= 0.0 {
-                    return;
-                }
-                let r = luminance(image[k]) / flood[k];
-                if r > 0.5 {
-                    *bits |= 1 << frame;
-                }
-                *margin = margin.min((r - 0.5).abs());
-            });
+            self.bits
+                .par_iter_mut()
+                .zip(self.margin.par_iter_mut())
+                .enumerate()
+                .for_each(|(k, (bits, margin))| {
+                    if flood[k] <= 0.0 {
+                        return;
+                    }
+                    let r = luminance(image[k]) / flood[k];
+                    if r > 0.5 {
+                        *bits |= 1 << frame;
+                    }
+                    *margin = margin.min((r - 0.5).abs());
+                });
         } else {
             let pos = (frame - code_bits) as u16;
             let floor = self.noise_floor;
@@ -151,14 +173,18 @@ impl PixelTracker for FixedBlockTracker {
                 j += 1;
             }
             let (label, fixed) = code.decode(self.bits[k]);
-            if (label as u64) < labels && self.flood[k] > self.noise_floor && self.margin[k] > self.best_margin[k] {
+            if (label as u64) < labels
+                && self.flood[k] > self.noise_floor
+                && self.margin[k] > self.best_margin[k]
+            {
                 self.corrected_labels += fixed.is_some() as u64;
                 self.best_margin[k] = self.margin[k];
                 self.best[k] = self.scan[i..j]
                     .iter()
                     .filter_map(|&(_, pos, v)| {
                         let (u, w) = (pos as u32 % grid.block, pos as u32 / grid.block);
-                        grid.pixel(label, u, w, p).map(|(x, y)| (y * p.width + x, v))
+                        grid.pixel(label, u, w, p)
+                            .map(|(x, y)| (y * p.width + x, v))
                     })
                     .collect();
             }
@@ -169,14 +195,24 @@ impl PixelTracker for FixedBlockTracker {
             let mut entries = Vec::new();
             for (k, list) in self.best.iter_mut().enumerate() {
                 for &(block, rgb) in list.iter() {
-                    entries.push(TransportEntry { block, pixel: k as u32, rgb });
+                    entries.push(TransportEntry {
+                        block,
+                        pixel: k as u32,
+                        rgb,
+                    });
                 }
                 *list = Vec::new();
             }
-            Some(LevelEntries { grid: BlockGrid::Square { size: 1 }, entries })
+            Some(LevelEntries {
+                grid: BlockGrid::Square { size: 1 },
+                entries,
+            })
         } else {
             None
         };
-        LevelOutput { entries, summary: LevelSummary::default() }
+        LevelOutput {
+            entries,
+            summary: LevelSummary::default(),
+        }
     }
 }

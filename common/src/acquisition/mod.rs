@@ -23,7 +23,7 @@ mod adaptive;
 mod brute;
 mod fixed;
 
-pub use adaptive::{AdaptivePlanner, AdaptiveTracker};
+pub use adaptive::{AdaptivePlanner, AdaptiveTracker, StoreRule};
 pub use brute::{BruteForcePlanner, BruteForceTracker};
 pub use fixed::{FixedBlockPlanner, FixedBlockTracker};
 
@@ -132,6 +132,17 @@ pub enum Scheme {
         /// floor is stored at its level instead of being subdivided.
         #[serde(default = "default_subdivide_above")]
         subdivide_above: f32,
+        /// Besides being above `subdivide_above`, a (block, pixel) measurement is
+        /// subdivided only if it holds at least `min_share` of the pixel's floodlit
+        /// value, or its energy per projector pixel is at least `concentration`
+        /// times its parent block's. Light spread thinly and smoothly
+        /// (inter-reflection) is stored where it is; concentrated light (direct,
+        /// mirror and caustic paths) is resolved. `min_share = 0` (with
+        /// `concentration = 0`) is the paper's rule.
+        #[serde(default = "default_min_share")]
+        min_share: f32,
+        #[serde(default = "default_concentration")]
+        concentration: f32,
     },
 }
 
@@ -143,6 +154,12 @@ fn eight() -> u32 {
 }
 fn default_subdivide_above() -> f32 {
     12.0
+}
+fn default_concentration() -> f32 {
+    2.0
+}
+fn default_min_share() -> f32 {
+    0.01
 }
 
 impl Scheme {
@@ -160,29 +177,47 @@ impl Scheme {
         Some(match name {
             "brute-force" => Scheme::BruteForce { square: 1 },
             "fixed-blocks" => Scheme::FixedBlocks { block: 8 },
-            "adaptive" => Scheme::Adaptive { colouring: Colouring::Dsatur },
+            "adaptive" => Scheme::Adaptive {
+                colouring: Colouring::Dsatur,
+            },
             "hierarchical" => Scheme::Hierarchical {
                 colouring: Colouring::Dsatur,
                 subdivide_above: default_subdivide_above(),
+                min_share: default_min_share(),
+                concentration: default_concentration(),
             },
             _ => return None,
         })
     }
 
-    pub const NAMES: [&'static str; 4] = ["brute-force", "fixed-blocks", "adaptive", "hierarchical"];
+    pub const NAMES: [&'static str; 4] =
+        ["brute-force", "fixed-blocks", "adaptive", "hierarchical"];
 
     /// Checks the parameters against the projector.
     pub fn validate(&self, p: ProjectorSize) -> Result<(), String> {
         match *self {
             Scheme::BruteForce { square } if square == 0 || square > p.width.max(p.height) => {
-                Err(format!("brute-force square {square} does not fit a {}x{} projector", p.width, p.height))
+                Err(format!(
+                    "brute-force square {square} does not fit a {}x{} projector",
+                    p.width, p.height
+                ))
             }
-            Scheme::FixedBlocks { block } if !(2..=64).contains(&block) || block % 2 != 0 => {
-                Err(format!("fixed-blocks block size {block} must be even, 2..=64"))
+            Scheme::FixedBlocks { block } if !(2..=64).contains(&block) || block % 2 != 0 => Err(
+                format!("fixed-blocks block size {block} must be even, 2..=64"),
+            ),
+            Scheme::Hierarchical {
+                subdivide_above, ..
+            } if !(subdivide_above >= 1.0) => Err(format!(
+                "hierarchical subdivide_above {subdivide_above} must be >= 1"
+            )),
+            Scheme::Hierarchical { concentration, .. } if !(0.0..=4.0).contains(&concentration) => {
+                Err(format!(
+                    "hierarchical concentration {concentration} must be in [0, 4]"
+                ))
             }
-            Scheme::Hierarchical { subdivide_above, .. } if !(subdivide_above >= 1.0) => {
-                Err(format!("hierarchical subdivide_above {subdivide_above} must be >= 1"))
-            }
+            Scheme::Hierarchical { min_share, .. } if !(0.0..=1.0).contains(&min_share) => Err(
+                format!("hierarchical min_share {min_share} must be in [0, 1]"),
+            ),
             _ => Ok(()),
         }
     }
@@ -199,16 +234,30 @@ impl Scheme {
 
     /// A tracker for a camera of `pixels` pixels whose HDR noise floor (in
     /// radiometric units) is `noise_floor`.
-    pub fn tracker(&self, p: ProjectorSize, pixels: usize, noise_floor: f32) -> Box<dyn PixelTracker> {
+    pub fn tracker(
+        &self,
+        p: ProjectorSize,
+        pixels: usize,
+        noise_floor: f32,
+    ) -> Box<dyn PixelTracker> {
         match *self {
             Scheme::BruteForce { .. } => Box::new(BruteForceTracker::new(pixels, noise_floor)),
             Scheme::FixedBlocks { .. } => Box::new(FixedBlockTracker::new(p, pixels, noise_floor)),
             Scheme::Adaptive { .. } => Box::new(AdaptiveTracker::new(p, pixels, noise_floor, None)),
-            Scheme::Hierarchical { subdivide_above, .. } => Box::new(AdaptiveTracker::new(
+            Scheme::Hierarchical {
+                subdivide_above,
+                min_share,
+                concentration,
+                ..
+            } => Box::new(AdaptiveTracker::new(
                 p,
                 pixels,
                 noise_floor,
-                Some(noise_floor * subdivide_above),
+                Some(StoreRule {
+                    below: noise_floor * subdivide_above,
+                    min_share,
+                    concentration,
+                }),
             )),
         }
     }

@@ -19,7 +19,10 @@ pub fn load(params: SceneParams) -> Result<SimScene, String> {
     let mut cameras = Vec::new();
     for (spec, path) in params.cameras.iter().zip(&params.transport_files) {
         let n = spec.width as usize * spec.height as usize;
-        let mut rows = RgbRows { offsets: Vec::with_capacity(n + 1), ..Default::default() };
+        let mut rows = RgbRows {
+            offsets: Vec::with_capacity(n + 1),
+            ..Default::default()
+        };
         rows.offsets.push(0);
         stream_dense_transport(path, n, p.pixels(), 0.0, &mut |_, entries| {
             for &(j, v) in entries {
@@ -30,7 +33,13 @@ pub fn load(params: SceneParams) -> Result<SimScene, String> {
         })
         .map_err(|e| e.to_string())?;
         let regions = (0..n)
-            .map(|k| if rows.offsets[k] == rows.offsets[k + 1] { Region::Background } else { Region::Floor })
+            .map(|k| {
+                if rows.offsets[k] == rows.offsets[k + 1] {
+                    Region::Background
+                } else {
+                    Region::Floor
+                }
+            })
             .collect();
         cameras.push(CameraTruth {
             width: spec.width,

@@ -76,7 +76,11 @@ fn default_distance() -> f32 {
 impl CameraPose {
     /// The default ring of `n` cameras: spread over 70 degrees of azimuth, 55-65 up.
     pub fn ring(n: usize, i: usize) -> CameraPose {
-        let t = if n <= 1 { 0.5 } else { i as f32 / (n - 1) as f32 };
+        let t = if n <= 1 {
+            0.5
+        } else {
+            i as f32 / (n - 1) as f32
+        };
         CameraPose {
             azimuth_deg: -35.0 + 70.0 * t,
             elevation_deg: 60.0 + 5.0 * ((i % 2) as f32 - 0.5),
@@ -415,7 +419,11 @@ impl CameraTruth {
         }
         if let Some(lr) = &self.low_rank {
             for j in 0..p.pixels() {
-                add(m.entry(j as u32).or_default(), lr.entry(p, (self.width, self.height), k, j), 1.0);
+                add(
+                    m.entry(j as u32).or_default(),
+                    lr.entry(p, (self.width, self.height), k, j),
+                    1.0,
+                );
             }
         }
         m.into_iter().collect()
@@ -434,7 +442,11 @@ fn dot(a: V3, b: V3) -> f32 {
     a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 }
 fn cross(a: V3, b: V3) -> V3 {
-    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
 }
 fn norm(a: V3) -> V3 {
     let l = dot(a, a).sqrt();
@@ -456,17 +468,37 @@ struct Pinhole {
 impl Pinhole {
     fn new(pose: &CameraPose, w: u32, h: u32, floor: (f32, f32)) -> Pinhole {
         let target = [floor.0 / 2.0, floor.1 / 2.0, 0.0];
-        let (az, el) = (pose.azimuth_deg.to_radians(), pose.elevation_deg.to_radians());
+        let (az, el) = (
+            pose.azimuth_deg.to_radians(),
+            pose.elevation_deg.to_radians(),
+        );
         let d = pose.distance;
-        let centre = [target[0] + d * el.cos() * az.sin(), target[1] + d * el.cos() * az.cos(), d * el.sin()];
+        let centre = [
+            target[0] + d * el.cos() * az.sin(),
+            target[1] + d * el.cos() * az.cos(),
+            d * el.sin(),
+        ];
         let fwd = norm(sub(target, centre));
         let right = norm(cross(fwd, [0.0, 0.0, 1.0]));
         let up = cross(right, fwd);
-        let mut cam = Pinhole { centre, fwd, right, up, focal_px: 1.0, w, h };
+        let mut cam = Pinhole {
+            centre,
+            fwd,
+            right,
+            up,
+            focal_px: 1.0,
+            w,
+            h,
+        };
         // Frame the floor's corners (and the card above it) in 92% of the image.
         let mut ext_x: f32 = 1e-6;
         let mut ext_y: f32 = 1e-6;
-        for &(x, y, z) in &[(0.0, 0.0, 0.0), (floor.0, 0.0, 0.0), (0.0, floor.1, 0.0), (floor.0, floor.1, 0.0)] {
+        for &(x, y, z) in &[
+            (0.0, 0.0, 0.0),
+            (floor.0, 0.0, 0.0),
+            (0.0, floor.1, 0.0),
+            (floor.0, floor.1, 0.0),
+        ] {
             let v = sub([x, y, z], centre);
             let zc = dot(v, fwd);
             ext_x = ext_x.max((dot(v, right) / zc).abs());
@@ -546,7 +578,12 @@ impl Layout {
         let jitter = |rng: &mut Rng, s: f32| (rng.uniform() - 0.5) * s;
         let cx = 0.62 + jitter(&mut rng, 0.06);
         let cy = fh * (0.55 + jitter(&mut rng, 0.08));
-        let card = WRect { x0: cx - 0.09, y0: cy - 0.07 * fh, x1: cx + 0.09, y1: cy + 0.07 * fh };
+        let card = WRect {
+            x0: cx - 0.09,
+            y0: cy - 0.07 * fh,
+            x1: cx + 0.09,
+            y1: cy + 0.07 * fh,
+        };
         let mut palette = [[0.0; 3]; 4];
         for c in palette.iter_mut() {
             for ch in c.iter_mut() {
@@ -557,9 +594,26 @@ impl Layout {
         let (mirror, lens, wall, strength) = match kind {
             SceneKind::MirrorCaustic => (
                 // Pixels on the mirror see the far corner of the floor.
-                Some((WRect { x0: 0.06, y0: fh * 0.62, x1: 0.26, y1: fh * 0.9 }, (0.78 - 0.06, fh * (0.08 - 0.62)))),
+                Some((
+                    WRect {
+                        x0: 0.06,
+                        y0: fh * 0.62,
+                        x1: 0.26,
+                        y1: fh * 0.9,
+                    },
+                    (0.78 - 0.06, fh * (0.08 - 0.62)),
+                )),
                 // Light through the lens focuses into a small spot beside it, 1/6 the size, inverted.
-                Some((WRect { x0: 0.3, y0: fh * 0.12, x1: 0.44, y1: fh * 0.12 + 0.14 }, (0.2, fh * 0.42), -1.0 / 6.0)),
+                Some((
+                    WRect {
+                        x0: 0.32,
+                        y0: fh * 0.12,
+                        x1: 0.4,
+                        y1: fh * 0.12 + 0.08,
+                    },
+                    (0.22, fh * 0.42),
+                    -1.0 / 4.0,
+                )),
                 Some((0.0, [0.8, 0.75, 0.7])),
                 0.08,
             ),
@@ -587,7 +641,8 @@ impl Layout {
         let mut c = [0.0; 3];
         for i in 0..3 {
             c[i] = base[i] * (1.0 - swirl) + alt[i] * swirl;
-            c[i] *= 0.85 + 0.15 * ((x * 40.0 + self.phase[2]).sin() * (y * 37.0 + self.phase[3]).sin());
+            c[i] *=
+                0.85 + 0.15 * ((x * 40.0 + self.phase[2]).sin() * (y * 37.0 + self.phase[3]).sin());
         }
         c
     }
@@ -614,7 +669,8 @@ fn splat_psf(p: ProjectorSize, cx: f32, cy: f32, sigma: f32, f: &mut impl FnMut(
     for dy in -r..=r {
         for dx in -r..=r {
             let (x, y) = (ix + dx, iy + dy);
-            let g = (-((x as f32 - cx).powi(2) + (y as f32 - cy).powi(2)) / (2.0 * sigma * sigma)).exp();
+            let g = (-((x as f32 - cx).powi(2) + (y as f32 - cy).powi(2)) / (2.0 * sigma * sigma))
+                .exp();
             total += g;
             if x >= 0 && y >= 0 && (x as u32) < p.width && (y as u32) < p.height && n < buf.len() {
                 buf[n] = (y as u32 * p.width + x as u32, g);
@@ -626,22 +682,6 @@ fn splat_psf(p: ProjectorSize, cx: f32, cy: f32, sigma: f32, f: &mut impl FnMut(
         if g / total > 1e-4 {
             f(j, g / total);
         }
-    }
-}
-
-struct RowBuilder;
-
-impl RowBuilder {
-    fn finish(rows: Vec<(Vec<u32>, Vec<f32>, Rgb)>) -> ColourRows {
-        let mut out = ColourRows { offsets: Vec::with_capacity(rows.len() + 1), ..Default::default() };
-        out.offsets.push(0);
-        for (c, w, col) in rows {
-            out.cols.extend_from_slice(&c);
-            out.weights.extend_from_slice(&w);
-            out.colour.push(col);
-            out.offsets.push(out.cols.len() as u32);
-        }
-        out
     }
 }
 
@@ -685,97 +725,154 @@ fn build_camera(params: &SceneParams, layout: &Layout, spec: &SimCameraSpec) -> 
     let proj_px_area = 1.0 / (pw * pw);
     let sigma = params.psf_sigma_px;
     let to_proj = |x: f32, y: f32| (x * pw - 0.5, y * pw - 0.5);
-    let in_floor = |x: f32, y: f32| x >= 0.0 && y >= 0.0 && x < layout.floor.0 && y < layout.floor.1;
+    let in_floor =
+        |x: f32, y: f32| x >= 0.0 && y >= 0.0 && x < layout.floor.0 && y < layout.floor.1;
 
-    // Per camera pixel: what it sees and the footprint area ratio.
+    // What the ray through image point (x, y) sees, and the area ratio (world
+    // area over projector pixel area) of a d x d image patch there.
     struct Seen {
         region: Region,
         point: V3,
         ratio: f32,
     }
+    let see = |x: f32, y: f32, d: f32| -> Seen {
+        let footprint = |z: f32| -> f32 {
+            match (cam.hit(x, y, z), cam.hit(x + d, y, z), cam.hit(x, y + d, z)) {
+                (Some(a), Some(b), Some(c)) => {
+                    let cr = cross(sub(b, a), sub(c, a));
+                    dot(cr, cr).sqrt() / proj_px_area
+                }
+                _ => 0.0,
+            }
+        };
+        if let Some(q) = cam.hit(x, y, layout.card_height) {
+            if layout.card.contains(q[0], q[1]) {
+                return Seen {
+                    region: Region::Card,
+                    point: q,
+                    ratio: footprint(layout.card_height),
+                };
+            }
+        }
+        match cam.hit(x, y, 0.0) {
+            Some(q) if in_floor(q[0], q[1]) => {
+                let region = if layout.mirror.is_some_and(|(r, _)| r.contains(q[0], q[1])) {
+                    Region::Mirror
+                } else if layout.floor_unlit(q[0], q[1]) {
+                    Region::Shadow
+                } else {
+                    Region::Floor
+                };
+                Seen {
+                    region,
+                    point: q,
+                    ratio: footprint(0.0),
+                }
+            }
+            _ => Seen {
+                region: Region::Background,
+                point: [0.0; 3],
+                ratio: 0.0,
+            },
+        }
+    };
+    let centre = |k: usize| ((k % w as usize) as f32 + 0.5, (k / w as usize) as f32 + 0.5);
     let seen: Vec<Seen> = (0..(w * h) as usize)
         .into_par_iter()
         .map(|k| {
-            let (x, y) = ((k % w as usize) as f32 + 0.5, (k / w as usize) as f32 + 0.5);
-            let footprint = |z: f32| -> f32 {
-                match (cam.hit(x, y, z), cam.hit(x + 1.0, y, z), cam.hit(x, y + 1.0, z)) {
-                    (Some(a), Some(b), Some(c)) => {
-                        let cr = cross(sub(b, a), sub(c, a));
-                        dot(cr, cr).sqrt() / proj_px_area
-                    }
-                    _ => 0.0,
+            let (x, y) = centre(k);
+            see(x, y, 1.0)
+        })
+        .collect();
+
+    // Direct light and mirror paths. A camera pixel integrates over its whole
+    // footprint: where it covers more than one projector pixel (a coarse camera,
+    // down to the 1 x 1 photo-resistor) it is supersampled n x n.
+    let direct: Vec<Vec<(u32, Rgb)>> = (0..(w * h) as usize)
+        .into_par_iter()
+        .map(|k| {
+            let (cx, cy) = centre(k);
+            // Projector pixels the footprint covers on the floor (background included).
+            let wide = match (
+                cam.hit(cx, cy, 0.0),
+                cam.hit(cx + 1.0, cy, 0.0),
+                cam.hit(cx, cy + 1.0, 0.0),
+            ) {
+                (Some(a), Some(b), Some(c)) => {
+                    let cr = cross(sub(b, a), sub(c, a));
+                    dot(cr, cr).sqrt() / proj_px_area
                 }
+                _ => 1.0,
             };
-            if let Some(q) = cam.hit(x, y, layout.card_height) {
-                if layout.card.contains(q[0], q[1]) {
-                    return Seen { region: Region::Card, point: q, ratio: footprint(layout.card_height) };
-                }
-            }
-            match cam.hit(x, y, 0.0) {
-                Some(q) if in_floor(q[0], q[1]) => {
-                    let region = if layout.mirror.is_some_and(|(r, _)| r.contains(q[0], q[1])) {
-                        Region::Mirror
-                    } else if layout.floor_unlit(q[0], q[1]) {
-                        Region::Shadow
-                    } else {
-                        Region::Floor
+            let n = (wide.sqrt().ceil() as u32).clamp(1, 64);
+            let d = 1.0 / n as f32;
+            let mut row: Vec<(u32, Rgb)> = Vec::new();
+            for sy in 0..n {
+                for sx in 0..n {
+                    let (x, y) = (
+                        cx - 0.5 + (sx as f32 + 0.5) * d,
+                        cy - 0.5 + (sy as f32 + 0.5) * d,
+                    );
+                    let s = see(x, y, d);
+                    let (albedo, lit) = match s.region {
+                        Region::Card => (Layout::CARD_ALBEDO, true),
+                        Region::Floor => (layout.floor_albedo(s.point[0], s.point[1]), true),
+                        Region::Mirror => {
+                            let a = layout.floor_albedo(s.point[0], s.point[1]);
+                            (
+                                a.map(|v| v * Layout::MIRROR_DIFFUSE),
+                                !layout.floor_unlit(s.point[0], s.point[1]),
+                            )
+                        }
+                        _ => ([0.0; 3], false),
                     };
-                    Seen { region, point: q, ratio: footprint(0.0) }
-                }
-                _ => Seen { region: Region::Background, point: [0.0; 3], ratio: 0.0 },
-            }
-        })
-        .collect();
-
-    // Direct light (and the mirror's weak diffuse part).
-    let direct: Vec<(Vec<u32>, Vec<f32>, Rgb)> = seen
-        .par_iter()
-        .map(|s| {
-            let (mut cols, mut ws) = (Vec::new(), Vec::new());
-            let (albedo, lit) = match s.region {
-                Region::Card => (Layout::CARD_ALBEDO, true),
-                Region::Floor => (layout.floor_albedo(s.point[0], s.point[1]), true),
-                Region::Mirror => {
-                    let a = layout.floor_albedo(s.point[0], s.point[1]);
-                    (a.map(|v| v * Layout::MIRROR_DIFFUSE), !layout.floor_unlit(s.point[0], s.point[1]))
-                }
-                _ => ([0.0; 3], false),
-            };
-            if lit {
-                let (u, v) = to_proj(s.point[0], s.point[1]);
-                splat_psf(p, u, v, sigma, &mut |j, g| {
-                    cols.push(j);
-                    ws.push(g * s.ratio);
-                });
-            }
-            (cols, ws, albedo)
-        })
-        .collect();
-    let mut rows = vec![RowBuilder::finish(direct)];
-
-    // Mirror paths: a pixel on the mirror sees the floor far away.
-    if let Some((mrect, shift)) = layout.mirror {
-        let mirror: Vec<(Vec<u32>, Vec<f32>, Rgb)> = seen
-            .par_iter()
-            .map(|s| {
-                let (mut cols, mut ws) = (Vec::new(), Vec::new());
-                let mut colour = [0.0; 3];
-                if s.region == Region::Mirror && mrect.contains(s.point[0], s.point[1]) {
-                    let (x, y) = (s.point[0] + shift.0, s.point[1] + shift.1);
-                    if in_floor(x, y) && !layout.floor_unlit(x, y) {
-                        colour = layout.floor_albedo(x, y).map(|v| v * Layout::MIRROR_REFLECTANCE);
-                        let (u, v) = to_proj(x, y);
+                    if lit {
+                        let (u, v) = to_proj(s.point[0], s.point[1]);
                         splat_psf(p, u, v, sigma, &mut |j, g| {
-                            cols.push(j);
-                            ws.push(g * s.ratio);
+                            row.push((j, albedo.map(|a| a * g * s.ratio)))
                         });
                     }
+                    if let (Region::Mirror, Some((mrect, shift))) = (s.region, layout.mirror) {
+                        let (mx, my) = (s.point[0] + shift.0, s.point[1] + shift.1);
+                        if mrect.contains(s.point[0], s.point[1])
+                            && in_floor(mx, my)
+                            && !layout.floor_unlit(mx, my)
+                        {
+                            let colour = layout
+                                .floor_albedo(mx, my)
+                                .map(|v| v * Layout::MIRROR_REFLECTANCE);
+                            let (u, v) = to_proj(mx, my);
+                            splat_psf(p, u, v, sigma, &mut |j, g| {
+                                row.push((j, colour.map(|a| a * g * s.ratio)))
+                            });
+                        }
+                    }
                 }
-                (cols, ws, colour)
-            })
-            .collect();
-        rows.push(RowBuilder::finish(mirror));
+            }
+            row.sort_unstable_by_key(|e| e.0);
+            let mut merged: Vec<(u32, Rgb)> = Vec::with_capacity(row.len());
+            for (j, v) in row {
+                match merged.last_mut() {
+                    Some(last) if last.0 == j => (0..3).for_each(|c| last.1[c] += v[c]),
+                    _ => merged.push((j, v)),
+                }
+            }
+            merged
+        })
+        .collect();
+    let mut rgb = RgbRows {
+        offsets: Vec::with_capacity(direct.len() + 1),
+        ..Default::default()
+    };
+    rgb.offsets.push(0);
+    for row in direct {
+        for (j, v) in row {
+            rgb.cols.push(j);
+            rgb.vals.push(v);
+        }
+        rgb.offsets.push(rgb.cols.len() as u64);
     }
+    let mut rows = Vec::new();
 
     let mut regions: Vec<Region> = seen.iter().map(|s| s.region).collect();
 
@@ -783,8 +880,14 @@ fn build_camera(params: &SceneParams, layout: &Layout, spec: &SimCameraSpec) -> 
     if let Some((lrect, spot, mag)) = layout.lens {
         let (lcx, lcy) = lrect.centre();
         let mut triplets: Vec<(u32, u32, f32)> = Vec::new();
-        let (jx0, jx1) = ((lrect.x0 * pw).ceil() as u32, ((lrect.x1 * pw).ceil() as u32).min(p.width));
-        let (jy0, jy1) = ((lrect.y0 * pw).ceil() as u32, ((lrect.y1 * pw).ceil() as u32).min(p.height));
+        let (jx0, jx1) = (
+            (lrect.x0 * pw).ceil() as u32,
+            ((lrect.x1 * pw).ceil() as u32).min(p.width),
+        );
+        let (jy0, jy1) = (
+            (lrect.y0 * pw).ceil() as u32,
+            ((lrect.y1 * pw).ceil() as u32).min(p.height),
+        );
         for jy in jy0..jy1 {
             for jx in jx0..jx1 {
                 let (wx, wy) = ((jx as f32 + 0.5) / pw, (jy as f32 + 0.5) / pw);
@@ -792,7 +895,9 @@ fn build_camera(params: &SceneParams, layout: &Layout, spec: &SimCameraSpec) -> 
                     continue;
                 }
                 let (sx, sy) = (spot.0 + mag * (wx - lcx), spot.1 + mag * (wy - lcy));
-                let Some((px, py)) = cam.project([sx, sy, 0.0]) else { continue };
+                let Some((px, py)) = cam.project([sx, sy, 0.0]) else {
+                    continue;
+                };
                 let (fx, fy) = (px - 0.5, py - 0.5);
                 let (x0, y0) = (fx.floor(), fy.floor());
                 for (dx, dy) in [(0.0, 0.0), (1.0, 0.0), (0.0, 1.0), (1.0, 1.0)] {
@@ -813,7 +918,10 @@ fn build_camera(params: &SceneParams, layout: &Layout, spec: &SimCameraSpec) -> 
         }
         triplets.sort_unstable_by_key(|t| (t.0, t.1));
         let n = (w * h) as usize;
-        let mut caustic = ColourRows { offsets: Vec::with_capacity(n + 1), ..Default::default() };
+        let mut caustic = ColourRows {
+            offsets: Vec::with_capacity(n + 1),
+            ..Default::default()
+        };
         caustic.offsets.push(0);
         let mut t = 0;
         for k in 0..n {
@@ -847,12 +955,22 @@ fn build_camera(params: &SceneParams, layout: &Layout, spec: &SimCameraSpec) -> 
         };
         let proj_node_point = |n: u32| -> V3 {
             let (gx, gy) = (n % proj_grid.0, n / proj_grid.0);
-            [gx as f32 / (proj_grid.0 - 1) as f32 * layout.floor.0, gy as f32 / (proj_grid.1 - 1) as f32 * layout.floor.1, 0.0]
+            [
+                gx as f32 / (proj_grid.0 - 1) as f32 * layout.floor.0,
+                gy as f32 / (proj_grid.1 - 1) as f32 * layout.floor.1,
+                0.0,
+            ]
         };
         // Wall patches.
         let (nx, nz, wall_h) = (16, 6, 0.5f32);
         let patches: Vec<V3> = (0..nx * nz)
-            .map(|i| [((i % nx) as f32 + 0.5) / nx as f32, 0.0, ((i / nx) as f32 + 0.5) / nz as f32 * wall_h])
+            .map(|i| {
+                [
+                    ((i % nx) as f32 + 0.5) / nx as f32,
+                    0.0,
+                    ((i / nx) as f32 + 0.5) / nz as f32 * wall_h,
+                ]
+            })
             .collect();
         let patch_area = wall_h / (nx * nz) as f32;
         let ff = |x: V3, q: V3| -> f32 {
@@ -867,7 +985,9 @@ fn build_camera(params: &SceneParams, layout: &Layout, spec: &SimCameraSpec) -> 
         let pn = (proj_grid.0 * proj_grid.1) as usize;
         let mut kernel = vec![[0.0f32; 3]; cn * pn];
         for ci in 0..cn {
-            let Some(xc) = floor_point_of_cam_node(ci as u32) else { continue };
+            let Some(xc) = floor_point_of_cam_node(ci as u32) else {
+                continue;
+            };
             for qi in 0..pn {
                 let xp = proj_node_point(qi as u32);
                 let mut s = 0.0;
@@ -880,16 +1000,21 @@ fn build_camera(params: &SceneParams, layout: &Layout, spec: &SimCameraSpec) -> 
         let a: Vec<Rgb> = seen
             .iter()
             .map(|s| match s.region {
-                Region::Floor | Region::Shadow | Region::Caustic => {
-                    layout.floor_albedo(s.point[0], s.point[1]).map(|v| v * s.ratio * proj_px_area)
-                }
-                Region::Mirror => layout.floor_albedo(s.point[0], s.point[1]).map(|v| v * s.ratio * proj_px_area * Layout::MIRROR_DIFFUSE),
+                Region::Floor | Region::Shadow | Region::Caustic => layout
+                    .floor_albedo(s.point[0], s.point[1])
+                    .map(|v| v * s.ratio * proj_px_area),
+                Region::Mirror => layout
+                    .floor_albedo(s.point[0], s.point[1])
+                    .map(|v| v * s.ratio * proj_px_area * Layout::MIRROR_DIFFUSE),
                 _ => [0.0; 3],
             })
             .collect();
         let b: Vec<Rgb> = (0..p.pixels())
             .map(|j| {
-                let (x, y) = (((j % p.width as usize) as f32 + 0.5) / pw, ((j / p.width as usize) as f32 + 0.5) / pw);
+                let (x, y) = (
+                    ((j % p.width as usize) as f32 + 0.5) / pw,
+                    ((j / p.width as usize) as f32 + 0.5) / pw,
+                );
                 if layout.card.contains(x, y) {
                     Layout::CARD_ALBEDO.map(|v| v * 0.3) // the card's shadowed underside scatters little
                 } else if layout.lens.is_some_and(|(r, _, _)| r.contains(x, y)) {
@@ -899,19 +1024,19 @@ fn build_camera(params: &SceneParams, layout: &Layout, spec: &SimCameraSpec) -> 
                 }
             })
             .collect();
-        let mut lr = LowRank { cam_grid, proj_grid, a, b, kernel };
+        let mut lr = LowRank {
+            cam_grid,
+            proj_grid,
+            a,
+            b,
+            kernel,
+        };
         // Scale so that under floodlight the inter-reflection is `indirect_strength`
         // of the direct light, averaged over the pixels that see the floor.
         let ones = vec![[1.0f32; 3]; p.pixels()];
         let mut ind = vec![[0.0f32; 3]; (w * h) as usize];
         lr.apply(p, (w, h), &ones, &mut ind);
-        let direct = rows[0].clone();
-        let dsum: f64 = (0..(w * h) as usize)
-            .map(|k| {
-                let s: f32 = direct.weights[direct.offsets[k] as usize..direct.offsets[k + 1] as usize].iter().sum();
-                (s * (direct.colour[k][0] + direct.colour[k][1] + direct.colour[k][2])) as f64
-            })
-            .sum();
+        let dsum: f64 = rgb.vals.iter().map(|v| (v[0] + v[1] + v[2]) as f64).sum();
         let isum: f64 = ind.iter().map(|v| (v[0] + v[1] + v[2]) as f64).sum();
         if isum > 0.0 {
             let scale = (layout.indirect_strength as f64 * dsum / isum) as f32;
@@ -922,7 +1047,14 @@ fn build_camera(params: &SceneParams, layout: &Layout, spec: &SimCameraSpec) -> 
         lr
     });
 
-    CameraTruth { width: w, height: h, rows, rgb_rows: None, low_rank, regions }
+    CameraTruth {
+        width: w,
+        height: h,
+        rows,
+        rgb_rows: Some(rgb),
+        low_rank,
+        regions,
+    }
 }
 
 #[cfg(test)]
@@ -934,7 +1066,13 @@ mod tests {
             kind,
             seed: 7,
             projector: ProjectorSize::new(pw, pw * 3 / 4),
-            cameras: (0..cams).map(|i| SimCameraSpec { width: cw, height: cw * 3 / 4, pose: CameraPose::ring(cams, i) }).collect(),
+            cameras: (0..cams)
+                .map(|i| SimCameraSpec {
+                    width: cw,
+                    height: cw * 3 / 4,
+                    pose: CameraPose::ring(cams, i),
+                })
+                .collect(),
             psf_sigma_px: 0.8,
             projector_dark_level: 0.0,
             transport_files: vec![],
@@ -945,19 +1083,34 @@ mod tests {
     /// `c^T (T p) == (T^T c)^T p` for random p, c: apply and apply_transpose are one matrix.
     #[test]
     fn transpose_is_the_adjoint_of_apply() {
-        for kind in [SceneKind::Plane, SceneKind::MirrorCaustic, SceneKind::DiffuseBox] {
+        for kind in [
+            SceneKind::Plane,
+            SceneKind::MirrorCaustic,
+            SceneKind::DiffuseBox,
+        ] {
             let s = scene(kind.clone(), 2, 64, 48);
             let p = s.projector();
             let mut rng = Rng::new(3);
-            let pat: Vec<Rgb> = (0..p.pixels()).map(|_| [rng.uniform(), rng.uniform(), rng.uniform()]).collect();
+            let pat: Vec<Rgb> = (0..p.pixels())
+                .map(|_| [rng.uniform(), rng.uniform(), rng.uniform()])
+                .collect();
             for cam in &s.cameras {
-                let c: Vec<Rgb> = (0..cam.pixels()).map(|_| [rng.uniform(), rng.uniform(), rng.uniform()]).collect();
+                let c: Vec<Rgb> = (0..cam.pixels())
+                    .map(|_| [rng.uniform(), rng.uniform(), rng.uniform()])
+                    .collect();
                 let tp = cam.apply(p, &pat);
                 let ttc = cam.apply_transpose(p, &c);
                 for ch in 0..3 {
                     let lhs: f64 = tp.iter().zip(&c).map(|(a, b)| (a[ch] * b[ch]) as f64).sum();
-                    let rhs: f64 = ttc.iter().zip(&pat).map(|(a, b)| (a[ch] * b[ch]) as f64).sum();
-                    assert!((lhs - rhs).abs() <= 1e-4 * lhs.abs().max(1e-9), "{kind:?} ch {ch}: {lhs} vs {rhs}");
+                    let rhs: f64 = ttc
+                        .iter()
+                        .zip(&pat)
+                        .map(|(a, b)| (a[ch] * b[ch]) as f64)
+                        .sum();
+                    assert!(
+                        (lhs - rhs).abs() <= 1e-4 * lhs.abs().max(1e-9),
+                        "{kind:?} ch {ch}: {lhs} vs {rhs}"
+                    );
                 }
             }
         }
@@ -968,7 +1121,11 @@ mod tests {
         let s = scene(SceneKind::MirrorCaustic, 1, 64, 48);
         let p = s.projector();
         let cam = &s.cameras[0];
-        let k = cam.regions.iter().position(|&r| r == Region::Mirror).expect("camera sees the mirror");
+        let k = cam
+            .regions
+            .iter()
+            .position(|&r| r == Region::Mirror)
+            .expect("camera sees the mirror");
         let row = cam.row(p, k);
         let (j, v) = *row.iter().max_by(|a, b| a.1[1].total_cmp(&b.1[1])).unwrap();
         let mut pat = vec![[0.0; 3]; p.pixels()];
@@ -983,14 +1140,39 @@ mod tests {
     fn scenes_have_the_regions_they_promise() {
         let s = scene(SceneKind::MirrorCaustic, 1, 128, 96);
         let cam = &s.cameras[0];
-        for r in [Region::Floor, Region::Card, Region::Shadow, Region::Mirror, Region::Caustic] {
+        for r in [
+            Region::Floor,
+            Region::Card,
+            Region::Shadow,
+            Region::Mirror,
+            Region::Caustic,
+        ] {
             assert!(cam.regions.contains(&r), "no {r:?} pixels");
         }
         // Caustic pixels gather many projector pixels; mirror pixels see far-away ones.
         let p = s.projector();
-        let caustic_k = cam.regions.iter().position(|&r| r == Region::Caustic).unwrap();
-        let n = cam.rows[2].offsets[caustic_k + 1] - cam.rows[2].offsets[caustic_k];
-        assert!(n >= 8, "caustic pixel gathers only {n} projector pixels");
-        let _ = p;
+        let caustic = &cam.rows[0];
+        let most = (0..cam.pixels())
+            .map(|k| caustic.offsets[k + 1] - caustic.offsets[k])
+            .max()
+            .unwrap();
+        assert!(
+            most >= 8,
+            "caustic pixels gather at most {most} projector pixels"
+        );
+        let x_of = |j: u32| (j % p.width) as f32;
+        let y_of = |j: u32| (j / p.width) as f32;
+        let far = (0..cam.pixels())
+            .filter(|&k| cam.regions[k] == Region::Mirror)
+            .map(|k| {
+                let row = cam.row(p, k);
+                let (a, b) = (row.first().unwrap().0, row.last().unwrap().0);
+                ((x_of(a) - x_of(b)).powi(2) + (y_of(a) - y_of(b)).powi(2)).sqrt()
+            })
+            .fold(0.0f32, f32::max);
+        assert!(
+            far > 0.3 * p.width as f32,
+            "mirror paths reach only {far} pixels away"
+        );
     }
 }

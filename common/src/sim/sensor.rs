@@ -66,10 +66,15 @@ impl SensorModel {
             return Err(format!("sensor bits {} must be 8..=16", self.bits));
         }
         if !(self.full_well_e > 0.0 && self.sensitivity > 0.0 && self.read_noise_dn >= 0.0) {
-            return Err("sensor full_well_e and sensitivity must be positive, read_noise_dn >= 0".into());
+            return Err(
+                "sensor full_well_e and sensitivity must be positive, read_noise_dn >= 0".into(),
+            );
         }
         if !(self.black_level_dn >= 0.0 && self.black_level_dn < self.max_dn() as f32 / 2.0) {
-            return Err(format!("sensor black_level_dn {} out of range", self.black_level_dn));
+            return Err(format!(
+                "sensor black_level_dn {} out of range",
+                self.black_level_dn
+            ));
         }
         Ok(())
     }
@@ -86,14 +91,23 @@ impl SensorModel {
             for (i, o) in out.iter_mut().enumerate() {
                 let r = radiance[c * CHUNK + i];
                 for ch in 0..3 {
-                    let e = (r[ch].max(0.0) * exposure_us as f32 * self.sensitivity).min(self.full_well_e * 4.0);
-                    let e = if self.shot_noise { (e + e.sqrt() * rng.normal()).max(0.0) } else { e };
+                    let e = (r[ch].max(0.0) * exposure_us as f32 * self.sensitivity)
+                        .min(self.full_well_e * 4.0);
+                    let e = if self.shot_noise {
+                        (e + e.sqrt() * rng.normal()).max(0.0)
+                    } else {
+                        e
+                    };
                     let dn = self.black_level_dn + conv * e + self.read_noise_dn * rng.normal();
                     o[ch] = dn.round().clamp(0.0, max) as u16;
                 }
             }
         });
-        RawFrame { exposure_us, gain, data }
+        RawFrame {
+            exposure_us,
+            gain,
+            data,
+        }
     }
 }
 
@@ -108,7 +122,13 @@ pub struct SimCamera {
 
 impl SimCamera {
     pub fn new(scene: Arc<SimScene>, camera: usize, sensor: SensorModel, seed: u64) -> Self {
-        SimCamera { scene, camera, sensor, seed, exposures: 0 }
+        SimCamera {
+            scene,
+            camera,
+            sensor,
+            seed,
+            exposures: 0,
+        }
     }
 
     pub fn width(&self) -> u32 {
@@ -135,7 +155,12 @@ impl SimCamera {
     }
 
     /// Exposes an already rendered radiance image once per bracket entry.
-    pub fn expose_bracket(&mut self, radiance: &[Rgb], exposures_us: &[u32], gain: f32) -> Vec<RawFrame> {
+    pub fn expose_bracket(
+        &mut self,
+        radiance: &[Rgb],
+        exposures_us: &[u32],
+        gain: f32,
+    ) -> Vec<RawFrame> {
         exposures_us
             .iter()
             .map(|&t| {
@@ -157,7 +182,11 @@ mod tests {
 
     #[test]
     fn sensor_is_linear_in_exposure_and_saturates() {
-        let s = SensorModel { shot_noise: false, read_noise_dn: 0.0, ..Default::default() };
+        let s = SensorModel {
+            shot_noise: false,
+            read_noise_dn: 0.0,
+            ..Default::default()
+        };
         let r = [[0.5f32, 1.0, 2.0]];
         let a = s.expose(&r, 100, 1.0, Rng::new(1));
         let b = s.expose(&r, 200, 1.0, Rng::new(1));

@@ -1,0 +1,321 @@
+//! Whole captures of simulated scenes, checked against the ground truth.
+
+use common::acquisition::{Rgb, Scheme};
+use common::capture::{
+    capture_in_process, evaluate, Capture, CaptureEvent, CaptureSettings, Evaluation,
+};
+use common::colouring::Colouring;
+use common::geometry::{BlockGrid, ProjectorSize};
+use common::hdr::Bracket;
+use common::pattern::Pattern;
+use common::relight::{self, Reconstruction};
+use common::sim::{
+    CameraPose, Region, SceneKind, SceneParams, SensorModel, SimCamera, SimCameraSpec, SimScene,
+};
+use std::sync::Arc;
+
+fn scene(
+    kind: SceneKind,
+    projector: (u32, u32),
+    camera: (u32, u32),
+    cameras: usize,
+    seed: u64,
+) -> Arc<SimScene> {
+    Arc::new(
+        SimScene::build(SceneParams {
+            kind,
+            seed,
+            projector: ProjectorSize::new(projector.0, projector.1),
+            cameras: (0..cameras)
+                .map(|i| SimCameraSpec {
+                    width: camera.0,
+                    height: camera.1,
+                    pose: CameraPose::ring(cameras, i),
+                })
+                .collect(),
+            psf_sigma_px: 0.8,
+            projector_dark_level: 0.002,
+            transport_files: vec![],
+        })
+        .unwrap(),
+    )
+}
+
+fn bracket() -> Bracket {
+    Bracket {
+        exposures_us: vec![1000, 4000, 16000, 64000],
+        gain: 1.0,
+    }
+}
+
+/// The paper's hierarchical rule: a threshold alone (Appendix B).
+fn paper_hierarchical() -> Scheme {
+    Scheme::Hierarchical {
+        colouring: Colouring::Dsatur,
+        subdivide_above: 12.0,
+        min_share: 0.0,
+        concentration: 0.0,
+    }
+}
+
+fn run(
+    scene: &Arc<SimScene>,
+    scheme: Scheme,
+    observer: &mut dyn FnMut(CaptureEvent),
+) -> (Capture, Evaluation) {
+    run_with(scene, scheme, bracket(), observer)
+}
+
+fn run_with(
+    scene: &Arc<SimScene>,
+    scheme: Scheme,
+    bracket: Bracket,
+    observer: &mut dyn FnMut(CaptureEvent),
+) -> (Capture, Evaluation) {
+    let mut cams: Vec<SimCamera> = (0..scene.cameras.len())
+        .map(|i| SimCamera::new(scene.clone(), i, SensorModel::default(), 500 + i as u64))
+        .collect();
+    let capture = capture_in_process(&mut cams, &CaptureSettings::new(scheme, bracket), observer);
+    let eval = evaluate(scene, &capture.transport, Reconstruction::Bicubic, 8, 9);
+    (capture, eval)
+}
+
+#[test]
+fn plane_256_hierarchical_is_accurate_with_under_one_percent_of_brute_force_patterns() {
+    let s = scene(SceneKind::Plane, (256, 256), (256, 256), 1, 3);
+    let (c, e) = run(&s, paper_hierarchical(), &mut |_| {});
+    println!(
+        "plane 256: {} patterns, dual {:.4}, relight {:.4}, energy {:.4}",
+        c.stats.patterns, e.dual_rel_rmse, e.relight_rel_rmse, e.energy_ratio
+    );
+    assert!(e.dual_rel_rmse <= 0.01, "dual_rel_rmse {}", e.dual_rel_rmse);
+    assert!(
+        c.stats.patterns as f64 <= 0.01 * 65536.0,
+        "{} patterns",
+        c.stats.patterns
+    );
+    assert!((e.energy_ratio - 1.0).abs() < 0.01);
+}
+
+#[test]
+fn frames_grow_logarithmically_with_projector_resolution() {
+    let mut patterns = Vec::new();
+    for n in [64u32, 128, 256] {
+        let s = scene(SceneKind::Plane, (n, n), (n, n), 1, 3);
+        let (c, e) = run(&s, paper_hierarchical(), &mut |_| {});
+        println!(
+            "plane {n}: {} patterns, dual {:.4}",
+            c.stats.patterns, e.dual_rel_rmse
+        );
+        assert!(e.dual_rel_rmse < 0.02);
+        patterns.push(c.stats.patterns as i64);
+    }
+    // 4x the pixels adds one quad-tree level: a bounded number of frames, not 4x.
+    let steps = [patterns[1] - patterns[0], patterns[2] - patterns[1]];
+    assert!(
+        steps.iter().all(|&d| (0..=60).contains(&d)),
+        "patterns {patterns:?}"
+    );
+    assert!(patterns[2] < 2 * patterns[0], "patterns {patterns:?}");
+}
+
+#[test]
+fn diffuse_box_hierarchical_keeps_the_energy_that_plain_adaptive_loses() {
+    let s = scene(SceneKind::DiffuseBox, (64, 48), (64, 48), 1, 5);
+    let hier = Scheme::from_name("hierarchical").unwrap();
+    let (_, eh) = run(&s, hier, &mut |_| {});
+    let (_, ea) = run(
+        &s,
+        Scheme::Adaptive {
+            colouring: Colouring::Dsatur,
+        },
+        &mut |_| {},
+    );
+    println!(
+        "diffuse-box energy: hierarchical {:.4}, adaptive {:.4}",
+        eh.energy_ratio, ea.energy_ratio
+    );
+    assert!(
+        (eh.energy_ratio - 1.0).abs() <= 0.03,
+        "hierarchical energy {}",
+        eh.energy_ratio
+    );
+    assert!(
+        ea.energy_ratio < eh.energy_ratio - 0.04,
+        "adaptive {} vs hierarchical {}",
+        ea.energy_ratio,
+        eh.energy_ratio
+    );
+}
+
+#[test]
+fn mirror_and_caustic_regions_are_recovered() {
+    let s = scene(SceneKind::MirrorCaustic, (128, 96), (128, 96), 1, 2);
+    let (c, e) = run(&s, Scheme::from_name("hierarchical").unwrap(), &mut |_| {});
+    println!(
+        "mirror-caustic: {} patterns, dual {:.4}, regions {:?}",
+        c.stats.patterns, e.dual_rel_rmse, e.relight_rel_rmse_per_region
+    );
+    let region = |r: Region| {
+        e.relight_rel_rmse_per_region
+            .iter()
+            .find(|x| x.0 == r)
+            .expect("region present")
+            .1
+    };
+    assert!(
+        region(Region::Mirror) < 0.05,
+        "mirror {}",
+        region(Region::Mirror)
+    );
+    assert!(
+        region(Region::Caustic) < 0.05,
+        "caustic {}",
+        region(Region::Caustic)
+    );
+    assert!(region(Region::Floor) < 0.03);
+    assert!(e.dual_rel_rmse < 0.05);
+}
+
+/// Four cameras share the projector: no frame lights two blocks that any camera
+/// pixel receives significant light from (ground truth), and each camera keeps
+/// its accuracy.
+#[test]
+fn four_cameras_respect_each_others_conflicts() {
+    let s = scene(SceneKind::MirrorCaustic, (48, 32), (40, 30), 4, 4);
+    let p = s.projector();
+    let mut plans = Vec::new();
+    let (c, e) = run(&s, paper_hierarchical(), &mut |ev| {
+        if let CaptureEvent::LevelPlanned { plan } = ev {
+            plans.push(plan.clone());
+        }
+    });
+    println!(
+        "4 cameras: {} patterns, per camera {:?}",
+        c.stats.patterns, e.relight_rel_rmse_per_camera
+    );
+    for err in &e.relight_rel_rmse_per_camera {
+        assert!(*err < 0.03, "camera error {err}");
+    }
+    // Significant = twice the level's storing threshold: such a block's ancestors
+    // were all subdivided, so it is a candidate of the pixel.
+    let mut raster = vec![0u8; p.pixels()];
+    for plan in &plans {
+        for frame in &plan.frames {
+            let Pattern::Blocks { grid, ids } = frame else {
+                panic!()
+            };
+            let mut strong: Vec<Vec<u32>> =
+                s.cameras.iter().map(|cam| vec![0; cam.pixels()]).collect();
+            for &id in ids {
+                raster.fill(0);
+                Pattern::Blocks {
+                    grid: *grid,
+                    ids: vec![id],
+                }
+                .rasterize(p, &mut raster);
+                let light: Vec<Rgb> = raster.iter().map(|&v| [v as f32; 3]).collect();
+                for (ci, cam) in s.cameras.iter().enumerate() {
+                    let img = cam.apply(p, &light);
+                    let threshold = 2.0 * 12.0 * c.stats.noise_floor[ci];
+                    for (k, v) in img.iter().enumerate() {
+                        if v[0].max(v[1]).max(v[2]) > threshold {
+                            strong[ci][k] += 1;
+                        }
+                    }
+                }
+            }
+            for (ci, cam) in strong.iter().enumerate() {
+                let worst = cam.iter().max().unwrap();
+                assert!(
+                    *worst <= 1,
+                    "level {} ({grid:?}): camera {ci} pixel sees {worst} lit blocks",
+                    plan.index
+                );
+            }
+        }
+    }
+}
+
+/// Fixed block scan: a label bit read wrongly by many pixels is corrected by the
+/// Hamming code, and T equals the undisturbed capture's.
+#[test]
+fn fixed_block_labels_survive_a_flipped_bit() {
+    let s = scene(SceneKind::Plane, (64, 48), (64, 48), 1, 8);
+    let scheme = Scheme::FixedBlocks { block: 8 };
+    let (clean, ec) = run(&s, scheme.clone(), &mut |_| {});
+    let mut flipped = 0usize;
+    let (noisy, en) = run(&s, scheme, &mut |ev| {
+        if let CaptureEvent::Measured {
+            plan, frame, image, ..
+        } = ev
+        {
+            // The first label bit of each grid: every pixel of the left half reads it
+            // wrong (lit <-> dark, relative to the floodlit level it was seen at).
+            if let Pattern::LabelBit { bit: 2, .. } = &plan.frames[frame] {
+                let w = 64;
+                for (k, v) in image.iter_mut().enumerate() {
+                    if k % w < w / 2 {
+                        let sum = v[0] + v[1] + v[2];
+                        *v = if sum > 0.0 { [0.0; 3] } else { [1e3; 3] };
+                        flipped += 1;
+                    }
+                }
+            }
+        }
+    });
+    assert!(flipped > 0);
+    println!(
+        "fixed blocks: clean dual {:.4}, with a flipped bit {:.4}",
+        ec.dual_rel_rmse, en.dual_rel_rmse
+    );
+    assert!(ec.dual_rel_rmse < 0.02);
+    assert!(
+        (en.dual_rel_rmse - ec.dual_rel_rmse).abs() < 0.002,
+        "{} vs {}",
+        en.dual_rel_rmse,
+        ec.dual_rel_rmse
+    );
+    assert!((en.relight_rel_rmse - ec.relight_rel_rmse).abs() < 0.002);
+    let nnz = (clean.transport.nnz() as f64, noisy.transport.nnz() as f64);
+    assert!((nnz.0 - nnz.1).abs() < 0.01 * nnz.0, "nnz {nnz:?}");
+}
+
+/// The paper's Figure 4: a single-pixel camera (a photo-resistor) and a brute-force
+/// scan of 3 x 3 squares give a dual photograph, box-filtered over each square.
+#[test]
+fn photo_resistor_dual_photograph() {
+    let s = scene(SceneKind::Plane, (48, 36), (1, 1), 1, 6);
+    // The sensor sees the whole scene: short exposures, or even the projector's
+    // dark level saturates it.
+    let short = Bracket {
+        exposures_us: vec![2, 8, 32, 128],
+        gain: 1.0,
+    };
+    let (c, _) = run_with(&s, Scheme::BruteForce { square: 3 }, short, &mut |_| {});
+    assert_eq!(c.stats.patterns, 16 * 12 + 2);
+    let p = s.projector();
+    let dual = relight::dual_of_ones(&c.transport, Reconstruction::Bicubic);
+    let truth = s.dual_of_ones();
+    // Box-filter the truth over the same squares.
+    let grid = BlockGrid::Square { size: 3 };
+    let mut boxed = vec![[0.0f32; 3]; p.pixels()];
+    for id in 0..grid.id_count(p) as u32 {
+        let r = grid.rect(id, p);
+        let mut sum = [0.0f32; 3];
+        for y in r.y0..r.y1 {
+            for x in r.x0..r.x1 {
+                let v = truth[(y * p.width + x) as usize];
+                (0..3).for_each(|ch| sum[ch] += v[ch]);
+            }
+        }
+        for y in r.y0..r.y1 {
+            for x in r.x0..r.x1 {
+                boxed[(y * p.width + x) as usize] = sum.map(|v| v / r.area() as f32);
+            }
+        }
+    }
+    let err = relight::rel_rmse(&dual, &boxed);
+    println!("photo-resistor: dual vs box-filtered truth {err:.4}");
+    assert!(err < 0.02, "{err}");
+}
