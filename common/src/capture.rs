@@ -58,7 +58,7 @@ impl CaptureSettings {
 
     pub fn validate(&self) -> Result<(), String> {
         self.bracket.validate()?;
-        if !(self.noise_sigmas > 0.0) {
+        if self.noise_sigmas.is_nan() || self.noise_sigmas <= 0.0 {
             return Err(format!(
                 "noise_sigmas {} must be positive",
                 self.noise_sigmas

@@ -16,6 +16,9 @@
 //! - [`config`]: the rig config.
 //! - [`io`]: images (PNG, EXR, npy) and transport files.
 
+// Pixel loops index several parallel arrays by the same index on purpose.
+#![allow(clippy::needless_range_loop)]
+
 pub mod acquisition;
 pub mod capture;
 pub mod colouring;

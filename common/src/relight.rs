@@ -433,7 +433,7 @@ mod tests {
             let entries: Vec<TransportEntry> = (0..grid.id_count(p) as u32)
                 .filter_map(|id| {
                     let a = grid.rect(id, p).area();
-                    (a > 0).then(|| TransportEntry {
+                    (a > 0).then_some(TransportEntry {
                         block: id,
                         pixel: 0,
                         rgb: [a as f32; 3],

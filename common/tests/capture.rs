@@ -319,3 +319,48 @@ fn photo_resistor_dual_photograph() {
     println!("photo-resistor: dual vs box-filtered truth {err:.4}");
     assert!(err < 0.02, "{err}");
 }
+
+/// A scene loaded from a dense transport file is the file's transport, and a
+/// capture of it is measured against the file's values.
+#[test]
+fn a_transport_file_scene_is_its_file() {
+    let s = scene(SceneKind::MirrorCaustic, (24, 18), (12, 9), 1, 3);
+    let p = s.projector();
+    let cam = &s.cameras[0];
+    let mut dense = vec![0f32; cam.pixels() * p.pixels() * 3];
+    for k in 0..cam.pixels() {
+        for (j, v) in cam.row(p, k) {
+            for c in 0..3 {
+                dense[(k * p.pixels() + j as usize) * 3 + c] = v[c];
+            }
+        }
+    }
+    let dir = std::env::temp_dir().join(format!("dp-file-scene-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("cam0.npy");
+    common::io::write_npy_f32(&path, &[cam.pixels(), p.pixels(), 3], &dense).unwrap();
+    let mut params = s.params.clone();
+    params.kind = SceneKind::File;
+    params.transport_files = vec![path.clone()];
+    let fs = Arc::new(SimScene::build(params.clone()).unwrap());
+    let mut rng = common::sim::Rng::new(4);
+    let pat: Vec<Rgb> = (0..p.pixels())
+        .map(|_| [rng.uniform(), rng.uniform(), rng.uniform()])
+        .collect();
+    let (a, b) = (cam.apply(p, &pat), fs.cameras[0].apply(p, &pat));
+    assert!(relight::rel_rmse(&b, &a) < 1e-5);
+    let (_, e) = run(&fs, Scheme::from_name("hierarchical").unwrap(), &mut |_| {});
+    println!(
+        "file scene: dual {:.4} relight {:.4}",
+        e.dual_rel_rmse, e.relight_rel_rmse
+    );
+    assert!(e.relight_rel_rmse < 0.05 && e.dual_rel_rmse < 0.05, "{e:?}");
+    // A file of the wrong shape is refused, naming the file and both shapes.
+    params.cameras[0].width = 10;
+    let err = SimScene::build(params).unwrap_err();
+    assert!(
+        err.contains("cam0.npy") && err.contains("(90, 432, 3)"),
+        "{err}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -181,12 +181,13 @@ fn run_one(cfg: &RigConfig, scene: &Arc<SimScene>, out: Option<&Path>) -> Result
             frame,
             frames,
             nnz,
-        } => {
-            if tty && (last_draw.elapsed().as_millis() > 200 || frame == frames) {
-                last_draw = Instant::now();
-                let _ = write!(stderr, "\r  {scheme_name} level {level}: frame {frame}/{frames}, {nnz} entries stored   ");
-                let _ = stderr.flush();
-            }
+        } if tty && (last_draw.elapsed().as_millis() > 200 || frame == frames) => {
+            last_draw = Instant::now();
+            let _ = write!(
+                stderr,
+                "\r  {scheme_name} level {level}: frame {frame}/{frames}, {nnz} entries stored   "
+            );
+            let _ = stderr.flush();
         }
         CaptureEvent::LevelDone {
             stats, summaries, ..

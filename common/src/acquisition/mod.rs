@@ -207,7 +207,7 @@ impl Scheme {
             ),
             Scheme::Hierarchical {
                 subdivide_above, ..
-            } if !(subdivide_above >= 1.0) => Err(format!(
+            } if subdivide_above.is_nan() || subdivide_above < 1.0 => Err(format!(
                 "hierarchical subdivide_above {subdivide_above} must be >= 1"
             )),
             Scheme::Hierarchical { concentration, .. } if !(0.0..=4.0).contains(&concentration) => {

@@ -234,7 +234,12 @@ fn fixed_blocks_recover_local_transport() {
         .step_by(7)
         .map(|j| vec![(j, 0.5 + (j % 5) as f32 * 0.1)])
         .collect();
-    let got = run_exact(p, &Scheme::FixedBlocks { block: 4 }, &[rows.clone()], 1e-3);
+    let got = run_exact(
+        p,
+        &Scheme::FixedBlocks { block: 4 },
+        std::slice::from_ref(&rows),
+        1e-3,
+    );
     for (k, row) in rows.iter().enumerate() {
         let (j, t) = row[0];
         assert!((got[0][k][j as usize] - t).abs() < 1e-6, "pixel {k}");
