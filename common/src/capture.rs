@@ -6,7 +6,7 @@
 
 use crate::acquisition::{LevelPlan, LevelSummary, Rgb, Scheme};
 use crate::geometry::BlockGrid;
-use crate::hdr::{merge, Bracket, DarkReference, MergeParams, RawFrame};
+use crate::hdr::{merge, recover_response, Bracket, DarkReference, MergeParams, RawFrame};
 use crate::pattern::Pattern;
 use crate::relight::{self, Reconstruction};
 use crate::sim::{Region, Rng, SimCamera, SimScene};
@@ -32,6 +32,18 @@ pub struct CaptureSettings {
     /// Samples within this many DN of saturation get zero HDR weight.
     #[serde(default = "default_headroom")]
     pub headroom_dn: f32,
+    /// The cameras' response: `linear`, or `recover` it from the floodlit bracket
+    /// (Debevec-Malik) for a sensor that is not linear.
+    #[serde(default)]
+    pub response: ResponseMode,
+}
+
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ResponseMode {
+    #[default]
+    Linear,
+    Recover,
 }
 
 fn default_noise_sigmas() -> f32 {
@@ -53,6 +65,7 @@ impl CaptureSettings {
             dark_repeats: default_dark_repeats(),
             renormalise: false,
             headroom_dn: default_headroom(),
+            response: ResponseMode::Linear,
         }
     }
 
@@ -142,30 +155,71 @@ pub fn capture_in_process(
     let mut stats = CaptureStats::default();
     let mut raster = vec![0u8; p.pixels()];
 
-    // Shows one pattern and exposes every camera's bracket.
+    // Shows one pattern and exposes every camera at `exposures`.
     // `new_pattern` is false for repeats of the pattern already on screen.
-    let mut shoot =
-        |pattern: &Pattern, new_pattern: bool, cams: &mut [SimCamera], stats: &mut CaptureStats| {
-            pattern.rasterize(p, &mut raster);
-            stats.patterns += new_pattern as u64;
-            stats.frames += bracket.exposures_us.len() as u64;
-            cams.iter_mut()
-                .map(|c| {
-                    let radiance = c.render(&raster);
-                    c.expose_bracket(&radiance, &bracket.exposures_us, bracket.gain)
-                })
-                .collect::<Vec<Vec<RawFrame>>>()
-        };
+    let mut shoot = |pattern: &Pattern,
+                     new_pattern: bool,
+                     exposures: &[u32],
+                     cams: &mut [SimCamera],
+                     stats: &mut CaptureStats| {
+        pattern.rasterize(p, &mut raster);
+        stats.patterns += new_pattern as u64;
+        stats.frames += exposures.len() as u64;
+        cams.iter_mut()
+            .map(|c| {
+                let radiance = c.render(&raster);
+                c.expose_bracket(&radiance, exposures, bracket.gain)
+            })
+            .collect::<Vec<Vec<RawFrame>>>()
+    };
 
-    // Calibration: dark reference (repeats share one pattern), then floodlight.
+    // Calibration. The floodlit frame is the brightest the capture shows (every
+    // block lies inside it), so its bracket is extended downwards until no camera
+    // saturates at the shortest exposure; the dark reference then covers every
+    // exposure used.
+    let mut flood_exposures = bracket.exposures_us.clone();
+    let mut flood_raw = shoot(&Pattern::Flood, true, &flood_exposures, cameras, &mut stats);
+    loop {
+        let saturated = flood_raw.iter().zip(cameras.iter()).any(|(frames, c)| {
+            let top = c
+                .sensor
+                .max_dn()
+                .saturating_sub(settings.headroom_dn as u16);
+            frames[0].data.iter().any(|v| v.iter().any(|&z| z >= top))
+        });
+        if !saturated || flood_exposures[0] <= 1 {
+            break;
+        }
+        let shorter = (flood_exposures[0] / 4).max(1);
+        flood_exposures.insert(0, shorter);
+        let extra = shoot(&Pattern::Flood, false, &[shorter], cameras, &mut stats);
+        for (frames, mut e) in flood_raw.iter_mut().zip(extra) {
+            frames.insert(0, e.remove(0));
+        }
+    }
     let mut darks: Vec<Vec<Vec<RawFrame>>> = vec![Vec::new(); cameras.len()];
     for r in 0..settings.dark_repeats {
-        let shots = shoot(&Pattern::Dark, r == 0, cameras, &mut stats);
+        let shots = shoot(
+            &Pattern::Dark,
+            r == 0,
+            &flood_exposures,
+            cameras,
+            &mut stats,
+        );
         for (d, s) in darks.iter_mut().zip(shots) {
             d.push(s);
         }
     }
-    let responses: Vec<_> = cameras.iter().map(|c| c.sensor.response()).collect();
+    let mut responses: Vec<_> = cameras.iter().map(|c| c.sensor.response()).collect();
+    if settings.response == ResponseMode::Recover {
+        for (i, r) in responses.iter_mut().enumerate() {
+            // The black level: the median dark value at the shortest exposure.
+            let mut d: Vec<u16> = darks[i][0][0].data.iter().map(|v| v[1]).collect();
+            d.sort_unstable();
+            let black = d[d.len() / 2] as f32;
+            r.linearise = recover_response(&flood_raw[i], r.max_dn, black, 150, 20.0);
+        }
+    }
     let dark_refs: Vec<DarkReference> = darks
         .iter()
         .zip(&responses)
@@ -188,7 +242,6 @@ pub fn capture_in_process(
         merge(frames, &dark_refs[i], &responses[i], &merge_params[i])
     };
 
-    let flood_raw = shoot(&Pattern::Flood, true, cameras, &mut stats);
     let flood: Vec<Vec<Rgb>> = flood_raw
         .iter()
         .enumerate()
@@ -228,7 +281,7 @@ pub fn capture_in_process(
             t.begin_level(&plan);
         }
         for (f, pattern) in plan.frames.iter().enumerate() {
-            let shots = shoot(pattern, true, cameras, &mut stats);
+            let shots = shoot(pattern, true, &bracket.exposures_us, cameras, &mut stats);
             for (i, s) in shots.iter().enumerate() {
                 let mut image = hdr(i, s);
                 observer(CaptureEvent::Measured {

@@ -281,3 +281,161 @@ mod tests {
         assert!((dark.noise_floor(4.0, 2.0, &resp) - 4.0 * 3.0 / 1000.0).abs() < 1e-9);
     }
 }
+
+/// Recovers the inverse response of a non-linear sensor from brackets of a static
+/// scene (Debevec & Malik 1997, "gsolve"): `frames[e]` is one exposure of the
+/// bracket, all of the same scene. Returns a lookup table `raw DN -> linear DN`
+/// for every DN `0..=max_dn`, pinned so that `black_dn` maps to itself and
+/// `max_dn` to itself (the curve is defined only up to scale; the pins make a
+/// linear sensor's table the identity).
+///
+/// `samples` pixels are taken on a fixed stride; `lambda` weighs smoothness.
+pub fn recover_response(
+    frames: &[RawFrame],
+    max_dn: u16,
+    black_dn: f32,
+    samples: usize,
+    lambda: f64,
+) -> Vec<f32> {
+    const BINS: usize = 256;
+    let n_px = frames[0].data.len();
+    let bin = |z: u16| (z as usize * BINS / (max_dn as usize + 1)).min(BINS - 1);
+    let weight = |b: usize| {
+        let b = b as f64;
+        let mid = (BINS as f64 - 1.0) / 2.0;
+        (mid + 1.0 - (b - mid).abs()) / (mid + 1.0)
+    };
+    // Sample pixels (and channels) whose bracket spans some of the range.
+    let stride = (n_px / samples.max(1)).max(1);
+    let mut picks: Vec<(usize, usize)> = Vec::new();
+    for k in (0..n_px).step_by(stride) {
+        for c in 0..3 {
+            let lo = frames.iter().map(|f| f.data[k][c]).min().unwrap();
+            let hi = frames.iter().map(|f| f.data[k][c]).max().unwrap();
+            if hi > lo + (max_dn / 64) && picks.len() < samples * 3 {
+                picks.push((k, c));
+            }
+        }
+    }
+    let n = BINS + picks.len();
+    let mut ata = vec![0.0f64; n * n];
+    let mut atb = vec![0.0f64; n];
+    let mut add_row = |terms: &[(usize, f64)], rhs: f64| {
+        for &(i, a) in terms {
+            atb[i] += a * rhs;
+            for &(j, b) in terms {
+                ata[i * n + j] += a * b;
+            }
+        }
+    };
+    // Saturated and black samples say nothing about the curve: zero weight.
+    let top = (max_dn as f32 * 0.98) as u16;
+    let bottom = (black_dn + (max_dn as f32 - black_dn) * 0.005) as u16;
+    for (s, &(k, c)) in picks.iter().enumerate() {
+        for f in frames {
+            let z = f.data[k][c];
+            if z >= top || z <= bottom {
+                continue;
+            }
+            let w = weight(bin(z));
+            let ln_t = (f.exposure_us as f64 * f.gain as f64).ln();
+            add_row(&[(bin(z), w), (BINS + s, -w)], w * ln_t);
+        }
+    }
+    add_row(&[(BINS / 2, 1.0)], 0.0);
+    for b in 1..BINS - 1 {
+        let w = lambda * weight(b);
+        add_row(&[(b - 1, w), (b, -2.0 * w), (b + 1, w)], 0.0);
+    }
+    for i in 0..n {
+        ata[i * n + i] += 1e-9;
+    }
+    let g = solve_spd(&mut ata, &mut atb, n);
+    // Linear value per bin centre, up to scale; then pin at black and saturation.
+    let lin_bin: Vec<f64> = (0..BINS).map(|b| g[b].exp()).collect();
+    let interp = |z: f64| -> f64 {
+        let t = (z / (max_dn as f64 + 1.0) * BINS as f64 - 0.5).clamp(0.0, (BINS - 1) as f64);
+        let i = (t.floor() as usize).min(BINS - 2);
+        let f = t - i as f64;
+        lin_bin[i] * (1.0 - f) + lin_bin[i + 1] * f
+    };
+    let (lo, hi) = (interp(black_dn as f64), interp(max_dn as f64));
+    let span = (max_dn as f64 - black_dn as f64) / (hi - lo).max(1e-30);
+    (0..=max_dn as usize)
+        .map(|z| (black_dn as f64 + (interp(z as f64) - lo) * span) as f32)
+        .collect()
+}
+
+/// Solves `A x = b` for a symmetric positive definite `A` (n x n, row-major) by Cholesky.
+fn solve_spd(a: &mut [f64], b: &mut [f64], n: usize) -> Vec<f64> {
+    for j in 0..n {
+        let mut d = a[j * n + j];
+        for k in 0..j {
+            d -= a[j * n + k] * a[j * n + k];
+        }
+        let d = d.max(1e-300).sqrt();
+        a[j * n + j] = d;
+        for i in j + 1..n {
+            let mut s = a[i * n + j];
+            for k in 0..j {
+                s -= a[i * n + k] * a[j * n + k];
+            }
+            a[i * n + j] = s / d;
+        }
+    }
+    let mut y = vec![0.0; n];
+    for i in 0..n {
+        let mut s = b[i];
+        for k in 0..i {
+            s -= a[i * n + k] * y[k];
+        }
+        y[i] = s / a[i * n + i];
+    }
+    let mut x = vec![0.0; n];
+    for i in (0..n).rev() {
+        let mut s = y[i];
+        for k in i + 1..n {
+            s -= a[k * n + i] * x[k];
+        }
+        x[i] = s / a[i * n + i];
+    }
+    x
+}
+
+#[cfg(test)]
+mod response_tests {
+    use super::*;
+    use crate::sim::{Rng, SensorModel};
+
+    #[test]
+    fn debevec_malik_recovers_a_gamma_response() {
+        let sensor = SensorModel {
+            gamma: 2.2,
+            shot_noise: false,
+            read_noise_dn: 0.5,
+            ..SensorModel::default()
+        };
+        // A ramp of radiances over four decades, one bracket.
+        let radiance: Vec<[f32; 3]> = (0..4000)
+            .map(|i| [1e-3 * 10f32.powf(i as f32 / 1000.0); 3])
+            .collect();
+        let frames: Vec<RawFrame> = [1000, 4000, 16000, 64000]
+            .iter()
+            .enumerate()
+            .map(|(i, &t)| sensor.expose(&radiance, t, 1.0, Rng::new(i as u64)))
+            .collect();
+        let lut = recover_response(&frames, sensor.max_dn(), sensor.black_level_dn, 200, 20.0);
+        // The true inverse: z = b + R (x)^(1/g)  =>  linear = b + R ((z - b)/R)^g.
+        let (b, r) = (
+            sensor.black_level_dn,
+            sensor.max_dn() as f32 - sensor.black_level_dn,
+        );
+        let mut worst = 0.0f32;
+        for z in (400..3900).step_by(50) {
+            let truth = b + r * ((z as f32 - b) / r).powf(2.2);
+            let rel = (lut[z] - truth).abs() / (truth - b);
+            worst = worst.max(rel);
+        }
+        assert!(worst < 0.05, "worst relative error {worst}");
+    }
+}

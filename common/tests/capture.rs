@@ -364,3 +364,75 @@ fn a_transport_file_scene_is_its_file() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A sensor with a gamma response: recovering the response from the floodlit
+/// bracket (Debevec-Malik) gives the linear sensor's accuracy; assuming a linear
+/// sensor does not.
+#[test]
+fn a_non_linear_sensor_is_linearised_by_a_recovered_response() {
+    use common::capture::ResponseMode;
+    let s = scene(SceneKind::Plane, (64, 48), (64, 48), 1, 12);
+    let sensor = SensorModel {
+        gamma: 2.2,
+        ..SensorModel::default()
+    };
+    let mut results = Vec::new();
+    for mode in [ResponseMode::Recover, ResponseMode::Linear] {
+        let mut cams = vec![SimCamera::new(s.clone(), 0, sensor.clone(), 77)];
+        let mut settings =
+            CaptureSettings::new(Scheme::from_name("hierarchical").unwrap(), bracket());
+        settings.response = mode;
+        let c = capture_in_process(&mut cams, &settings, &mut |_| {});
+        let e = evaluate(&s, &c.transport, Reconstruction::Bicubic, 4, 9);
+        println!(
+            "gamma 2.2, {mode:?}: relight {:.4}, energy {:.4}",
+            e.relight_rel_rmse, e.energy_ratio
+        );
+        results.push(e);
+    }
+    // The curve comes from one floodlit bracket: a few percent of scale error remain.
+    assert!(
+        results[0].relight_rel_rmse < 0.08,
+        "recovered: {}",
+        results[0].relight_rel_rmse
+    );
+    assert!(
+        (results[0].energy_ratio - 1.0).abs() < 0.08,
+        "recovered energy {}",
+        results[0].energy_ratio
+    );
+    assert!(results[1].relight_rel_rmse > 5.0 * results[0].relight_rel_rmse);
+}
+
+/// Energy renormalisation (Section 3.4) makes each pixel's entries add up to its
+/// floodlit measurement.
+#[test]
+fn renormalisation_matches_the_floodlit_frame() {
+    let s = scene(SceneKind::MirrorCaustic, (48, 36), (32, 24), 1, 13);
+    let mut cams = vec![SimCamera::new(s.clone(), 0, SensorModel::default(), 5)];
+    let mut settings = CaptureSettings::new(Scheme::from_name("hierarchical").unwrap(), bracket());
+    settings.renormalise = true;
+    let c = capture_in_process(&mut cams, &settings, &mut |_| {});
+    let cam = &c.transport.cameras[0];
+    let mut sums = vec![[0.0f64; 3]; cam.pixels()];
+    for l in &cam.levels {
+        for (k, v) in l.pixels.iter().zip(&l.values) {
+            (0..3).for_each(|ch| sums[*k as usize][ch] += v[ch] as f64);
+        }
+    }
+    let mut checked = 0;
+    for (k, f) in c.flood[0].iter().enumerate() {
+        if sums[k][1] > 0.0 && f[1] > 0.0 {
+            assert!(
+                (sums[k][1] - f[1] as f64).abs() < 1e-3 * f[1] as f64,
+                "pixel {k}: {} vs {}",
+                sums[k][1],
+                f[1]
+            );
+            checked += 1;
+        }
+    }
+    assert!(checked > cam.pixels() / 4);
+    let e = evaluate(&s, &c.transport, Reconstruction::Bicubic, 4, 9);
+    assert!(e.relight_rel_rmse < 0.05, "{e:?}");
+}

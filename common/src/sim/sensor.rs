@@ -28,6 +28,9 @@ pub struct SensorModel {
     pub sensitivity: f32,
     /// Photon shot noise on or off (off only for noise-free unit tests).
     pub shot_noise: bool,
+    /// Response curve: DN above black = full range x (linear fraction)^(1/gamma).
+    /// 1 is a linear sensor; other values need `capture.response = "recover"`.
+    pub gamma: f32,
 }
 
 impl Default for SensorModel {
@@ -39,6 +42,7 @@ impl Default for SensorModel {
             full_well_e: 12000.0,
             sensitivity: 8.0,
             shot_noise: true,
+            gamma: 1.0,
         }
     }
 }
@@ -70,6 +74,9 @@ impl SensorModel {
                 "sensor full_well_e and sensitivity must be positive, read_noise_dn >= 0".into(),
             );
         }
+        if !(0.2..=5.0).contains(&self.gamma) {
+            return Err(format!("sensor gamma {} must be in [0.2, 5]", self.gamma));
+        }
         if !(self.black_level_dn >= 0.0 && self.black_level_dn < self.max_dn() as f32 / 2.0) {
             return Err(format!(
                 "sensor black_level_dn {} out of range",
@@ -98,7 +105,12 @@ impl SensorModel {
                     } else {
                         e
                     };
-                    let dn = self.black_level_dn + conv * e + self.read_noise_dn * rng.normal();
+                    let mut dn = self.black_level_dn + conv * e + self.read_noise_dn * rng.normal();
+                    if self.gamma != 1.0 && dn > self.black_level_dn {
+                        let range = max - self.black_level_dn;
+                        let frac = ((dn - self.black_level_dn) / range).min(1.0);
+                        dn = self.black_level_dn + range * frac.powf(1.0 / self.gamma);
+                    }
                     o[ch] = dn.round().clamp(0.0, max) as u16;
                 }
             }
