@@ -95,6 +95,13 @@ fn plane_256_hierarchical_is_accurate_with_under_one_percent_of_brute_force_patt
         c.stats.patterns
     );
     assert!((e.energy_ratio - 1.0).abs() < 0.01);
+    // The default rule (smoothness on) meets the same targets.
+    let (c, e) = run(&s, Scheme::from_name("hierarchical").unwrap(), &mut |_| {});
+    println!(
+        "plane 256, default rule: {} patterns, dual {:.4}",
+        c.stats.patterns, e.dual_rel_rmse
+    );
+    assert!(e.dual_rel_rmse <= 0.01 && c.stats.patterns as f64 <= 0.01 * 65536.0);
 }
 
 #[test]
