@@ -163,11 +163,12 @@ pub fn capture_in_process(
                      cams: &mut [SimCamera],
                      stats: &mut CaptureStats| {
         pattern.rasterize(p, &mut raster);
+        let emitted = scene.emitted(&raster);
         stats.patterns += new_pattern as u64;
         stats.frames += exposures.len() as u64;
         cams.iter_mut()
             .map(|c| {
-                let radiance = c.render(&raster);
+                let radiance = c.render_emitted(&emitted);
                 c.expose_bracket(&radiance, exposures, bracket.gain)
             })
             .collect::<Vec<Vec<RawFrame>>>()

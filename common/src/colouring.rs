@@ -219,10 +219,11 @@ impl ConflictGraph {
 /// (DSATUR visits every clique of a vertex when colouring it). Beyond it, the
 /// largest cliques, those of a level that degenerates towards a brute-force scan,
 /// are merged into one dense clique (see `colour_with_dense`).
-pub const PAIR_BUDGET: u64 = 400_000_000;
+pub const CLIQUE_WORK_BUDGET: u64 = 400_000_000;
 
-/// Splits cliques into those listed as pairs and the vertices of one dense clique
-/// (the union of the largest ones), so that the pairs stay within `budget`.
+/// Splits cliques into those kept as they are and the vertices of one dense
+/// clique (the union of the largest ones), so that the sum of squared clique
+/// sizes stays within `budget`.
 /// Merging over-constrains (more frames), never under-constrains.
 pub fn split_dense(cliques: Vec<Vec<u32>>, budget: u64) -> (Vec<Vec<u32>>, Vec<u32>) {
     let pairs = |c: &Vec<u32>| (c.len() as u64) * (c.len() as u64);

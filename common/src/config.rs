@@ -2,10 +2,8 @@
 //! capture scheme and bracket. Parsed and checked before anything starts; every
 //! error names the file, the key and the problem. Example: `configs/demo.toml`.
 
-use crate::acquisition::Scheme;
 use crate::capture::CaptureSettings;
 use crate::geometry::ProjectorSize;
-use crate::hdr::Bracket;
 use crate::sim::{CameraPose, SceneKind, SceneParams, SensorModel, SimCameraSpec};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -239,14 +237,6 @@ impl RigConfig {
                 pose: None,
             })
             .collect();
-    }
-
-    pub fn set_scheme(&mut self, scheme: Scheme) {
-        self.capture.scheme = scheme;
-    }
-
-    pub fn bracket(&self) -> &Bracket {
-        &self.capture.bracket
     }
 }
 

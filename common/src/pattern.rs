@@ -78,20 +78,6 @@ pub enum Pattern {
 }
 
 impl Pattern {
-    /// Number of lit projector pixels (cheap for block lists, exact for all).
-    pub fn lit_pixels(&self, p: ProjectorSize) -> u64 {
-        match self {
-            Pattern::Dark => 0,
-            Pattern::Flood => p.pixels() as u64,
-            Pattern::Blocks { grid, ids } => ids.iter().map(|&id| grid.rect(id, p).area()).sum(),
-            _ => {
-                let mut r = vec![0u8; p.pixels()];
-                self.rasterize(p, &mut r);
-                r.iter().map(|&v| v as u64).sum()
-            }
-        }
-    }
-
     /// Writes the pattern into `out` (row-major, `p.pixels()` long): 1 lit, 0 dark.
     pub fn rasterize(&self, p: ProjectorSize, out: &mut [u8]) {
         assert_eq!(out.len(), p.pixels());

@@ -49,10 +49,7 @@ fn keys(t: f32) -> f32 {
 
 impl Axis {
     fn new(grid: BlockGrid, n: u32, recon: Reconstruction) -> Axis {
-        let (cols, _) = match grid {
-            BlockGrid::Quad { level } => (1u32 << level, 0),
-            BlockGrid::Square { size } => (n.div_ceil(size), 0),
-        };
+        let (cols, _) = grid.dims(ProjectorSize::new(n, n));
         let mut compact = vec![u32::MAX; cols as usize];
         let mut spans = Vec::new();
         for i in 0..cols {

@@ -251,20 +251,21 @@ fn fixed_block_labels_survive_a_flipped_bit() {
     let s = scene(SceneKind::Plane, (64, 48), (64, 48), 1, 8);
     let scheme = Scheme::FixedBlocks { block: 8 };
     let (clean, ec) = run(&s, scheme.clone(), &mut |_| {});
+    // The pixel's floodlit value: a label bit reads 1 above half of it.
+    let flood = s.cameras[0].apply(s.projector(), &vec![[1.0; 3]; s.projector().pixels()]);
     let mut flipped = 0usize;
     let (noisy, en) = run(&s, scheme, &mut |ev| {
         if let CaptureEvent::Measured {
             plan, frame, image, ..
         } = ev
         {
-            // The first label bit of each grid: every pixel of the left half reads it
-            // wrong (lit <-> dark, relative to the floodlit level it was seen at).
+            // Bit 2 of every grid: each pixel of the left half reads it inverted
+            // (reading r of the floodlit value becomes 1 - r, lit <-> dark).
             if let Pattern::LabelBit { bit: 2, .. } = &plan.frames[frame] {
                 let w = 64;
                 for (k, v) in image.iter_mut().enumerate() {
                     if k % w < w / 2 {
-                        let sum = v[0] + v[1] + v[2];
-                        *v = if sum > 0.0 { [0.0; 3] } else { [1e3; 3] };
+                        *v = [0, 1, 2].map(|c| flood[k][c] - v[c]);
                         flipped += 1;
                     }
                 }

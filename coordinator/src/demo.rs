@@ -192,12 +192,15 @@ fn run_one(cfg: &RigConfig, scene: &Arc<SimScene>, out: Option<&Path>) -> Result
         CaptureEvent::LevelDone {
             stats, summaries, ..
         } => {
-            if std::env::var_os("DEMO_DEBUG").is_some() {
-                for (c, s) in summaries.iter().enumerate() {
-                    let max = s.conflict_sets.iter().map(|x| x.len()).max().unwrap_or(0);
-                    let big = s.conflict_sets.iter().filter(|x| x.len() > 16).count();
-                    let _ = writeln!(stderr, "    camera {c}: {} subdivided, {} sets, largest {max}, {big} larger than 16", s.subdivided.len(), s.conflict_sets.len());
-                }
+            // What drives the next level's frame count (RUST_LOG=debug).
+            for (camera, s) in summaries.iter().enumerate() {
+                tracing::debug!(
+                    camera,
+                    subdivided = s.subdivided.len(),
+                    conflict_sets = s.conflict_sets.len(),
+                    largest_set = s.conflict_sets.iter().map(|x| x.len()).max().unwrap_or(0),
+                    "level summary"
+                );
             }
             let _ = writeln!(
                 stderr,
@@ -280,16 +283,7 @@ fn make_report(
         relight_rel_rmse_per_region: eval
             .relight_rel_rmse_per_region
             .iter()
-            .map(|(r, e)| {
-                (
-                    serde_json::to_value(r)
-                        .unwrap()
-                        .as_str()
-                        .unwrap_or("?")
-                        .to_string(),
-                    *e,
-                )
-            })
+            .map(|(r, e)| (r.name().to_string(), *e))
             .collect(),
         noise_floor: stats.noise_floor.clone(),
         per_level: stats.levels.clone(),

@@ -9,6 +9,11 @@ fn out_dir(name: &str) -> PathBuf {
     d
 }
 
+fn report(out: &std::path::Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(out.join("report.json")).expect("report.json written");
+    serde_json::from_str(&text).expect("report.json is JSON")
+}
+
 fn demo(args: &[&str], out: &PathBuf) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_coordinator"))
         .arg("demo")
@@ -47,8 +52,7 @@ fn demo_writes_images_and_a_report_that_matches_the_truth() {
     ] {
         assert!(out.join(f).is_file(), "missing {f}");
     }
-    let r: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    let r = report(&out);
     for key in [
         "scene",
         "algorithm",
@@ -109,8 +113,7 @@ fn demo_compares_every_scheme() {
         &out,
     );
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let r: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    let r = report(&out);
     let mut names = vec![r["algorithm"].as_str().unwrap().to_string()];
     for c in r["compare"].as_array().unwrap() {
         names.push(c["algorithm"].as_str().unwrap().to_string());

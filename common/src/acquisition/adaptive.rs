@@ -13,7 +13,7 @@ use super::{
     peak, split_at_bounds, LevelEntries, LevelOutput, LevelPlan, LevelSummary, PixelTracker,
     Planner, Rgb, TransportEntry, CHUNK,
 };
-use crate::colouring::{split_dense, Colouring, ConflictGraph, PAIR_BUDGET};
+use crate::colouring::{split_dense, Colouring, ConflictGraph, CLIQUE_WORK_BUDGET};
 use crate::geometry::{quad, BlockGrid, ProjectorSize, Rect};
 use crate::pattern::Pattern;
 use rayon::prelude::*;
@@ -24,8 +24,6 @@ pub struct AdaptivePlanner {
     projector: ProjectorSize,
     colouring: Colouring,
     next_index: u32,
-    /// Vertices and cliques of the last level's conflict graph (for reports and benches).
-    pub last_graph: (usize, usize),
 }
 
 impl AdaptivePlanner {
@@ -34,7 +32,6 @@ impl AdaptivePlanner {
             projector,
             colouring,
             next_index: 0,
-            last_graph: (0, 0),
         }
     }
 
@@ -82,9 +79,8 @@ impl AdaptivePlanner {
                 cliques.push(c);
             }
         }
-        let (cliques, dense) = split_dense(cliques, PAIR_BUDGET);
+        let (cliques, dense) = split_dense(cliques, CLIQUE_WORK_BUDGET);
         let graph = ConflictGraph::from_cliques(children.len(), cliques.iter().map(|c| &c[..]));
-        self.last_graph = (graph.vertex_count(), graph.clique_count());
         let (colour, count) = graph.colour_with_dense(&dense, self.colouring);
         let mut frames = vec![Vec::new(); count as usize];
         for (i, &c) in colour.iter().enumerate() {

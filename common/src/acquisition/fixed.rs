@@ -78,8 +78,6 @@ pub struct FixedBlockTracker {
     scan: Vec<(u32, u16, Rgb)>,
     best_margin: Vec<f32>,
     best: Vec<Vec<(u32, Rgb)>>,
-    /// Labels whose reading had a bit corrected, over all grids (for reports).
-    pub corrected_labels: u64,
 }
 
 impl FixedBlockTracker {
@@ -96,7 +94,6 @@ impl FixedBlockTracker {
             scan: Vec::new(),
             best_margin: vec![f32::NEG_INFINITY; pixels],
             best: vec![Vec::new(); pixels],
-            corrected_labels: 0,
         }
     }
 }
@@ -172,12 +169,11 @@ impl PixelTracker for FixedBlockTracker {
             while j < self.scan.len() && self.scan[j].0 as usize == k {
                 j += 1;
             }
-            let (label, fixed) = code.decode(self.bits[k]);
+            let (label, _) = code.decode(self.bits[k]);
             if (label as u64) < labels
                 && self.flood[k] > self.noise_floor
                 && self.margin[k] > self.best_margin[k]
             {
-                self.corrected_labels += fixed.is_some() as u64;
                 self.best_margin[k] = self.margin[k];
                 self.best[k] = self.scan[i..j]
                     .iter()

@@ -123,7 +123,19 @@ pub enum Region {
     Shadow = 3,
     Mirror = 4,
     Caustic = 5,
-    Wall = 6,
+}
+
+impl Region {
+    pub fn name(&self) -> &'static str {
+        match self {
+            Region::Background => "background",
+            Region::Floor => "floor",
+            Region::Card => "card",
+            Region::Shadow => "shadow",
+            Region::Mirror => "mirror",
+            Region::Caustic => "caustic",
+        }
+    }
 }
 
 /// Rows of a sparse matrix with one colour per row: `T[k, j] = colour[k] * w`.
@@ -565,7 +577,8 @@ struct Layout {
     card_height: f32,
     mirror: Option<(WRect, (f32, f32))>,
     lens: Option<(WRect, (f32, f32), f32)>,
-    wall: Option<(f32, Rgb)>,
+    /// Colour of the wall standing along y = 0, if the scene has one.
+    wall: Option<Rgb>,
     indirect_strength: f32,
     palette: [Rgb; 4],
     phase: [f32; 4],
@@ -614,10 +627,10 @@ impl Layout {
                     (0.22, fh * 0.42),
                     -1.0 / 4.0,
                 )),
-                Some((0.0, [0.8, 0.75, 0.7])),
+                Some([0.8, 0.75, 0.7]),
                 0.08,
             ),
-            SceneKind::DiffuseBox => (None, None, Some((0.0, [0.85, 0.2, 0.15])), 0.45),
+            SceneKind::DiffuseBox => (None, None, Some([0.85, 0.2, 0.15]), 0.45),
             _ => (None, None, None, 0.0),
         };
         Layout {
@@ -702,6 +715,13 @@ impl SimScene {
 
     pub fn projector(&self) -> ProjectorSize {
         self.params.projector
+    }
+
+    /// The light the projector emits for a binary raster (1 = lit), its dark
+    /// level included.
+    pub fn emitted(&self, raster: &[u8]) -> Vec<Rgb> {
+        let dark = self.params.projector_dark_level;
+        raster.iter().map(|&v| [v as f32 + dark; 3]).collect()
     }
 
     /// The dual image under `c'' = 1` on every camera: `sum_c T_c^T 1`.
@@ -944,7 +964,7 @@ fn build_camera(params: &SceneParams, layout: &Layout, spec: &SimCameraSpec) -> 
     }
 
     // Diffuse inter-reflection through the wall at y = 0.
-    let low_rank = layout.wall.map(|(_, wall_colour)| {
+    let low_rank = layout.wall.map(|wall_colour| {
         let cam_grid = (12u32, 9u32);
         let proj_grid = (12u32, 9u32);
         let floor_point_of_cam_node = |n: u32| -> Option<V3> {

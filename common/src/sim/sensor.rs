@@ -12,7 +12,6 @@ use super::rng::Rng;
 use super::scene::SimScene;
 use crate::acquisition::Rgb;
 use crate::hdr::{RawFrame, SensorResponse};
-use crate::pattern::Pattern;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
@@ -153,17 +152,13 @@ impl SimCamera {
     /// Scene radiance at this camera for a projector raster (1 = lit), including
     /// the projector's dark level.
     pub fn render(&self, raster: &[u8]) -> Vec<Rgb> {
-        let dark = self.scene.params.projector_dark_level;
-        let emitted: Vec<Rgb> = raster.iter().map(|&v| [v as f32 + dark; 3]).collect();
-        self.scene.cameras[self.camera].apply(self.scene.projector(), &emitted)
+        self.render_emitted(&self.scene.emitted(raster))
     }
 
-    /// Renders the pattern and exposes it once per bracket entry.
-    pub fn capture(&mut self, pattern: &Pattern, exposures_us: &[u32], gain: f32) -> Vec<RawFrame> {
-        let mut raster = vec![0u8; self.scene.projector().pixels()];
-        pattern.rasterize(self.scene.projector(), &mut raster);
-        let radiance = self.render(&raster);
-        self.expose_bracket(&radiance, exposures_us, gain)
+    /// Scene radiance at this camera for the light the projector emits
+    /// ([`SimScene::emitted`]), which all cameras of a frame share.
+    pub fn render_emitted(&self, emitted: &[Rgb]) -> Vec<Rgb> {
+        self.scene.cameras[self.camera].apply(self.scene.projector(), emitted)
     }
 
     /// Exposes an already rendered radiance image once per bracket entry.
@@ -181,10 +176,6 @@ impl SimCamera {
                 self.sensor.expose(radiance, t, gain, rng)
             })
             .collect()
-    }
-
-    pub fn exposures_taken(&self) -> u64 {
-        self.exposures
     }
 }
 
