@@ -6,8 +6,9 @@
 
 use crate::acquisition::{LevelPlan, LevelSummary, Rgb, Scheme};
 use crate::geometry::BlockGrid;
-use crate::hdr::{merge, recover_response, Bracket, DarkReference, MergeParams, RawFrame};
+use crate::hdr::{Bracket, RawFrame};
 use crate::pattern::Pattern;
+use crate::pipeline::CameraPipeline;
 use crate::relight::{self, Reconstruction};
 use crate::sim::{Region, Rng, SimCamera, SimScene};
 use crate::transport::{CameraTransport, Transport};
@@ -178,27 +179,39 @@ pub fn capture_in_process(
     // block lies inside it), so its bracket is extended downwards until no camera
     // saturates at the shortest exposure; the dark reference then covers every
     // exposure used.
-    let mut flood_exposures = bracket.exposures_us.clone();
-    let mut flood_raw = shoot(&Pattern::Flood, true, &flood_exposures, cameras, &mut stats);
+    let mut pipelines: Vec<CameraPipeline> = cameras
+        .iter()
+        .map(|c| {
+            CameraPipeline::new(
+                settings,
+                p,
+                (c.width() * c.height()) as usize,
+                c.sensor.response(),
+            )
+        })
+        .collect();
+    let mut exposures = bracket.exposures_us.clone();
+    let mut new_pattern = true;
     loop {
-        let saturated = flood_raw.iter().zip(cameras.iter()).any(|(frames, c)| {
-            let top = c
-                .sensor
-                .max_dn()
-                .saturating_sub(settings.headroom_dn as u16);
-            frames[0].data.iter().any(|v| v.iter().any(|&z| z >= top))
-        });
-        if !saturated || flood_exposures[0] <= 1 {
+        let shots = shoot(
+            &Pattern::Flood,
+            new_pattern,
+            &exposures,
+            cameras,
+            &mut stats,
+        );
+        new_pattern = false;
+        let mut saturated = false;
+        for (pl, s) in pipelines.iter_mut().zip(shots) {
+            saturated |= pl.add_flood(s);
+        }
+        let shortest = pipelines[0].flood_exposures()[0];
+        if !saturated || shortest <= 1 {
             break;
         }
-        let shorter = (flood_exposures[0] / 4).max(1);
-        flood_exposures.insert(0, shorter);
-        let extra = shoot(&Pattern::Flood, false, &[shorter], cameras, &mut stats);
-        for (frames, mut e) in flood_raw.iter_mut().zip(extra) {
-            frames.insert(0, e.remove(0));
-        }
+        exposures = vec![(shortest / 4).max(1)];
     }
-    let mut darks: Vec<Vec<Vec<RawFrame>>> = vec![Vec::new(); cameras.len()];
+    let flood_exposures = pipelines[0].flood_exposures();
     for r in 0..settings.dark_repeats {
         let shots = shoot(
             &Pattern::Dark,
@@ -207,58 +220,10 @@ pub fn capture_in_process(
             cameras,
             &mut stats,
         );
-        for (d, s) in darks.iter_mut().zip(shots) {
-            d.push(s);
+        for (pl, s) in pipelines.iter_mut().zip(shots) {
+            pl.add_dark(s);
         }
     }
-    let mut responses: Vec<_> = cameras.iter().map(|c| c.sensor.response()).collect();
-    if settings.response == ResponseMode::Recover {
-        for (i, r) in responses.iter_mut().enumerate() {
-            // The black level: the median dark value at the shortest exposure.
-            let mut d: Vec<u16> = darks[i][0][0].data.iter().map(|v| v[1]).collect();
-            d.sort_unstable();
-            let black = d[d.len() / 2] as f32;
-            r.linearise = recover_response(&flood_raw[i], r.max_dn, black, 150, 20.0);
-        }
-    }
-    let dark_refs: Vec<DarkReference> = darks
-        .iter()
-        .zip(&responses)
-        .map(|(d, r)| DarkReference::from_frames(d, r))
-        .collect();
-    let merge_params: Vec<MergeParams> = dark_refs
-        .iter()
-        .map(|d| MergeParams {
-            floor_dn: settings.noise_sigmas * d.noise_dn.max(0.29),
-            headroom_dn: settings.headroom_dn,
-        })
-        .collect();
-    stats.dark_noise_dn = dark_refs.iter().map(|d| d.noise_dn).collect();
-    stats.noise_floor = dark_refs
-        .iter()
-        .zip(&responses)
-        .map(|(d, r)| d.noise_floor(settings.noise_sigmas, bracket.gain, r))
-        .collect();
-    let hdr = |i: usize, frames: &[RawFrame]| {
-        merge(frames, &dark_refs[i], &responses[i], &merge_params[i])
-    };
-
-    let flood: Vec<Vec<Rgb>> = flood_raw
-        .iter()
-        .enumerate()
-        .map(|(i, f)| hdr(i, f))
-        .collect();
-
-    let mut planner = settings.scheme.planner(p);
-    let mut trackers: Vec<_> = cameras
-        .iter()
-        .enumerate()
-        .map(|(i, c)| {
-            settings
-                .scheme
-                .tracker(p, (c.width() * c.height()) as usize, stats.noise_floor[i])
-        })
-        .collect();
     let mut transport = Transport {
         projector: p,
         cameras: cameras
@@ -267,31 +232,38 @@ pub fn capture_in_process(
             .collect(),
     };
     let mut summaries: Vec<LevelSummary> = Vec::new();
-    for (i, t) in trackers.iter_mut().enumerate() {
-        let out = t.calibrate(&flood[i]);
-        if let Some(e) = out.entries {
+    let mut flood = Vec::new();
+    for (i, pl) in pipelines.iter_mut().enumerate() {
+        let cal = pl
+            .calibrate()
+            .expect("simulated calibration frames are consistent");
+        stats.dark_noise_dn.push(cal.dark_noise_dn);
+        stats.noise_floor.push(cal.noise_floor);
+        if let Some(e) = cal.output.entries {
             transport.cameras[i].push(e);
         }
-        summaries.push(out.summary);
+        summaries.push(cal.output.summary);
+        flood.push(cal.flood);
     }
+    let mut planner = settings.scheme.planner(p);
 
     while let Some(plan) = planner.next_level(&summaries) {
         let level_start = Instant::now();
         observer(CaptureEvent::LevelPlanned { plan: &plan });
-        for t in trackers.iter_mut() {
-            t.begin_level(&plan);
+        for pl in pipelines.iter_mut() {
+            pl.begin_level(&plan).expect("calibrated");
         }
         for (f, pattern) in plan.frames.iter().enumerate() {
             let shots = shoot(pattern, true, &bracket.exposures_us, cameras, &mut stats);
             for (i, s) in shots.iter().enumerate() {
-                let mut image = hdr(i, s);
+                let mut image = pipelines[i].merge(s).expect("calibrated");
                 observer(CaptureEvent::Measured {
                     plan: &plan,
                     frame: f,
                     camera: i,
                     image: &mut image,
                 });
-                trackers[i].observe(f, &image);
+                pipelines[i].observe(f, &image).expect("calibrated");
             }
             observer(CaptureEvent::Progress {
                 level: plan.index,
@@ -302,8 +274,8 @@ pub fn capture_in_process(
         }
         summaries.clear();
         let mut nnz = 0;
-        for (i, t) in trackers.iter_mut().enumerate() {
-            let out = t.end_level();
+        for (i, pl) in pipelines.iter_mut().enumerate() {
+            let out = pl.end_level().expect("calibrated");
             if let Some(e) = out.entries {
                 nnz += e.entries.len();
                 transport.cameras[i].push(e);

@@ -22,6 +22,148 @@ pub struct RigConfig {
     #[serde(default)]
     pub sensor: SensorModel,
     pub cameras: Vec<CameraConfig>,
+    /// The node agents the coordinator waits for, and the cameras each drives.
+    #[serde(default)]
+    pub agents: Vec<AgentEntry>,
+    #[serde(default)]
+    pub network: NetworkConfig,
+    #[serde(default)]
+    pub timing: TimingConfig,
+}
+
+/// A node agent the rig expects.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AgentEntry {
+    /// Its name, as in its certificate.
+    pub name: String,
+    /// Names of the rig cameras it drives.
+    pub cameras: Vec<String>,
+}
+
+/// Where the coordinator listens and how long it waits.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NetworkConfig {
+    /// UDP address of the coordinator's QUIC endpoint.
+    #[serde(default = "default_listen")]
+    pub listen: String,
+    /// The rig's PKI directory (`coordinator rig init`), relative to the config file.
+    #[serde(default = "default_pki")]
+    pub pki: PathBuf,
+    /// How long the coordinator waits for every listed agent to join.
+    #[serde(default = "default_join_timeout")]
+    pub join_timeout_s: f64,
+    #[serde(default = "default_keep_alive")]
+    pub keep_alive_ms: u64,
+    /// A peer silent this long is gone.
+    #[serde(default = "default_idle_timeout")]
+    pub idle_timeout_ms: u64,
+    /// How long the coordinator waits for a level's columns after its last frame.
+    #[serde(default = "default_level_timeout")]
+    pub level_timeout_s: f64,
+}
+
+fn default_listen() -> String {
+    "127.0.0.1:4433".into()
+}
+fn default_pki() -> PathBuf {
+    PathBuf::from("pki")
+}
+fn default_join_timeout() -> f64 {
+    30.0
+}
+fn default_keep_alive() -> u64 {
+    500
+}
+fn default_idle_timeout() -> u64 {
+    2000
+}
+fn default_level_timeout() -> f64 {
+    120.0
+}
+
+impl Default for NetworkConfig {
+    fn default() -> Self {
+        NetworkConfig {
+            listen: default_listen(),
+            pki: default_pki(),
+            join_timeout_s: default_join_timeout(),
+            keep_alive_ms: default_keep_alive(),
+            idle_timeout_ms: default_idle_timeout(),
+            level_timeout_s: default_level_timeout(),
+        }
+    }
+}
+
+/// Projector frame timing.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TimingConfig {
+    /// A frame's schedule is sent at least this long before its display starts.
+    #[serde(default = "default_lead")]
+    pub schedule_lead_us: u64,
+    /// Time for a new pattern to settle on screen (DLP colour wheel, LCD response).
+    #[serde(default)]
+    pub settle_us: u64,
+    /// Sensor readout after each exposure.
+    #[serde(default)]
+    pub readout_us: u64,
+    /// Spare time added to every display window.
+    #[serde(default = "default_slack")]
+    pub slack_us: u64,
+    /// Frames scheduled ahead of the slowest agent: 2 lets agents process frame f
+    /// while frame f+1 is exposed.
+    #[serde(default = "default_depth")]
+    pub pipeline_depth: u32,
+    /// Simulated cameras take their exposure and readout time for real (timing
+    /// tests and benchmarks); otherwise they expose instantly.
+    #[serde(default)]
+    pub simulate_exposure_time: bool,
+    /// Retakes of a frame missed by an agent before the capture stops.
+    #[serde(default = "default_retakes")]
+    pub max_retakes: u32,
+}
+
+fn default_lead() -> u64 {
+    3000
+}
+fn default_slack() -> u64 {
+    2000
+}
+fn default_depth() -> u32 {
+    2
+}
+fn default_retakes() -> u32 {
+    5
+}
+
+impl Default for TimingConfig {
+    fn default() -> Self {
+        TimingConfig {
+            schedule_lead_us: default_lead(),
+            settle_us: 0,
+            readout_us: 0,
+            slack_us: default_slack(),
+            pipeline_depth: default_depth(),
+            simulate_exposure_time: false,
+            max_retakes: default_retakes(),
+        }
+    }
+}
+
+impl TimingConfig {
+    /// The display window of a frame exposed at `exposures_us`.
+    pub fn window_ns(&self, exposures_us: &[u32]) -> u64 {
+        let exposure: u64 = exposures_us.iter().map(|&e| e as u64).sum();
+        let readout = self.readout_us * exposures_us.len() as u64;
+        let cameras = if self.simulate_exposure_time {
+            exposure + readout
+        } else {
+            0
+        };
+        (self.settle_us + cameras + self.slack_us) * 1000
+    }
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -110,6 +252,9 @@ impl RigConfig {
                 *f = base.join(&*f);
             }
         }
+        if cfg.network.pki.is_relative() {
+            cfg.network.pki = base.join(&cfg.network.pki);
+        }
         cfg.validate().map_err(|(key, problem)| ConfigError {
             file: name,
             key,
@@ -185,6 +330,62 @@ impl RigConfig {
         if let Err(m) = self.sensor.validate() {
             return e("sensor", m);
         }
+        for (i, a) in self.agents.iter().enumerate() {
+            if let Err(m) = crate::net::check_agent_name(&a.name) {
+                return e(&format!("agents[{i}].name"), m.to_string());
+            }
+            if self.agents[..i].iter().any(|o| o.name == a.name) {
+                return e(
+                    &format!("agents[{i}].name"),
+                    format!("'{}' is listed twice", a.name),
+                );
+            }
+            if a.cameras.is_empty() {
+                return e(
+                    &format!("agents[{i}].cameras"),
+                    "an agent drives at least one camera".into(),
+                );
+            }
+            for c in &a.cameras {
+                if !self.cameras.iter().any(|k| &k.name == c) {
+                    return e(
+                        &format!("agents[{i}].cameras"),
+                        format!("'{c}' is not a camera of this rig"),
+                    );
+                }
+                if self.agents[..i].iter().any(|o| o.cameras.contains(c)) {
+                    return e(
+                        &format!("agents[{i}].cameras"),
+                        format!("'{c}' is already driven by another agent"),
+                    );
+                }
+            }
+        }
+        if let Err(m) = self.network.listen.parse::<std::net::SocketAddr>() {
+            return e(
+                "network.listen",
+                format!("'{}': {m} (want IP:port)", self.network.listen),
+            );
+        }
+        let n = &self.network;
+        if !(n.join_timeout_s > 0.0 && n.level_timeout_s > 0.0) {
+            return e(
+                "network",
+                "join_timeout_s and level_timeout_s must be positive".into(),
+            );
+        }
+        if n.keep_alive_ms == 0 || n.idle_timeout_ms <= n.keep_alive_ms {
+            return e(
+                "network.idle_timeout_ms",
+                format!(
+                    "{} must exceed keep_alive_ms {} (and keep-alive must be positive)",
+                    n.idle_timeout_ms, n.keep_alive_ms
+                ),
+            );
+        }
+        if self.timing.pipeline_depth == 0 {
+            return e("timing.pipeline_depth", "must be at least 1".into());
+        }
         if self.scene.kind == SceneKind::File
             && self.scene.transport_files.len() != self.cameras.len()
         {
@@ -237,6 +438,139 @@ impl RigConfig {
                 pose: None,
             })
             .collect();
+        self.agents.clear();
+    }
+
+    /// One agent per camera, named `agent-0..` (the demo's rig).
+    pub fn one_agent_per_camera(&mut self) {
+        self.agents = self
+            .cameras
+            .iter()
+            .enumerate()
+            .map(|(i, c)| AgentEntry {
+                name: format!("agent-{i}"),
+                cameras: vec![c.name.clone()],
+            })
+            .collect();
+    }
+
+    /// The rig camera index of a camera name.
+    pub fn camera_index(&self, name: &str) -> Option<usize> {
+        self.cameras.iter().position(|c| c.name == name)
+    }
+
+    /// The config as TOML (what the coordinator sends agents at join).
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("a rig config serialises to TOML")
+    }
+}
+
+/// A node agent's own config: who it is, where the coordinator is, its cameras.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AgentConfig {
+    /// The agent's name, as in its certificate and the rig config.
+    pub name: String,
+    /// The coordinator's UDP address (IP:port).
+    pub coordinator: String,
+    /// The name in the coordinator's certificate.
+    #[serde(default = "default_server_name")]
+    pub server_name: String,
+    /// The rig CA, the agent's certificate and key (relative to the config file).
+    pub ca: PathBuf,
+    pub cert: PathBuf,
+    pub key: PathBuf,
+    pub cameras: Vec<AgentCamera>,
+    /// Longest wait between reconnection attempts.
+    #[serde(default = "default_backoff")]
+    pub max_backoff_s: f64,
+}
+
+fn default_server_name() -> String {
+    crate::net::COORDINATOR_NAME.into()
+}
+fn default_backoff() -> f64 {
+    5.0
+}
+
+/// A camera an agent drives.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AgentCamera {
+    /// The rig camera it is.
+    pub name: String,
+    /// `sim`: renders the simulated scene of the rig config.
+    pub driver: String,
+    pub width: u32,
+    pub height: u32,
+}
+
+impl AgentConfig {
+    pub fn parse(text: &str, file: &Path) -> Result<AgentConfig, ConfigError> {
+        let name = file.display().to_string();
+        let mut cfg: AgentConfig = toml::from_str(text).map_err(|e| ConfigError {
+            file: name.clone(),
+            key: e
+                .span()
+                .map(|s| {
+                    let line = text[..s.start.min(text.len())].matches('\n').count() + 1;
+                    format!("line {line}")
+                })
+                .unwrap_or_else(|| "(document)".into()),
+            problem: e.message().to_string(),
+        })?;
+        let base = file.parent().unwrap_or(Path::new("."));
+        for f in [&mut cfg.ca, &mut cfg.cert, &mut cfg.key] {
+            if f.is_relative() {
+                *f = base.join(&*f);
+            }
+        }
+        let bad = |key: &str, problem: String| ConfigError {
+            file: name.clone(),
+            key: key.into(),
+            problem,
+        };
+        crate::net::check_agent_name(&cfg.name).map_err(|m| bad("name", m.to_string()))?;
+        if let Err(m) = cfg.coordinator.parse::<std::net::SocketAddr>() {
+            return Err(bad(
+                "coordinator",
+                format!("'{}': {m} (want IP:port)", cfg.coordinator),
+            ));
+        }
+        if cfg.cameras.is_empty() {
+            return Err(bad("cameras", "at least one camera is needed".into()));
+        }
+        for (i, c) in cfg.cameras.iter().enumerate() {
+            if c.driver != "sim" {
+                return Err(bad(
+                    &format!("cameras[{i}].driver"),
+                    format!("'{}' is not a driver (known: sim)", c.driver),
+                ));
+            }
+            if c.width == 0 || c.height == 0 {
+                return Err(bad(
+                    &format!("cameras[{i}]"),
+                    format!("size {}x{} is empty", c.width, c.height),
+                ));
+            }
+        }
+        if cfg.max_backoff_s.is_nan() || cfg.max_backoff_s <= 0.0 {
+            return Err(bad("max_backoff_s", "must be positive".into()));
+        }
+        Ok(cfg)
+    }
+
+    pub fn load(path: &Path) -> Result<AgentConfig, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|e| ConfigError {
+            file: path.display().to_string(),
+            key: "(file)".into(),
+            problem: e.to_string(),
+        })?;
+        Self::parse(&text, path)
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("an agent config serialises to TOML")
     }
 }
 

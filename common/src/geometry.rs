@@ -67,7 +67,7 @@ impl Rect {
 
 /// How a level cuts the projector into blocks.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(tag = "kind", rename_all = "snake_case")]
+#[serde(rename_all = "snake_case")]
 pub enum BlockGrid {
     /// Quad-tree level `level`: a `2^level x 2^level` grid (ids `by * 2^level + bx`).
     Quad { level: u8 },

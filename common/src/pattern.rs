@@ -63,7 +63,7 @@ impl OffsetGrid {
 
 /// What the projector shows in one frame.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "kind", rename_all = "snake_case")]
+#[serde(rename_all = "snake_case")]
 pub enum Pattern {
     /// Every pixel dark: the black-level frame.
     Dark,

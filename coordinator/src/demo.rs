@@ -1,15 +1,22 @@
 //! `coordinator demo`: captures a simulated rig and writes the dual image, the
 //! floodlit primal image, a relit image and `report.json` with the errors
-//! against the ground truth. Runs the capture in this process (the networked
-//! runtime is the next step of the roadmap).
+//! against the ground truth. By default the capture runs as on a real rig: this
+//! process is the coordinator, and one `node-agent` process per camera joins it
+//! over QUIC on loopback with certificates from a throwaway rig CA; the T it
+//! evaluates is read back from the store. `--in-process` runs the same state
+//! machines without a network, for comparison.
 
+use crate::session;
 use anyhow::{bail, Context, Result};
 use common::acquisition::{Rgb, Scheme};
 use common::capture::{capture_in_process, evaluate, CaptureEvent, CaptureStats, Evaluation};
-use common::config::RigConfig;
+use common::config::{AgentCamera, AgentConfig, RigConfig};
 use common::io::{write_exr, write_npy_image, write_png, PngOptions, RgbImage};
+use common::net::{RigPki, COORDINATOR_NAME};
 use common::relight::{self, Reconstruction};
 use common::sim::{SceneKind, SimCamera, SimScene};
+use common::store::Store;
+use common::transport::Transport;
 use serde::Serialize;
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -52,6 +59,36 @@ pub struct DemoArgs {
     /// Exposure bracket in microseconds, e.g. 1000,4000,16000,64000.
     #[arg(long, value_delimiter = ',')]
     pub bracket: Vec<u32>,
+    /// Capture in this process, without the network and node agents.
+    #[arg(long)]
+    pub in_process: bool,
+    /// Simulated cameras take their exposure time for real (timing benchmarks).
+    #[arg(long)]
+    pub real_time: bool,
+    /// Sensor readout time per exposure, microseconds (with --real-time).
+    #[arg(long)]
+    pub readout_us: Option<u64>,
+}
+
+/// Figures of a networked capture.
+#[derive(Serialize, Debug, Clone)]
+pub struct NetworkFigures {
+    pub agents: usize,
+    /// Wall time of the capture session, first frame to last acknowledgement.
+    pub session_wall_s: f64,
+    /// Sum over frame showings of the bracket's exposure plus readout.
+    pub camera_bound_s: f64,
+    pub wall_over_camera_bound: f64,
+    pub frame_showings: usize,
+    pub retakes: usize,
+    pub column_blobs: u64,
+    pub column_bytes: u64,
+    pub column_entries: u64,
+    pub bytes_per_entry: f64,
+    /// Column bytes over the time spent decoding and storing them.
+    pub ingest_mb_per_s: f64,
+    pub store: String,
+    pub timing: String,
 }
 
 pub fn parse_size(s: &str) -> Result<(u32, u32), String> {
@@ -89,6 +126,13 @@ pub struct Report {
     pub noise_floor: Vec<f32>,
     pub per_level: Vec<common::capture::LevelStats>,
     pub version: &'static str,
+    /// `networked` (coordinator and node-agent processes) or `in-process`.
+    pub runtime: String,
+    /// Sum over frames of the bracket's exposure plus readout (networked).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub camera_bound_s: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub network: Option<NetworkFigures>,
     /// The other schemes' figures, with `--scheme all`.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub compare: Vec<Report>,
@@ -147,6 +191,12 @@ fn build_config(args: &DemoArgs) -> Result<RigConfig> {
     if let Err(e) = cfg.capture.scheme.validate(cfg.projector_size()) {
         bail!("capture.scheme: {e}");
     }
+    if args.real_time {
+        cfg.timing.simulate_exposure_time = true;
+    }
+    if let Some(r) = args.readout_us {
+        cfg.timing.readout_us = r;
+    }
     Ok(cfg)
 }
 
@@ -158,18 +208,17 @@ fn to_image(w: u32, h: u32, data: Vec<Rgb>) -> RgbImage {
     }
 }
 
-/// Runs one capture and evaluates it; writes images when `out` is given.
-fn run_one(cfg: &RigConfig, scene: &Arc<SimScene>, out: Option<&Path>) -> Result<Report> {
-    let start = Instant::now();
+/// A capture's result, however it ran.
+struct Captured {
+    transport: Transport,
+    flood0: Vec<Rgb>,
+    stats: CaptureStats,
+    network: Option<NetworkFigures>,
+}
+
+fn capture_here(cfg: &RigConfig, scene: &Arc<SimScene>) -> Captured {
     let mut cams: Vec<SimCamera> = (0..cfg.cameras.len())
-        .map(|i| {
-            SimCamera::new(
-                scene.clone(),
-                i,
-                cfg.sensor.clone(),
-                cfg.scene.seed.wrapping_add(1000 + i as u64),
-            )
-        })
+        .map(|i| SimCamera::for_rig(scene.clone(), i, i, cfg.sensor.clone(), cfg.scene.seed))
         .collect();
     let scheme_name = cfg.capture.scheme.name();
     let mut last_draw = Instant::now();
@@ -189,19 +238,7 @@ fn run_one(cfg: &RigConfig, scene: &Arc<SimScene>, out: Option<&Path>) -> Result
             );
             let _ = stderr.flush();
         }
-        CaptureEvent::LevelDone {
-            stats, summaries, ..
-        } => {
-            // What drives the next level's frame count (RUST_LOG=debug).
-            for (camera, s) in summaries.iter().enumerate() {
-                tracing::debug!(
-                    camera,
-                    subdivided = s.subdivided.len(),
-                    conflict_sets = s.conflict_sets.len(),
-                    largest_set = s.conflict_sets.iter().map(|x| x.len()).max().unwrap_or(0),
-                    "level summary"
-                );
-            }
+        CaptureEvent::LevelDone { stats, .. } => {
             let _ = writeln!(
                 stderr,
                 "\r  {scheme_name} level {} ({:?}): {} frames, {} blocks lit, {} entries, {:.1} s",
@@ -210,11 +247,164 @@ fn run_one(cfg: &RigConfig, scene: &Arc<SimScene>, out: Option<&Path>) -> Result
         }
         _ => {}
     });
+    Captured {
+        flood0: capture.flood[0].clone(),
+        transport: capture.transport,
+        stats: capture.stats,
+        network: None,
+    }
+}
+
+/// The `node-agent` binary beside this one (or `$DP_NODE_AGENT`).
+fn node_agent_binary() -> Result<PathBuf> {
+    if let Some(p) = std::env::var_os("DP_NODE_AGENT") {
+        return Ok(PathBuf::from(p));
+    }
+    let me = std::env::current_exe()?;
+    let p = me.with_file_name("node-agent");
+    if !p.is_file() {
+        bail!(
+            "{} not found: the demo starts node-agent processes; build them with `cargo build --release --workspace`",
+            p.display()
+        );
+    }
+    Ok(p)
+}
+
+/// A coordinator in this process and one node-agent process per agent of the
+/// rig (one per camera by default) on loopback, with a throwaway rig CA.
+fn capture_networked(cfg: &RigConfig, out: &Path) -> Result<Captured> {
+    let rig_dir = out.join("rig");
+    let _ = std::fs::remove_dir_all(&rig_dir);
+    std::fs::create_dir_all(&rig_dir).with_context(|| format!("creating {}", rig_dir.display()))?;
+    let pki = RigPki::new(rig_dir.join("pki"));
+    pki.init(&[])?;
+    let mut cfg = cfg.clone();
+    if cfg.agents.is_empty() {
+        cfg.one_agent_per_camera();
+    }
+    cfg.network.pki = pki.dir.clone();
+    cfg.network.listen = "127.0.0.1:0".into();
+    let mut agent_configs = Vec::new();
+    for a in &cfg.agents {
+        let (cert, key) = pki.issue_agent(&a.name)?;
+        agent_configs.push(AgentConfig {
+            name: a.name.clone(),
+            coordinator: String::new(),
+            server_name: COORDINATOR_NAME.into(),
+            ca: pki.ca_cert(),
+            cert,
+            key,
+            cameras: a
+                .cameras
+                .iter()
+                .map(|c| {
+                    let cc = &cfg.cameras[cfg.camera_index(c).expect("checked config")];
+                    AgentCamera {
+                        name: c.clone(),
+                        driver: "sim".into(),
+                        width: cc.width,
+                        height: cc.height,
+                    }
+                })
+                .collect(),
+            max_backoff_s: 1.0,
+        });
+    }
+    let store_dir = out.join("store");
+    let _ = std::fs::remove_dir_all(&store_dir);
+    let agent_bin = node_agent_binary()?;
+    let rt = tokio::runtime::Runtime::new()?;
+    let outcome = rt.block_on(async {
+        let (tx, rx) = tokio::sync::oneshot::channel();
+        let (c2, sd) = (cfg.clone(), store_dir.clone());
+        let session = tokio::spawn(async move { session::capture(c2, &sd, Some(tx)).await });
+        let Ok(addr) = rx.await else {
+            return session.await?;
+        };
+        let mut children = Vec::new();
+        for mut a in agent_configs {
+            a.coordinator = addr.to_string();
+            let path = rig_dir.join(format!("{}.toml", a.name));
+            std::fs::write(&path, a.to_toml())?;
+            let log_path = rig_dir.join(format!("{}.log", a.name));
+            let log = std::fs::File::create(&log_path)?;
+            let child = tokio::process::Command::new(&agent_bin)
+                .arg("run")
+                .arg("--config")
+                .arg(&path)
+                .arg("--once")
+                .stdout(std::process::Stdio::null())
+                .stderr(log)
+                .kill_on_drop(true)
+                .spawn()
+                .with_context(|| format!("starting {}", agent_bin.display()))?;
+            children.push((a.name, child, log_path));
+        }
+        let outcome = session.await??;
+        for (name, mut child, log) in children {
+            match tokio::time::timeout(std::time::Duration::from_secs(10), child.wait()).await {
+                Ok(Ok(st)) if st.success() => {}
+                other => bail!(
+                    "node agent {name} did not finish cleanly ({other:?}); its log: {}",
+                    log.display()
+                ),
+            }
+        }
+        Ok(outcome)
+    })?;
+    let store = Store::open(&store_dir)?;
+    let transport = store.read_transport()?;
+    let flood0 = store
+        .read_flood(0)?
+        .context("the store holds no floodlit image of camera 0")?;
+    let timing_path = out.join("timing.json");
+    std::fs::write(&timing_path, serde_json::to_string(&outcome.frames)?)
+        .with_context(|| format!("writing {}", timing_path.display()))?;
+    let ing = &outcome.ingest;
+    let busy = (ing.decode_s + ing.store_s).max(1e-9);
+    let network = NetworkFigures {
+        agents: outcome.agents.len(),
+        session_wall_s: outcome.stats.wall_s,
+        camera_bound_s: outcome.camera_bound_s,
+        wall_over_camera_bound: outcome.stats.wall_s / outcome.camera_bound_s.max(1e-9),
+        frame_showings: outcome.frames.len(),
+        retakes: outcome.frames.iter().filter(|f| f.attempt > 0).count(),
+        column_blobs: ing.blobs,
+        column_bytes: ing.bytes,
+        column_entries: ing.entries,
+        bytes_per_entry: ing.bytes as f64 / ing.entries.max(1) as f64,
+        ingest_mb_per_s: ing.bytes as f64 / busy / 1e6,
+        store: store_dir.display().to_string(),
+        timing: timing_path.display().to_string(),
+    };
+    Ok(Captured {
+        transport,
+        flood0,
+        stats: outcome.stats,
+        network: Some(network),
+    })
+}
+
+/// Runs one capture and evaluates it; writes images when `write` is set.
+fn run_one(
+    cfg: &RigConfig,
+    scene: &Arc<SimScene>,
+    out: &Path,
+    write: bool,
+    in_process: bool,
+) -> Result<Report> {
+    let start = Instant::now();
+    let capture = if in_process {
+        capture_here(cfg, scene)
+    } else {
+        capture_networked(cfg, out)?
+    };
     let capture_wall_s = capture.stats.wall_s;
     let recon = Reconstruction::Bicubic;
     let eval = evaluate(scene, &capture.transport, recon, 8, cfg.scene.seed);
     let p = scene.projector();
-    if let Some(out) = out {
+    if write {
         let opts = PngOptions::default();
         let dual = to_image(
             p.width,
@@ -227,7 +417,7 @@ fn run_one(cfg: &RigConfig, scene: &Arc<SimScene>, out: Option<&Path>) -> Result
         let truth = to_image(p.width, p.height, scene.dual_of_ones());
         write_png(&out.join("dual_truth.png"), &truth, &opts)?;
         let c0 = &capture.transport.cameras[0];
-        let primal = to_image(c0.width, c0.height, capture.flood[0].clone());
+        let primal = to_image(c0.width, c0.height, capture.flood0.clone());
         write_png(&out.join("primal.png"), &primal, &opts)?;
         write_exr(&out.join("primal.exr"), &primal)?;
         // Relit: the primal view under a projector pattern of diagonal colour stripes.
@@ -244,14 +434,23 @@ fn run_one(cfg: &RigConfig, scene: &Arc<SimScene>, out: Option<&Path>) -> Result
         let relit = to_image(c0.width, c0.height, relight::primal(c0, &stripes, p, recon));
         write_png(&out.join("relit.png"), &relit, &opts)?;
     }
-    Ok(make_report(
+    let mut report = make_report(
         cfg,
         &capture.stats,
         &eval,
         capture.transport.nnz(),
         capture_wall_s,
         start.elapsed().as_secs_f64(),
-    ))
+    );
+    report.runtime = if in_process {
+        "in-process"
+    } else {
+        "networked"
+    }
+    .into();
+    report.camera_bound_s = capture.network.as_ref().map(|n| n.camera_bound_s);
+    report.network = capture.network;
+    Ok(report)
 }
 
 fn make_report(
@@ -288,6 +487,9 @@ fn make_report(
         noise_floor: stats.noise_floor.clone(),
         per_level: stats.levels.clone(),
         version: common::VERSION,
+        runtime: String::new(),
+        camera_bound_s: None,
+        network: None,
         compare: Vec::new(),
     }
 }
@@ -327,7 +529,14 @@ pub fn run(args: DemoArgs) -> Result<()> {
     let mut reports = Vec::new();
     for (i, scheme) in schemes.iter().enumerate() {
         cfg.capture.scheme = scheme.clone();
-        let r = run_one(&cfg, &scene, (i == 0).then_some(args.out.as_path()))?;
+        // Each compared scheme keeps its own store.
+        let out = if i == 0 {
+            args.out.clone()
+        } else {
+            args.out.join("compare").join(scheme.name())
+        };
+        std::fs::create_dir_all(&out)?;
+        let r = run_one(&cfg, &scene, &out, i == 0, args.in_process)?;
         eprintln!(
             "  {}: {} patterns ({} brute force), {} frames/camera, nnz {}, dual_rel_rmse {:.4}, relight_rel_rmse {:.4}, energy_ratio {:.4}, {:.1} s",
             r.algorithm, r.patterns, r.brute_force_patterns, r.frames, r.nnz, r.dual_rel_rmse, r.relight_rel_rmse, r.energy_ratio, r.capture_wall_s

@@ -1,38 +1,74 @@
 //! The coordinator of the dual photography rig: drives the projector, plans the
-//! patterns, merges the cameras' transport and relights it.
+//! patterns, admits the node agents over QUIC (mutual TLS), merges the cameras'
+//! transport into the store and relights it.
 
 mod demo;
+mod rig;
+mod session;
 
 use clap::{Parser, Subcommand};
+use std::path::PathBuf;
 
 #[derive(Parser, Debug)]
 #[command(name = "coordinator", version, about = "Dual photography rig coordinator", long_about = None)]
 struct Cli {
+    /// Logs as JSON lines (to stderr).
+    #[arg(long, global = true)]
+    log_json: bool,
     #[command(subcommand)]
     command: Command,
 }
 
 #[derive(Subcommand, Debug)]
 enum Command {
-    /// Capture the built-in simulated rig and write images and report.json.
+    /// Capture the built-in simulated rig (a coordinator and one node-agent
+    /// process per camera on loopback) and write images and report.json.
     ///
     /// Examples:
     ///   coordinator demo --out out/demo
     ///   coordinator demo --scene diffuse-box --scheme all --projector 64x48 --camera 64x48
     ///   coordinator demo --transport cam0.npy --projector 32x24 --camera 16x12
     Demo(demo::DemoArgs),
+    /// The rig's certificate authority.
+    #[command(subcommand)]
+    Rig(rig::RigCommand),
+    /// Run a capture: wait for the agents the rig config lists, capture, store.
+    ///
+    /// Example:
+    ///   coordinator capture --config rig.toml --store captures/scene1
+    Capture {
+        /// The rig config.
+        #[arg(long)]
+        config: PathBuf,
+        /// The store directory to create.
+        #[arg(long)]
+        store: PathBuf,
+        /// Where to write the per-frame timing (JSON).
+        #[arg(long)]
+        timing: Option<PathBuf>,
+    },
 }
 
 fn main() {
-    tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
-        )
-        .init();
     let cli = Cli::parse();
+    let filter =
+        tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
+    let fmt = tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_env_filter(filter);
+    if cli.log_json {
+        fmt.json().init();
+    } else {
+        fmt.init();
+    }
     let result = match cli.command {
         Command::Demo(args) => demo::run(args),
+        Command::Rig(cmd) => rig::run(cmd),
+        Command::Capture {
+            config,
+            store,
+            timing,
+        } => rig::capture(&config, &store, timing.as_deref()),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

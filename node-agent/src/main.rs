@@ -1,22 +1,65 @@
-//! The node agent of the dual photography rig: one per camera host. The
-//! networked runtime (QUIC, camera drivers) is the next step of the roadmap; until
-//! then the simulated cameras run inside `coordinator demo`.
+//! The node agent of the dual photography rig: one per camera host. It joins
+//! the coordinator over QUIC (mutual TLS), exposes its cameras inside each
+//! projector frame's display window, merges HDR brackets, tracks every camera
+//! pixel's candidate blocks and returns compressed T columns.
 
-use clap::Parser;
+mod agent;
+mod camera;
+mod process;
+
+use clap::{Parser, Subcommand};
+use std::path::PathBuf;
 
 #[derive(Parser, Debug)]
 #[command(
     name = "node-agent",
     version,
-    about = "Dual photography rig node agent (networked runtime not built yet)"
+    about = "Dual photography rig node agent"
 )]
-struct Cli {}
+struct Cli {
+    /// Logs as JSON lines (to stderr).
+    #[arg(long, global = true)]
+    log_json: bool,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Connect to the coordinator and serve captures.
+    ///
+    /// Examples:
+    ///   node-agent run --config /etc/dual-photography/agent.toml
+    ///   node-agent run --config agent-0.toml --once
+    Run {
+        /// The agent config (name, coordinator address, certificates, cameras).
+        #[arg(long)]
+        config: PathBuf,
+        /// Exit after one capture instead of waiting for the next.
+        #[arg(long)]
+        once: bool,
+    },
+}
 
 fn main() {
-    let _ = Cli::parse();
-    eprintln!(
-        "node-agent {}: the networked runtime is not implemented yet; run `coordinator demo`",
-        common::VERSION
-    );
-    std::process::exit(2);
+    let cli = Cli::parse();
+    let filter =
+        tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
+    let fmt = tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_env_filter(filter);
+    if cli.log_json {
+        fmt.json().init();
+    } else {
+        fmt.init();
+    }
+    let result = match cli.command {
+        Command::Run { config, once } => common::config::AgentConfig::load(&config)
+            .map_err(anyhow::Error::from)
+            .and_then(|cfg| tokio::runtime::Runtime::new()?.block_on(agent::run(cfg, once))),
+    };
+    if let Err(e) = result {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
 }

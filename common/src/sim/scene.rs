@@ -698,6 +698,23 @@ fn splat_psf(p: ProjectorSize, cx: f32, cy: f32, sigma: f32, f: &mut impl FnMut(
     }
 }
 
+impl SceneParams {
+    /// The same scene seen by only the cameras `keep` (rig indices, in that
+    /// order): what a node agent simulates. Each camera's transport does not
+    /// depend on the other cameras.
+    pub fn subset(&self, keep: &[usize]) -> SceneParams {
+        let mut p = self.clone();
+        p.cameras = keep.iter().map(|&i| self.cameras[i].clone()).collect();
+        if !self.transport_files.is_empty() {
+            p.transport_files = keep
+                .iter()
+                .map(|&i| self.transport_files[i].clone())
+                .collect();
+        }
+        p
+    }
+}
+
 impl SimScene {
     /// Builds a procedural scene (or loads transport files for `SceneKind::File`).
     pub fn build(params: SceneParams) -> Result<SimScene, String> {

@@ -128,6 +128,8 @@ pub struct SimCamera {
     pub camera: usize,
     pub sensor: SensorModel,
     pub seed: u64,
+    /// Noise stream of this camera (its rig camera index).
+    pub noise_stream: u64,
     exposures: u64,
 }
 
@@ -138,8 +140,30 @@ impl SimCamera {
             camera,
             sensor,
             seed,
+            noise_stream: camera as u64,
             exposures: 0,
         }
+    }
+
+    /// Rig camera `rig_index` of a capture with scene seed `scene_seed`, which is
+    /// camera `camera` of `scene` (a scene may hold only some of the rig's
+    /// cameras, as on a node agent). Every process seeds a camera's noise the
+    /// same way, so the in-process and the networked capture see equal frames.
+    pub fn for_rig(
+        scene: Arc<SimScene>,
+        camera: usize,
+        rig_index: usize,
+        sensor: SensorModel,
+        scene_seed: u64,
+    ) -> Self {
+        let mut c = Self::new(
+            scene,
+            camera,
+            sensor,
+            scene_seed.wrapping_add(1000 + rig_index as u64),
+        );
+        c.noise_stream = rig_index as u64;
+        c
     }
 
     pub fn width(&self) -> u32 {
@@ -172,7 +196,7 @@ impl SimCamera {
             .iter()
             .map(|&t| {
                 self.exposures += 1;
-                let rng = Rng::derive(self.seed, self.camera as u64, self.exposures);
+                let rng = Rng::derive(self.seed, self.noise_stream, self.exposures);
                 self.sensor.expose(radiance, t, gain, rng)
             })
             .collect()

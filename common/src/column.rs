@@ -1,0 +1,1411 @@
+//! The wire encoding of sparse transport (T) columns: how a node agent packs the
+//! [`TransportEntry`] values of one camera at one hierarchy level into an opaque
+//! byte blob for the coordinator, and how the coordinator unpacks it. The format
+//! is specified byte by byte in `docs/column-encoding.md` (enough to write a
+//! decoder in another language from it alone).
+//!
+//! [`decode`] reads bytes that come from the network. It must never panic and
+//! never allocate beyond what the caller's [`DecodeLimits`] allow, whatever the
+//! input: every count and length is checked against the limits (and against what
+//! the zstd frame can possibly hold) before anything is allocated, zstd
+//! decompresses into a buffer of exactly the declared size and no further, and
+//! every varint, id and value is checked before it is used. [`encode`] trusts its
+//! caller (duplicates and non-finite values are caller bugs, caught by
+//! `debug_assert!`).
+
+use crate::acquisition::TransportEntry;
+use half::f16;
+use serde::{Deserialize, Serialize};
+
+/// The first four bytes of every blob.
+pub const MAGIC: [u8; 4] = *b"DPTC";
+/// The format version this module writes and reads.
+pub const VERSION: u8 = 1;
+/// Bytes of the uncompressed header before the zstd frame.
+pub const HEADER_LEN: usize = 19;
+/// f16 values are scaled by `2^e` so that the largest magnitude is at most this.
+const F16_TARGET: f64 = 32768.0;
+/// The longest LEB128 encoding of a `u32`.
+const MAX_VARINT_LEN: u64 = 5;
+/// zstd's largest block, and so the most one compressed block can regenerate.
+const ZSTD_BLOCK_MAX: u64 = 128 * 1024;
+const ZSTD_MAGIC: [u8; 4] = [0x28, 0xb5, 0x2f, 0xfd];
+
+/// How the RGB values are stored.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum ValueFormat {
+    /// IEEE half floats after scaling by a power of two chosen per blob, so
+    /// that the largest magnitude maps into (16384, 32768]. Relative error at
+    /// most 2^-11 for magnitudes down to about 2^-29 of the blob's largest;
+    /// below that (f16 subnormals) precision falls off gradually.
+    #[default]
+    F16,
+    /// IEEE single floats, exact.
+    F32,
+}
+
+impl ValueFormat {
+    fn code(self) -> u8 {
+        match self {
+            ValueFormat::F16 => 0,
+            ValueFormat::F32 => 1,
+        }
+    }
+
+    fn from_code(code: u8) -> Option<Self> {
+        match code {
+            0 => Some(ValueFormat::F16),
+            1 => Some(ValueFormat::F32),
+            _ => None,
+        }
+    }
+
+    /// Bytes of one stored value (one channel of one entry).
+    fn value_bytes(self) -> usize {
+        match self {
+            ValueFormat::F16 => 2,
+            ValueFormat::F32 => 4,
+        }
+    }
+}
+
+/// How [`encode`] writes a blob.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EncodeOptions {
+    pub values: ValueFormat,
+    /// zstd compression level: 1 (the default) is fast, 3 was about 5 % smaller
+    /// on the demo rig's capture; out-of-range levels are clamped by zstd.
+    pub zstd_level: i32,
+}
+
+impl Default for EncodeOptions {
+    fn default() -> Self {
+        EncodeOptions {
+            values: ValueFormat::F16,
+            zstd_level: 1,
+        }
+    }
+}
+
+/// What [`decode`] accepts: block ids must be `< blocks`, pixel ids `< pixels`,
+/// and a blob may hold at most `max_entries` entries. The decoder allocates at
+/// most about `27 * max_entries` bytes for the payload plus the output vector.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct DecodeLimits {
+    pub blocks: u32,
+    pub pixels: u32,
+    pub max_entries: usize,
+}
+
+/// Why a blob was rejected. Each message says exactly what is wrong.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+pub enum CodecError {
+    #[error("truncated header: a column blob starts with a {expected}-byte header, {present} bytes present")]
+    TruncatedHeader { expected: usize, present: usize },
+    #[error("bad magic {found:02x?}: a column blob starts with the bytes \"DPTC\" (44 50 54 43)")]
+    BadMagic { found: [u8; 4] },
+    #[error("unsupported format version {found}: this decoder reads version {supported}")]
+    UnsupportedVersion { found: u8, supported: u8 },
+    #[error("unknown value format {found}: 0 is f16, 1 is f32")]
+    UnknownValueFormat { found: u8 },
+    #[error("scale exponent {found} in an f32 blob: it must be 0 (only f16 values are scaled)")]
+    ScaleInF32Blob { found: i8 },
+    #[error("entry count {count} over the limit of {limit} entries per blob")]
+    CountOverLimit { count: u32, limit: usize },
+    #[error("column count {columns} exceeds the entry count {entries}: every column holds at least one entry")]
+    TooManyColumns { columns: u32, entries: u32 },
+    #[error("decompressed size over limit: the header declares a {declared}-byte payload, but {entries} entries in {columns} columns take at most {limit} bytes")]
+    DecompressedSizeOverLimit {
+        declared: u32,
+        limit: u64,
+        entries: u32,
+        columns: u32,
+    },
+    #[error("decompressed size too small: the header declares a {declared}-byte payload, but {entries} entries in {columns} columns take at least {minimum} bytes")]
+    DecompressedSizeTooSmall {
+        declared: u32,
+        minimum: u64,
+        entries: u32,
+        columns: u32,
+    },
+    #[error("truncated payload: the zstd frame needs at least {expected} bytes of the blob, {present} present")]
+    TruncatedFrame { expected: usize, present: usize },
+    #[error("corrupt zstd frame at blob offset {offset}: {reason}")]
+    BadFrame { offset: usize, reason: &'static str },
+    #[error("{extra} trailing bytes after the zstd frame, which ends at blob offset {frame_end}")]
+    TrailingBytes { extra: usize, frame_end: usize },
+    #[error("payload length mismatch: the header declares {declared} bytes, the zstd frame holds {frame}")]
+    PayloadLengthMismatch { declared: u32, frame: u64 },
+    #[error("payload length mismatch: the header declares {declared} bytes, the zstd frame can hold at most {bound}")]
+    FrameTooSmall { declared: u32, bound: u64 },
+    #[error("zstd decompression failed: {0}")]
+    Decompress(String),
+    #[error("truncated payload: {what} needs {expected} bytes of the decompressed payload, {present} present")]
+    TruncatedPayload {
+        what: &'static str,
+        expected: usize,
+        present: usize,
+    },
+    #[error("varint at payload offset {offset} overflows u32 (more than 5 bytes or a value of 2^32 or more)")]
+    VarintOverflow { offset: usize },
+    #[error("block id {block} out of range: block ids must be < {limit}")]
+    BlockOutOfRange { block: u64, limit: u32 },
+    #[error("pixel id {pixel} in block {block} out of range: pixel ids must be < {limit}")]
+    PixelOutOfRange { block: u32, pixel: u64, limit: u32 },
+    #[error("block ids not strictly increasing: block {block} appears in two columns (block delta 0 after the first column)")]
+    DuplicateBlock { block: u32 },
+    #[error("pixel ids not strictly increasing: pixel {pixel} appears twice in the column of block {block} (pixel delta 0 after the first entry)")]
+    DuplicatePixel { block: u32, pixel: u32 },
+    #[error("empty column: block {block} has entry count 0")]
+    EmptyColumn { block: u32 },
+    #[error("count mismatch: the column of block {block} takes the entries past the header's {declared}")]
+    ColumnsOverfill { block: u32, declared: u32 },
+    #[error("count mismatch: the columns hold {found} entries, the header declares {declared}")]
+    ColumnsUnderfill { found: u64, declared: u32 },
+    #[error("non-finite value (NaN or infinite, after undoing the scale 2^{scale}) at block {block}, pixel {pixel}, channel {channel}")]
+    NonFinite {
+        block: u32,
+        pixel: u32,
+        channel: usize,
+        scale: i8,
+    },
+    #[error("{extra} trailing bytes in the decompressed payload after the values")]
+    TrailingPayload { extra: usize },
+}
+
+/// Packs `entries` (any order) into a blob: columns sorted by block, pixels
+/// ascending within a column.
+///
+/// Two entries with the same `(block, pixel)` are a caller bug: debug builds
+/// panic, release builds keep the first one given. Non-finite values are a caller
+/// bug too: debug builds panic, release builds write them and [`decode`] rejects
+/// the blob. Panics if a count or the payload does not fit in a `u32` (over
+/// about 250 million entries).
+pub fn encode(entries: &[TransportEntry], opts: &EncodeOptions) -> Vec<u8> {
+    debug_assert!(
+        entries.iter().all(|e| e.rgb.iter().all(|v| v.is_finite())),
+        "column::encode: non-finite value in the entries"
+    );
+    let mut order: Vec<&TransportEntry> = entries.iter().collect();
+    // Stable, so that of two duplicates the first given comes first and stays.
+    order.sort_by_key(|e| (e.block, e.pixel));
+    let before = order.len();
+    order.dedup_by_key(|e| (e.block, e.pixel));
+    debug_assert_eq!(
+        before,
+        order.len(),
+        "column::encode: duplicate (block, pixel) entries"
+    );
+
+    let n = order.len();
+    let values = opts.values;
+    let mut payload = Vec::with_capacity(n * (2 + 3 * values.value_bytes()) + 16);
+
+    // Index section: per column the block delta, the entry count, the pixel deltas.
+    let mut columns: u32 = 0;
+    let mut prev_block = 0u32;
+    let mut i = 0;
+    while i < n {
+        let block = order[i].block;
+        let mut j = i;
+        while j < n && order[j].block == block {
+            j += 1;
+        }
+        put_varint(&mut payload, block - prev_block);
+        put_varint(&mut payload, count_u32(j - i));
+        let mut prev_pixel = 0u32;
+        for e in &order[i..j] {
+            put_varint(&mut payload, e.pixel - prev_pixel);
+            prev_pixel = e.pixel;
+        }
+        prev_block = block;
+        columns += 1;
+        i = j;
+    }
+
+    // Value section: R, G, B of every entry in order, byte-shuffled into planes.
+    let scale = match values {
+        ValueFormat::F16 => {
+            let max_abs = order
+                .iter()
+                .flat_map(|e| e.rgb)
+                .filter(|v| v.is_finite())
+                .fold(0.0f64, |m, v| m.max(f64::from(v).abs()));
+            let e = scale_exponent(max_abs);
+            let factor = 2f64.powi(i32::from(e));
+            let bits: Vec<u16> = order
+                .iter()
+                .flat_map(|e| e.rgb)
+                .map(|v| f16::from_f64(f64::from(v) * factor).to_bits())
+                .collect();
+            for plane in 0..2 {
+                payload.extend(bits.iter().map(|b| (b >> (8 * plane)) as u8));
+            }
+            e
+        }
+        ValueFormat::F32 => {
+            let bits: Vec<u32> = order.iter().flat_map(|e| e.rgb).map(f32::to_bits).collect();
+            for plane in 0..4 {
+                payload.extend(bits.iter().map(|b| (b >> (8 * plane)) as u8));
+            }
+            0
+        }
+    };
+
+    let frame = zstd::bulk::compress(&payload, opts.zstd_level)
+        .expect("zstd compresses an in-memory buffer");
+    let mut out = Vec::with_capacity(HEADER_LEN + frame.len());
+    out.extend_from_slice(&MAGIC);
+    out.push(VERSION);
+    out.push(values.code());
+    out.push(scale as u8);
+    out.extend_from_slice(&count_u32(n).to_le_bytes());
+    out.extend_from_slice(&columns.to_le_bytes());
+    out.extend_from_slice(&count_u32(payload.len()).to_le_bytes());
+    out.extend_from_slice(&frame);
+    out
+}
+
+/// Unpacks a blob, checking everything against `limits`. The entries come back
+/// sorted by `(block, pixel)`. Never panics; allocates at most the declared
+/// payload (itself bounded by `limits.max_entries`) and the output.
+pub fn decode(bytes: &[u8], limits: &DecodeLimits) -> Result<Vec<TransportEntry>, CodecError> {
+    let header = Header::parse(bytes, limits)?;
+    let frame = &bytes[HEADER_LEN..];
+    let info = walk_frame(frame, HEADER_LEN)?;
+    if info.len < frame.len() {
+        return Err(CodecError::TrailingBytes {
+            extra: frame.len() - info.len,
+            frame_end: HEADER_LEN + info.len,
+        });
+    }
+    if let Some(size) = info.content_size {
+        if size != u64::from(header.payload_len) {
+            return Err(CodecError::PayloadLengthMismatch {
+                declared: header.payload_len,
+                frame: size,
+            });
+        }
+    }
+    if u64::from(header.payload_len) > info.max_content {
+        return Err(CodecError::FrameTooSmall {
+            declared: header.payload_len,
+            bound: info.max_content,
+        });
+    }
+
+    // The declared length is within the limits and within what the frame can
+    // regenerate: allocate exactly that, and let zstd write no further.
+    let mut payload: Vec<u8> = Vec::new();
+    payload
+        .try_reserve_exact(header.payload_len as usize)
+        .map_err(|e| CodecError::Decompress(format!("cannot allocate the payload: {e}")))?;
+    let written = zstd::bulk::Decompressor::new()
+        .and_then(|mut d| d.decompress_to_buffer(frame, &mut payload))
+        .map_err(|e| CodecError::Decompress(e.to_string()))?;
+    if written != header.payload_len as usize || payload.len() != written {
+        return Err(CodecError::PayloadLengthMismatch {
+            declared: header.payload_len,
+            frame: written as u64,
+        });
+    }
+    parse_payload(&payload, &header, limits)
+}
+
+/// The header fields, checked against each other and the limits.
+struct Header {
+    values: ValueFormat,
+    scale: i8,
+    entries: u32,
+    columns: u32,
+    payload_len: u32,
+}
+
+impl Header {
+    fn parse(bytes: &[u8], limits: &DecodeLimits) -> Result<Header, CodecError> {
+        if bytes.len() < HEADER_LEN {
+            return Err(CodecError::TruncatedHeader {
+                expected: HEADER_LEN,
+                present: bytes.len(),
+            });
+        }
+        let found = [bytes[0], bytes[1], bytes[2], bytes[3]];
+        if found != MAGIC {
+            return Err(CodecError::BadMagic { found });
+        }
+        if bytes[4] != VERSION {
+            return Err(CodecError::UnsupportedVersion {
+                found: bytes[4],
+                supported: VERSION,
+            });
+        }
+        let values = ValueFormat::from_code(bytes[5])
+            .ok_or(CodecError::UnknownValueFormat { found: bytes[5] })?;
+        let scale = bytes[6] as i8;
+        if values == ValueFormat::F32 && scale != 0 {
+            return Err(CodecError::ScaleInF32Blob { found: scale });
+        }
+        let u32_at = |at: usize| {
+            u32::from_le_bytes([bytes[at], bytes[at + 1], bytes[at + 2], bytes[at + 3]])
+        };
+        let entries = u32_at(7);
+        let columns = u32_at(11);
+        let payload_len = u32_at(15);
+        if u64::from(entries) > limits.max_entries as u64 {
+            return Err(CodecError::CountOverLimit {
+                count: entries,
+                limit: limits.max_entries,
+            });
+        }
+        if columns > entries {
+            return Err(CodecError::TooManyColumns { columns, entries });
+        }
+        // Per column two varints, per entry one varint and three values.
+        let per_entry_values = 3 * values.value_bytes() as u64;
+        let max_len = u64::from(columns) * 2 * MAX_VARINT_LEN
+            + u64::from(entries) * (MAX_VARINT_LEN + per_entry_values);
+        let min_len = u64::from(columns) * 2 + u64::from(entries) * (1 + per_entry_values);
+        if u64::from(payload_len) > max_len {
+            return Err(CodecError::DecompressedSizeOverLimit {
+                declared: payload_len,
+                limit: max_len,
+                entries,
+                columns,
+            });
+        }
+        if u64::from(payload_len) < min_len {
+            return Err(CodecError::DecompressedSizeTooSmall {
+                declared: payload_len,
+                minimum: min_len,
+                entries,
+                columns,
+            });
+        }
+        Ok(Header {
+            values,
+            scale,
+            entries,
+            columns,
+            payload_len,
+        })
+    }
+}
+
+/// Where a zstd frame ends, and what it can decompress to.
+struct FrameInfo {
+    /// Bytes of the frame, header to checksum.
+    len: usize,
+    /// The content size the frame header records, if it does.
+    content_size: Option<u64>,
+    /// An upper bound on the decompressed size from the block headers.
+    max_content: u64,
+}
+
+/// Walks one zstd frame's header and block headers (RFC 8878, section 3.1.1)
+/// without decompressing, so that truncation and trailing bytes are found
+/// exactly and the declared size is checked against what the blocks can hold.
+/// `base` is the frame's offset in the blob, for the messages.
+fn walk_frame(frame: &[u8], base: usize) -> Result<FrameInfo, CodecError> {
+    let need = |end: usize| -> Result<(), CodecError> {
+        if frame.len() < end {
+            Err(CodecError::TruncatedFrame {
+                expected: base + end,
+                present: base + frame.len(),
+            })
+        } else {
+            Ok(())
+        }
+    };
+    let bad = |at: usize, reason: &'static str| CodecError::BadFrame {
+        offset: base + at,
+        reason,
+    };
+    need(4)?;
+    if frame[..4] != ZSTD_MAGIC {
+        return Err(bad(0, "no zstd frame magic (28 b5 2f fd)"));
+    }
+    need(5)?;
+    let fhd = frame[4];
+    if fhd & 0x08 != 0 {
+        return Err(bad(4, "reserved bit of the frame header descriptor set"));
+    }
+    let single_segment = fhd & 0x20 != 0;
+    let checksum = fhd & 0x04 != 0;
+    let did_len = [0usize, 1, 2, 4][usize::from(fhd & 0x03)];
+    let fcs_len = match fhd >> 6 {
+        0 if single_segment => 1,
+        0 => 0,
+        1 => 2,
+        2 => 4,
+        _ => 8,
+    };
+    let mut pos = 5 + usize::from(!single_segment) + did_len;
+    need(pos + fcs_len)?;
+    let content_size = if fcs_len == 0 {
+        None
+    } else {
+        let mut raw = [0u8; 8];
+        raw[..fcs_len].copy_from_slice(&frame[pos..pos + fcs_len]);
+        let v = u64::from_le_bytes(raw);
+        Some(if fcs_len == 2 { v + 256 } else { v })
+    };
+    pos += fcs_len;
+    let mut max_content = 0u64;
+    loop {
+        need(pos + 3)?;
+        let h = u32::from_le_bytes([frame[pos], frame[pos + 1], frame[pos + 2], 0]);
+        let last = h & 1 != 0;
+        let size = u64::from(h >> 3);
+        let stored = match (h >> 1) & 3 {
+            0 => {
+                max_content += size;
+                size
+            }
+            1 => {
+                max_content += size;
+                1
+            }
+            2 => {
+                max_content += ZSTD_BLOCK_MAX;
+                size
+            }
+            _ => return Err(bad(pos, "reserved block type")),
+        };
+        if size > ZSTD_BLOCK_MAX {
+            return Err(bad(pos, "block larger than 128 KiB"));
+        }
+        pos += 3;
+        need(pos + stored as usize)?;
+        pos += stored as usize;
+        if last {
+            break;
+        }
+    }
+    if checksum {
+        need(pos + 4)?;
+        pos += 4;
+    }
+    Ok(FrameInfo {
+        len: pos,
+        content_size,
+        max_content,
+    })
+}
+
+/// Reads the decompressed payload into entries.
+fn parse_payload(
+    payload: &[u8],
+    header: &Header,
+    limits: &DecodeLimits,
+) -> Result<Vec<TransportEntry>, CodecError> {
+    let mut r = Reader {
+        buf: payload,
+        pos: 0,
+    };
+    // At most `max_entries` (checked in the header) and at most a seventh of the
+    // payload, which is there: each entry takes at least 7 bytes of it.
+    let mut out: Vec<TransportEntry> = Vec::new();
+    out.try_reserve_exact(header.entries as usize)
+        .map_err(|e| CodecError::Decompress(format!("cannot allocate the entries: {e}")))?;
+    let mut block = 0u64;
+    let mut total = 0u64;
+    for column in 0..header.columns {
+        let delta = r.varint("a column's block delta")?;
+        let b = block + u64::from(delta);
+        if b >= u64::from(limits.blocks) {
+            return Err(CodecError::BlockOutOfRange {
+                block: b,
+                limit: limits.blocks,
+            });
+        }
+        let b32 = b as u32;
+        if column > 0 && delta == 0 {
+            return Err(CodecError::DuplicateBlock { block: b32 });
+        }
+        block = b;
+        let count = r.varint("a column's entry count")?;
+        if count == 0 {
+            return Err(CodecError::EmptyColumn { block: b32 });
+        }
+        total += u64::from(count);
+        if total > u64::from(header.entries) {
+            return Err(CodecError::ColumnsOverfill {
+                block: b32,
+                declared: header.entries,
+            });
+        }
+        let mut pixel = 0u64;
+        for k in 0..count {
+            let d = r.varint("a pixel delta")?;
+            let p = pixel + u64::from(d);
+            if p >= u64::from(limits.pixels) {
+                return Err(CodecError::PixelOutOfRange {
+                    block: b32,
+                    pixel: p,
+                    limit: limits.pixels,
+                });
+            }
+            if k > 0 && d == 0 {
+                return Err(CodecError::DuplicatePixel {
+                    block: b32,
+                    pixel: p as u32,
+                });
+            }
+            pixel = p;
+            out.push(TransportEntry {
+                block: b32,
+                pixel: p as u32,
+                rgb: [0.0; 3],
+            });
+        }
+    }
+    if total != u64::from(header.entries) {
+        return Err(CodecError::ColumnsUnderfill {
+            found: total,
+            declared: header.entries,
+        });
+    }
+
+    let n3 = 3 * out.len();
+    let vb = header.values.value_bytes();
+    let rest = &payload[r.pos..];
+    if rest.len() < n3 * vb {
+        return Err(CodecError::TruncatedPayload {
+            what: "the values",
+            expected: r.pos + n3 * vb,
+            present: payload.len(),
+        });
+    }
+    if rest.len() > n3 * vb {
+        return Err(CodecError::TrailingPayload {
+            extra: rest.len() - n3 * vb,
+        });
+    }
+    let inverse = 2f64.powi(-i32::from(header.scale));
+    for i in 0..n3 {
+        let value = match header.values {
+            ValueFormat::F16 => {
+                let h = f16::from_bits(u16::from_le_bytes([rest[i], rest[n3 + i]]));
+                if h.is_finite() {
+                    (h.to_f64() * inverse) as f32
+                } else {
+                    f32::NAN
+                }
+            }
+            ValueFormat::F32 => f32::from_bits(u32::from_le_bytes([
+                rest[i],
+                rest[n3 + i],
+                rest[2 * n3 + i],
+                rest[3 * n3 + i],
+            ])),
+        };
+        let entry = &mut out[i / 3];
+        if !value.is_finite() {
+            return Err(CodecError::NonFinite {
+                block: entry.block,
+                pixel: entry.pixel,
+                channel: i % 3,
+                scale: header.scale,
+            });
+        }
+        entry.rgb[i % 3] = value;
+    }
+    Ok(out)
+}
+
+/// A cursor over the decompressed payload.
+struct Reader<'a> {
+    buf: &'a [u8],
+    pos: usize,
+}
+
+impl Reader<'_> {
+    /// An unsigned LEB128 varint of at most 5 bytes and a value below 2^32.
+    fn varint(&mut self, what: &'static str) -> Result<u32, CodecError> {
+        let start = self.pos;
+        let mut value = 0u64;
+        for i in 0..MAX_VARINT_LEN as usize {
+            let Some(&byte) = self.buf.get(self.pos) else {
+                return Err(CodecError::TruncatedPayload {
+                    what,
+                    expected: self.pos + 1,
+                    present: self.buf.len(),
+                });
+            };
+            self.pos += 1;
+            value |= u64::from(byte & 0x7f) << (7 * i);
+            if byte & 0x80 == 0 {
+                return u32::try_from(value)
+                    .map_err(|_| CodecError::VarintOverflow { offset: start });
+            }
+        }
+        Err(CodecError::VarintOverflow { offset: start })
+    }
+}
+
+fn put_varint(out: &mut Vec<u8>, mut v: u32) {
+    while v >= 0x80 {
+        out.push((v as u8) | 0x80);
+        v >>= 7;
+    }
+    out.push(v as u8);
+}
+
+fn count_u32(n: usize) -> u32 {
+    u32::try_from(n).expect("column::encode: a count or the payload exceeds u32")
+}
+
+/// The largest `e` (within `i8`) with `max_abs * 2^e <= 32768`; 0 when there is
+/// no non-zero finite value.
+fn scale_exponent(max_abs: f64) -> i8 {
+    if !max_abs.is_finite() || max_abs <= 0.0 {
+        return 0;
+    }
+    let mut e = ((F16_TARGET / max_abs).log2().floor() as i32).clamp(-128, 127);
+    // log2 may be off by one ulp at exact powers of two: settle it exactly.
+    while e > -128 && max_abs * 2f64.powi(e) > F16_TARGET {
+        e -= 1;
+    }
+    while e < 127 && max_abs * 2f64.powi(e + 1) <= F16_TARGET {
+        e += 1;
+    }
+    e as i8
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::acquisition::Rgb;
+
+    /// The value of `rgb` as [`encode`] with f16 and scale `e` would store it.
+    fn f16_round_trip(rgb: Rgb, e: i8) -> Rgb {
+        let f = 2f64.powi(i32::from(e));
+        rgb.map(|v| (f16::from_f64(f64::from(v) * f).to_f64() / f) as f32)
+    }
+
+    const F16: EncodeOptions = EncodeOptions {
+        values: ValueFormat::F16,
+        zstd_level: 1,
+    };
+    const F32: EncodeOptions = EncodeOptions {
+        values: ValueFormat::F32,
+        zstd_level: 1,
+    };
+
+    fn limits(blocks: u32, pixels: u32) -> DecodeLimits {
+        DecodeLimits {
+            blocks,
+            pixels,
+            max_entries: 1 << 20,
+        }
+    }
+
+    fn entry(block: u32, pixel: u32, rgb: Rgb) -> TransportEntry {
+        TransportEntry { block, pixel, rgb }
+    }
+
+    /// A seeded xorshift, so the tests need no RNG crate.
+    struct Rng(u64);
+    impl Rng {
+        fn next(&mut self) -> u64 {
+            self.0 ^= self.0 << 13;
+            self.0 ^= self.0 >> 7;
+            self.0 ^= self.0 << 17;
+            self.0
+        }
+        fn unit(&mut self) -> f32 {
+            (self.next() >> 40) as f32 / (1u64 << 24) as f32
+        }
+    }
+
+    fn sorted(mut v: Vec<TransportEntry>) -> Vec<TransportEntry> {
+        v.sort_by_key(|e| (e.block, e.pixel));
+        v
+    }
+
+    /// A coarse level as a 640 x 480 camera sees it (like levels 1 and 2 of the
+    /// simulated demo rig, hundreds of entries per column): each lit block
+    /// lands on a patch of camera rows, so its pixels come in runs of
+    /// consecutive ids, with smooth shading, a per-block albedo and 1 % noise.
+    fn realistic(target: usize) -> Vec<TransportEntry> {
+        realistic_noise(target, 0.01)
+    }
+
+    fn realistic_noise(target: usize, noise: f32) -> Vec<TransportEntry> {
+        let mut rng = Rng(0x5eed_1234_abcd_ef01);
+        let mut out = Vec::new();
+        let (width, height) = (640u32, 480u32);
+        let mut block = 0u32;
+        while out.len() < target {
+            block += 1 + (rng.next() % 3) as u32;
+            let w = 16 + (rng.next() % 16) as u32;
+            let h = 10 + (rng.next() % 10) as u32;
+            let x0 = (rng.next() % u64::from(width - w)) as u32;
+            let y0 = (rng.next() % u64::from(height - h)) as u32;
+            let albedo = [0.2 + rng.unit(), 0.2 + rng.unit(), 0.2 + rng.unit()];
+            let peak = 0.002 + 0.05 * rng.unit();
+            let tilt = rng.unit() - 0.5;
+            for y in y0..y0 + h {
+                for x in x0..x0 + w {
+                    let u = (x - x0) as f32 / w as f32 - 0.5;
+                    let v = (y - y0) as f32 / h as f32 - 0.5;
+                    let shade = peak
+                        * (1.0 + tilt * u)
+                        * (std::f32::consts::PI * u).cos().max(0.05)
+                        * (std::f32::consts::PI * v).cos().max(0.05);
+                    let rgb = albedo.map(|a| a * shade * (1.0 + noise * (rng.unit() - 0.5) * 2.0));
+                    out.push(entry(block, y * width + x, rgb));
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn f32_round_trip_is_exact() {
+        let mut rng = Rng(7);
+        let entries: Vec<_> = (0..2000)
+            .map(|i| {
+                let rgb = [
+                    rng.unit() * 1e3,
+                    -rng.unit() * 1e-7,
+                    f32::MIN_POSITIVE / 3.0,
+                ];
+                entry(i / 40 * 3, (i % 40) * 7 + (i / 40), rgb)
+            })
+            .collect();
+        let blob = encode(&entries, &F32);
+        let back = decode(&blob, &limits(1000, 1000)).unwrap();
+        assert_eq!(back.len(), entries.len());
+        for (a, b) in back.iter().zip(sorted(entries.clone()).iter()) {
+            assert_eq!((a.block, a.pixel), (b.block, b.pixel));
+            for c in 0..3 {
+                assert_eq!(a.rgb[c].to_bits(), b.rgb[c].to_bits());
+            }
+        }
+    }
+
+    #[test]
+    fn f16_round_trip_high_dynamic_range() {
+        // 1e-6 .. 1e3 in one blob, log-spaced, with zeros among them.
+        let n = 3000;
+        let entries: Vec<_> = (0..n)
+            .map(|i| {
+                let v = |k: usize| {
+                    let t = ((i * 3 + k) % n) as f64 / (n - 1) as f64;
+                    10f64.powf(-6.0 + 9.0 * t) as f32
+                };
+                let rgb = if i % 17 == 0 {
+                    [0.0, v(1), 0.0]
+                } else {
+                    [v(0), v(1), v(2)]
+                };
+                entry(i as u32 / 100, i as u32 % 100, rgb)
+            })
+            .collect();
+        let max = entries.iter().flat_map(|e| e.rgb).fold(0.0f32, f32::max);
+        let min = entries
+            .iter()
+            .flat_map(|e| e.rgb)
+            .filter(|&v| v > 0.0)
+            .fold(f32::MAX, f32::min);
+        assert!(max >= 999.0 && min <= 1.01e-6, "range {min} .. {max}");
+        let blob = encode(&entries, &F16);
+        let back = decode(&blob, &limits(30, 100)).unwrap();
+        assert_eq!(back.len(), n);
+        let mut worst = 0.0f64;
+        for (a, b) in back.iter().zip(entries.iter()) {
+            assert_eq!((a.block, a.pixel), (b.block, b.pixel));
+            for c in 0..3 {
+                if b.rgb[c] == 0.0 {
+                    assert_eq!(a.rgb[c], 0.0);
+                    continue;
+                }
+                let rel = ((f64::from(a.rgb[c]) - f64::from(b.rgb[c])) / f64::from(b.rgb[c])).abs();
+                worst = worst.max(rel);
+                assert!(rel <= 1e-3, "{} -> {} (relative {rel})", b.rgb[c], a.rgb[c]);
+            }
+        }
+        println!("f16 worst relative error over 1e-6..1e3: {worst:.2e}");
+        // Negative values keep their sign.
+        let neg = [entry(0, 0, [-2.5, 1.0, -1e-3])];
+        let back = decode(&encode(&neg, &F16), &limits(1, 1)).unwrap();
+        assert_eq!(back[0].rgb, f16_round_trip(neg[0].rgb, scale_exponent(2.5)));
+        assert!(back[0].rgb[0] < 0.0 && back[0].rgb[2] < 0.0);
+    }
+
+    #[test]
+    fn scale_exponent_maps_the_largest_to_at_most_32768() {
+        for &m in &[
+            1e-30f64, 1e-6, 0.3, 1.0, 2.0, 1000.0, 32768.0, 32769.0, 1e30,
+        ] {
+            let e = scale_exponent(m);
+            let scaled = m * 2f64.powi(i32::from(e));
+            assert!(
+                scaled <= 32768.0 && scaled > 16384.0,
+                "{m}: e = {e}, {scaled}"
+            );
+        }
+        assert_eq!(scale_exponent(1.0), 15);
+        assert_eq!(scale_exponent(1000.0), 5);
+        assert_eq!(scale_exponent(0.0), 0);
+        // Beyond i8 the exponent saturates.
+        assert_eq!(scale_exponent(1e-44), 127);
+    }
+
+    #[test]
+    fn empty_round_trip() {
+        for opts in [F16, F32] {
+            let blob = encode(&[], &opts);
+            assert_eq!(&blob[..4], b"DPTC");
+            assert_eq!(&blob[7..19], &[0u8; 12]);
+            assert_eq!(decode(&blob, &limits(0, 0)).unwrap(), vec![]);
+        }
+    }
+
+    #[test]
+    fn unsorted_input_comes_back_sorted() {
+        let mut rng = Rng(99);
+        let mut entries: Vec<_> = (0..500u32)
+            .map(|i| entry(i % 23 * 5, i / 23 * 3 + i % 2, [i as f32, 1.0, 2.0]))
+            .collect();
+        for i in (1..entries.len()).rev() {
+            entries.swap(i, rng.next() as usize % (i + 1));
+        }
+        let back = decode(&encode(&entries, &F32), &limits(200, 200)).unwrap();
+        assert!(back
+            .windows(2)
+            .all(|w| (w[0].block, w[0].pixel) < (w[1].block, w[1].pixel)));
+        assert_eq!(back, sorted(entries));
+    }
+
+    #[cfg(not(debug_assertions))]
+    #[test]
+    fn release_encode_keeps_the_first_of_duplicates() {
+        let entries = [
+            entry(1, 5, [1.0, 1.0, 1.0]),
+            entry(0, 2, [3.0, 3.0, 3.0]),
+            entry(1, 5, [2.0, 2.0, 2.0]),
+        ];
+        let back = decode(&encode(&entries, &F32), &limits(2, 6)).unwrap();
+        assert_eq!(back, vec![entries[1], entries[0]]);
+    }
+
+    #[test]
+    fn realistic_blob_is_small() {
+        let entries = realistic(20_000);
+        assert!(entries.len() >= 20_000);
+        let mut report = Vec::new();
+        for (name, values, level) in [
+            ("f16 level 1", ValueFormat::F16, 1),
+            ("f16 level 3", ValueFormat::F16, 3),
+            ("f32 level 1", ValueFormat::F32, 1),
+        ] {
+            let opts = EncodeOptions {
+                values,
+                zstd_level: level,
+            };
+            let blob = encode(&entries, &opts);
+            let per = blob.len() as f64 / entries.len() as f64;
+            report.push((name, per));
+            println!(
+                "{name}: {} entries, {} bytes, {per:.3} bytes/entry",
+                entries.len(),
+                blob.len()
+            );
+            let back = decode(&blob, &limits(64 * 48, 640 * 480)).unwrap();
+            assert_eq!(back.len(), entries.len());
+        }
+        assert!(
+            report[0].1 < 4.5,
+            "f16 level 1: {:.3} bytes/entry",
+            report[0].1
+        );
+    }
+
+    fn small_blob(opts: &EncodeOptions) -> (Vec<TransportEntry>, Vec<u8>) {
+        let entries = sorted(realistic(300));
+        (entries.clone(), encode(&entries, opts))
+    }
+
+    #[test]
+    fn every_truncation_is_an_error() {
+        let blobs = [
+            small_blob(&F16),
+            small_blob(&F32),
+            (vec![], encode(&[], &F16)),
+            (vec![], encode(&[], &F32)),
+        ];
+        for (entries, blob) in blobs {
+            let lim = limits(64 * 48, 640 * 480);
+            assert_eq!(decode(&blob, &lim).unwrap().len(), entries.len());
+            for len in 0..blob.len() {
+                let err = decode(&blob[..len], &lim).unwrap_err();
+                if len < HEADER_LEN {
+                    assert_eq!(
+                        err,
+                        CodecError::TruncatedHeader {
+                            expected: HEADER_LEN,
+                            present: len
+                        }
+                    );
+                } else {
+                    assert!(
+                        matches!(err, CodecError::TruncatedFrame { present, .. } if present == len),
+                        "prefix {len}: {err}"
+                    );
+                }
+            }
+            // And one byte too many.
+            let mut long = blob.clone();
+            long.push(0);
+            assert_eq!(
+                decode(&long, &lim).unwrap_err(),
+                CodecError::TrailingBytes {
+                    extra: 1,
+                    frame_end: blob.len()
+                }
+            );
+        }
+    }
+
+    fn with(blob: &[u8], at: usize, bytes: &[u8]) -> Vec<u8> {
+        let mut b = blob.to_vec();
+        b[at..at + bytes.len()].copy_from_slice(bytes);
+        b
+    }
+
+    fn u32_at(blob: &[u8], at: usize) -> u32 {
+        u32::from_le_bytes(blob[at..at + 4].try_into().unwrap())
+    }
+
+    #[test]
+    fn header_fields_give_specific_errors() {
+        let (_, blob) = small_blob(&F16);
+        let (_, blob32) = small_blob(&F32);
+        let lim = limits(64 * 48, 640 * 480);
+        let entries = u32_at(&blob, 7);
+        let columns = u32_at(&blob, 11);
+        let len = u32_at(&blob, 15);
+        let err = |b: Vec<u8>| decode(&b, &lim).unwrap_err();
+
+        assert_eq!(
+            err(with(&blob, 0, b"DPTX")),
+            CodecError::BadMagic { found: *b"DPTX" }
+        );
+        assert_eq!(
+            err(with(&blob, 4, &[2])),
+            CodecError::UnsupportedVersion {
+                found: 2,
+                supported: 1
+            }
+        );
+        assert_eq!(
+            err(with(&blob, 5, &[7])),
+            CodecError::UnknownValueFormat { found: 7 }
+        );
+        assert_eq!(
+            err(with(&blob32, 6, &[3])),
+            CodecError::ScaleInF32Blob { found: 3 }
+        );
+        // A different scale is not detectable, but changes every value by 2^k.
+        let scale = blob[6] as i8;
+        let shifted = decode(&with(&blob, 6, &[(scale - 1) as u8]), &lim).unwrap();
+        let good = decode(&blob, &lim).unwrap();
+        assert_eq!(shifted[0].rgb[0], good[0].rgb[0] * 2.0);
+        // Entry count.
+        let small = DecodeLimits {
+            max_entries: entries as usize - 1,
+            ..lim
+        };
+        assert_eq!(
+            decode(&blob, &small).unwrap_err(),
+            CodecError::CountOverLimit {
+                count: entries,
+                limit: entries as usize - 1
+            }
+        );
+        assert!(matches!(
+            err(with(&blob, 7, &(entries + 1).to_le_bytes())),
+            CodecError::ColumnsUnderfill { found, declared } if found == u64::from(entries) && declared == entries + 1
+        ));
+        assert!(matches!(
+            err(with(&blob, 7, &(entries - 1).to_le_bytes())),
+            CodecError::ColumnsOverfill { declared, .. } if declared == entries - 1
+        ));
+        assert_eq!(
+            err(with(&blob, 11, &(entries + 1).to_le_bytes())),
+            CodecError::TooManyColumns {
+                columns: entries + 1,
+                entries
+            }
+        );
+        // One column fewer: the columns no longer hold every entry.
+        assert!(matches!(
+            err(with(&blob, 11, &(columns - 1).to_le_bytes())),
+            CodecError::ColumnsUnderfill { found, declared } if found < u64::from(entries) && declared == entries
+        ));
+        // Declared length.
+        assert_eq!(
+            err(with(&blob, 15, &(len + 1).to_le_bytes())),
+            CodecError::PayloadLengthMismatch {
+                declared: len + 1,
+                frame: u64::from(len)
+            }
+        );
+        assert!(matches!(
+            err(with(&blob, 15, &1u32.to_le_bytes())),
+            CodecError::DecompressedSizeTooSmall { declared: 1, .. }
+        ));
+        // Messages say what is wrong.
+        let msg = err(with(&blob, 15, &(len + 1).to_le_bytes())).to_string();
+        assert!(
+            msg.contains(&format!("{}", len + 1)) && msg.contains(&format!("{len}")),
+            "{msg}"
+        );
+        assert_eq!(
+            err(blob[..10].to_vec()).to_string(),
+            "truncated header: a column blob starts with a 19-byte header, 10 bytes present"
+        );
+    }
+
+    #[test]
+    fn huge_declared_length_is_rejected_before_allocating() {
+        let (_, blob) = small_blob(&F16);
+        let lim = limits(64 * 48, 640 * 480);
+        // Within the limits, the declared length must fit the counts.
+        let e = decode(&with(&blob, 15, &u32::MAX.to_le_bytes()), &lim).unwrap_err();
+        assert!(
+            matches!(
+                e,
+                CodecError::DecompressedSizeOverLimit {
+                    declared: u32::MAX,
+                    ..
+                }
+            ),
+            "{e}"
+        );
+        // Even with no limit at all, a tiny frame cannot claim gigabytes: the
+        // header counts and length agree with each other, the frame's recorded
+        // size (or its block headers) give it away.
+        let unlimited = DecodeLimits {
+            blocks: u32::MAX,
+            pixels: u32::MAX,
+            max_entries: usize::MAX,
+        };
+        let mut hostile = with(&blob, 7, &400_000_000u32.to_le_bytes());
+        hostile = with(&hostile, 11, &1u32.to_le_bytes());
+        hostile = with(&hostile, 15, &4_000_000_000u32.to_le_bytes());
+        assert!(matches!(
+            decode(&hostile, &unlimited).unwrap_err(),
+            CodecError::PayloadLengthMismatch {
+                declared: 4_000_000_000,
+                ..
+            }
+        ));
+        // The same with a frame that does not record its size.
+        let payload = zstd::bulk::decompress(&blob[HEADER_LEN..], 1 << 20).unwrap();
+        let mut c = zstd::bulk::Compressor::new(1).unwrap();
+        c.set_parameter(zstd::zstd_safe::CParameter::ContentSizeFlag(false))
+            .unwrap();
+        let frame = c.compress(&payload).unwrap();
+        let mut sizeless = blob[..HEADER_LEN].to_vec();
+        sizeless.extend_from_slice(&frame);
+        // Such a frame is valid ...
+        assert_eq!(
+            decode(&sizeless, &lim).unwrap(),
+            decode(&blob, &lim).unwrap()
+        );
+        sizeless = with(&sizeless, 7, &400_000_000u32.to_le_bytes());
+        sizeless = with(&sizeless, 11, &1u32.to_le_bytes());
+        sizeless = with(&sizeless, 15, &4_000_000_000u32.to_le_bytes());
+        // ... but its blocks cannot regenerate 4 GB.
+        assert!(matches!(
+            decode(&sizeless, &unlimited).unwrap_err(),
+            CodecError::FrameTooSmall {
+                declared: 4_000_000_000,
+                ..
+            }
+        ));
+    }
+
+    /// Other encoders may write frames without a content size, or with a
+    /// checksum: both decode, and a checksummed frame's truncations are errors.
+    #[test]
+    fn frames_from_other_encoders_decode() {
+        let (_, blob) = small_blob(&F16);
+        let lim = limits(64 * 48, 640 * 480);
+        let want = decode(&blob, &lim).unwrap();
+        let payload = zstd::bulk::decompress(&blob[HEADER_LEN..], 1 << 20).unwrap();
+        for (size, checksum) in [(false, false), (true, true), (false, true)] {
+            let mut c = zstd::bulk::Compressor::new(5).unwrap();
+            c.set_parameter(zstd::zstd_safe::CParameter::ContentSizeFlag(size))
+                .unwrap();
+            c.set_parameter(zstd::zstd_safe::CParameter::ChecksumFlag(checksum))
+                .unwrap();
+            let mut b = blob[..HEADER_LEN].to_vec();
+            b.extend_from_slice(&c.compress(&payload).unwrap());
+            assert_ne!(b, blob);
+            assert!(decode(&b, &lim).unwrap() == want);
+            for len in HEADER_LEN..b.len() {
+                assert!(matches!(
+                    decode(&b[..len], &lim),
+                    Err(CodecError::TruncatedFrame { .. })
+                ));
+            }
+        }
+    }
+
+    #[test]
+    fn ids_over_the_limits_are_rejected() {
+        let entries = [
+            entry(3, 10, [1.0, 2.0, 3.0]),
+            entry(3, 11, [1.0, 2.0, 3.0]),
+            entry(9, 4, [1.0, 2.0, 3.0]),
+        ];
+        let blob = encode(&entries, &F16);
+        assert_eq!(decode(&blob, &limits(10, 12)).unwrap().len(), 3);
+        assert_eq!(
+            decode(&blob, &limits(9, 12)).unwrap_err(),
+            CodecError::BlockOutOfRange { block: 9, limit: 9 }
+        );
+        assert_eq!(
+            decode(&blob, &limits(10, 11)).unwrap_err(),
+            CodecError::PixelOutOfRange {
+                block: 3,
+                pixel: 11,
+                limit: 11
+            }
+        );
+        let msg = decode(&blob, &limits(9, 12)).unwrap_err().to_string();
+        assert_eq!(msg, "block id 9 out of range: block ids must be < 9");
+    }
+
+    /// Builds a blob around a hand-written payload.
+    fn raw_blob(
+        values: ValueFormat,
+        scale: i8,
+        entries: u32,
+        columns: u32,
+        payload: &[u8],
+    ) -> Vec<u8> {
+        let mut b = MAGIC.to_vec();
+        b.extend_from_slice(&[VERSION, values.code(), scale as u8]);
+        b.extend_from_slice(&entries.to_le_bytes());
+        b.extend_from_slice(&columns.to_le_bytes());
+        b.extend_from_slice(&(payload.len() as u32).to_le_bytes());
+        b.extend_from_slice(&zstd::bulk::compress(payload, 1).unwrap());
+        b
+    }
+
+    #[test]
+    fn hostile_payloads_are_rejected() {
+        let lim = limits(100, 100);
+        let f32_one = |n: usize| -> Vec<u8> {
+            // n f32 values of 1.0, byte-shuffled.
+            let mut v = Vec::new();
+            for plane in 0..4 {
+                v.extend(std::iter::repeat_n(
+                    (1.0f32.to_bits() >> (8 * plane)) as u8,
+                    n,
+                ));
+            }
+            v
+        };
+        let mut p = vec![5, 2, 3, 0];
+        p.extend(f32_one(6));
+        assert_eq!(
+            decode(&raw_blob(ValueFormat::F32, 0, 2, 1, &p), &lim).unwrap_err(),
+            CodecError::DuplicatePixel { block: 5, pixel: 3 }
+        );
+        let mut p = vec![5, 1, 3, 0, 1, 4];
+        p.extend(f32_one(6));
+        assert_eq!(
+            decode(&raw_blob(ValueFormat::F32, 0, 2, 2, &p), &lim).unwrap_err(),
+            CodecError::DuplicateBlock { block: 5 }
+        );
+        let mut p = vec![5, 0, 1, 2, 4, 5];
+        p.extend(f32_one(6));
+        assert_eq!(
+            decode(&raw_blob(ValueFormat::F32, 0, 2, 2, &p), &lim).unwrap_err(),
+            CodecError::EmptyColumn { block: 5 }
+        );
+        // A 6-byte varint, and a 5-byte one of 2^32.
+        let mut p = vec![0x80, 0x80, 0x80, 0x80, 0x80, 0x00, 1];
+        p.extend(f32_one(3));
+        assert_eq!(
+            decode(&raw_blob(ValueFormat::F32, 0, 1, 1, &p), &lim).unwrap_err(),
+            CodecError::VarintOverflow { offset: 0 }
+        );
+        let mut p = vec![0, 1, 0x80, 0x80, 0x80, 0x80, 0x10];
+        p.extend(f32_one(3));
+        assert_eq!(
+            decode(&raw_blob(ValueFormat::F32, 0, 1, 1, &p), &lim).unwrap_err(),
+            CodecError::VarintOverflow { offset: 2 }
+        );
+        // Deltas that overflow u32 when added up are out of range, not wrapped.
+        let unlimited = DecodeLimits {
+            blocks: u32::MAX,
+            pixels: u32::MAX,
+            max_entries: 10,
+        };
+        let mut p = vec![
+            0, 2, 0xfe, 0xff, 0xff, 0xff, 0x0f, 0xff, 0xff, 0xff, 0xff, 0x0f,
+        ];
+        p.extend(f32_one(6));
+        assert_eq!(
+            decode(&raw_blob(ValueFormat::F32, 0, 2, 1, &p), &unlimited).unwrap_err(),
+            CodecError::PixelOutOfRange {
+                block: 0,
+                pixel: u64::from(u32::MAX - 1) + u64::from(u32::MAX),
+                limit: u32::MAX
+            }
+        );
+        // Non-finite values, f32 and f16.
+        let mut p = vec![7, 1, 9];
+        for plane in 0..4 {
+            for v in [1.0f32, f32::INFINITY, 1.0] {
+                p.push((v.to_bits() >> (8 * plane)) as u8);
+            }
+        }
+        assert_eq!(
+            decode(&raw_blob(ValueFormat::F32, 0, 1, 1, &p), &lim).unwrap_err(),
+            CodecError::NonFinite {
+                block: 7,
+                pixel: 9,
+                channel: 1,
+                scale: 0
+            }
+        );
+        let nan = f16::NAN.to_bits();
+        let p = vec![7, 1, 9, 0, 0, nan as u8, 0, 0, (nan >> 8) as u8];
+        assert_eq!(
+            decode(&raw_blob(ValueFormat::F16, 0, 1, 1, &p), &lim).unwrap_err(),
+            CodecError::NonFinite {
+                block: 7,
+                pixel: 9,
+                channel: 2,
+                scale: 0
+            }
+        );
+        // f16 65504 unscaled by 2^128 overflows f32.
+        let max = f16::MAX.to_bits();
+        let p = vec![7, 1, 9, max as u8, 0, 0, (max >> 8) as u8, 0, 0];
+        assert!(matches!(
+            decode(&raw_blob(ValueFormat::F16, -128, 1, 1, &p), &lim).unwrap_err(),
+            CodecError::NonFinite {
+                channel: 0,
+                scale: -128,
+                ..
+            }
+        ));
+        // Values missing, and values over.
+        let mut p = vec![7, 1, 9, 0, 0];
+        p.extend(f32_one(3));
+        assert!(matches!(
+            decode(&raw_blob(ValueFormat::F32, 0, 1, 1, &p), &lim).unwrap_err(),
+            CodecError::TrailingPayload { extra: 2 }
+        ));
+        let p = [7, 1, 9, 0, 0, 0, 0, 0];
+        assert_eq!(
+            decode(&raw_blob(ValueFormat::F16, 0, 1, 1, &p), &lim).unwrap_err(),
+            CodecError::DecompressedSizeTooSmall {
+                declared: 8,
+                minimum: 9,
+                entries: 1,
+                columns: 1
+            }
+        );
+        // Garbage where the frame should be.
+        let mut b = raw_blob(ValueFormat::F16, 0, 0, 0, &[]);
+        b[HEADER_LEN] ^= 0xff;
+        assert!(matches!(
+            decode(&b, &lim).unwrap_err(),
+            CodecError::BadFrame {
+                offset: HEADER_LEN,
+                ..
+            }
+        ));
+    }
+
+    #[test]
+    fn random_corruption_never_panics() {
+        let mut rng = Rng(0xdead_beef);
+        let lim = limits(64 * 48, 640 * 480);
+        for opts in [F16, F32] {
+            let (entries, blob) = small_blob(&opts);
+            let mut errors = 0;
+            for round in 0..20_000 {
+                let mut b = blob.clone();
+                let flips = 1 + rng.next() as usize % 4;
+                for _ in 0..flips {
+                    let at = if round % 2 == 0 {
+                        rng.next() as usize % HEADER_LEN
+                    } else {
+                        rng.next() as usize % b.len()
+                    };
+                    b[at] ^= 1 << (rng.next() % 8);
+                }
+                match decode(&b, &lim) {
+                    Ok(back) => {
+                        // What decodes is valid: sorted, in range, finite.
+                        assert!(back.len() <= lim.max_entries);
+                        assert!(back
+                            .windows(2)
+                            .all(|w| (w[0].block, w[0].pixel) < (w[1].block, w[1].pixel)));
+                        assert!(back.iter().all(|e| e.block < lim.blocks
+                            && e.pixel < lim.pixels
+                            && e.rgb.iter().all(|v| v.is_finite())));
+                    }
+                    Err(_) => errors += 1,
+                }
+            }
+            println!("{errors} of 20000 random corruptions rejected");
+            assert!(errors > 5_000, "{errors} of 20000 corruptions rejected");
+            assert_eq!(decode(&blob, &lim).unwrap().len(), entries.len());
+            // Random bytes after a valid header.
+            for _ in 0..2000 {
+                let mut b = blob[..HEADER_LEN].to_vec();
+                let n = rng.next() as usize % 64;
+                b.extend((0..n).map(|_| rng.next() as u8));
+                assert!(decode(&b, &lim).is_err());
+            }
+        }
+    }
+
+    /// The worked example of `docs/column-encoding.md`.
+    #[test]
+    fn documented_example() {
+        let entries = [
+            entry(7, 4, [0.0, 0.0, 4.0]),
+            entry(3, 11, [2.0, 1.0, 0.5]),
+            entry(3, 10, [1.0, 0.5, 0.25]),
+        ];
+        let blob = encode(&entries, &F16);
+        let hex = |b: &[u8]| {
+            b.iter()
+                .map(|x| format!("{x:02x}"))
+                .collect::<Vec<_>>()
+                .join(" ")
+        };
+        let payload = zstd::bulk::decompress(&blob[HEADER_LEN..], 1024).unwrap();
+        println!("header  {}", hex(&blob[..HEADER_LEN]));
+        println!("payload {}", hex(&payload));
+        assert_eq!(
+            hex(&blob[..HEADER_LEN]),
+            "44 50 54 43 01 00 0d 03 00 00 00 02 00 00 00 19 00 00 00"
+        );
+        assert_eq!(
+            hex(&payload),
+            "03 02 0a 01 04 01 04 \
+             00 00 00 00 00 00 00 00 00 \
+             70 6c 68 74 70 6c 00 00 78"
+        );
+        assert_eq!(
+            decode(&blob, &limits(8, 12)).unwrap(),
+            sorted(entries.to_vec())
+        );
+    }
+}

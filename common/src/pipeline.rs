@@ -1,0 +1,196 @@
+//! What happens to one camera's (or sub-view's) frames, in the same order on a
+//! node agent and in the in-process capture: floodlit and dark calibration
+//! brackets, the dark reference and noise floor, the HDR merge of every level
+//! frame, and the pixel tracker that turns merged images into T entries.
+//!
+//! Sans-IO: frames go in, T entries and level summaries come out. Never reads a
+//! clock, never blocks, never talks to a camera.
+
+use crate::acquisition::{LevelOutput, LevelPlan, PixelTracker, Rgb};
+use crate::capture::{CaptureSettings, ResponseMode};
+use crate::geometry::ProjectorSize;
+use crate::hdr::{merge, recover_response, DarkReference, MergeParams, RawFrame, SensorResponse};
+
+/// Figures of a camera's calibration.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Calibration {
+    /// Temporal noise of one dark sample, DN.
+    pub dark_noise_dn: f32,
+    /// The HDR noise floor, radiometric units.
+    pub noise_floor: f32,
+    /// The merged floodlit image.
+    pub flood: Vec<Rgb>,
+    /// The tracker's output for the floodlit frame (the root level).
+    pub output: LevelOutput,
+}
+
+/// One camera's frame pipeline.
+pub struct CameraPipeline {
+    settings: CaptureSettings,
+    projector: ProjectorSize,
+    pixels: usize,
+    response: SensorResponse,
+    flood_raw: Vec<RawFrame>,
+    darks: Vec<Vec<RawFrame>>,
+    dark: Option<DarkReference>,
+    params: MergeParams,
+    tracker: Option<Box<dyn PixelTracker>>,
+}
+
+impl CameraPipeline {
+    /// A pipeline for a camera of `pixels` pixels whose nominal response is `response`.
+    pub fn new(
+        settings: &CaptureSettings,
+        projector: ProjectorSize,
+        pixels: usize,
+        response: SensorResponse,
+    ) -> Self {
+        CameraPipeline {
+            settings: settings.clone(),
+            projector,
+            pixels,
+            response,
+            flood_raw: Vec::new(),
+            darks: Vec::new(),
+            dark: None,
+            params: MergeParams {
+                floor_dn: 0.0,
+                headroom_dn: settings.headroom_dn,
+            },
+            tracker: None,
+        }
+    }
+
+    pub fn pixels(&self) -> usize {
+        self.pixels
+    }
+
+    /// Adds floodlit exposures (kept sorted by exposure time). Returns whether the
+    /// shortest floodlit exposure so far saturates somewhere, in which case the
+    /// capture adds a shorter one.
+    pub fn add_flood(&mut self, frames: Vec<RawFrame>) -> bool {
+        self.flood_raw.extend(frames);
+        self.flood_raw.sort_by_key(|f| f.exposure_us);
+        let top = self
+            .response
+            .max_dn
+            .saturating_sub(self.settings.headroom_dn as u16);
+        self.flood_raw[0]
+            .data
+            .iter()
+            .any(|v| v.iter().any(|&z| z >= top))
+    }
+
+    /// The exposures the floodlit frame was taken at; the dark frames repeat them.
+    pub fn flood_exposures(&self) -> Vec<u32> {
+        self.flood_raw.iter().map(|f| f.exposure_us).collect()
+    }
+
+    /// Adds one dark bracket (taken at [`Self::flood_exposures`]).
+    pub fn add_dark(&mut self, frames: Vec<RawFrame>) {
+        self.darks.push(frames);
+    }
+
+    /// Builds the dark reference, merges the floodlit bracket and calibrates the tracker.
+    pub fn calibrate(&mut self) -> Result<Calibration, String> {
+        if self.flood_raw.is_empty() || self.darks.is_empty() {
+            return Err(format!(
+                "calibration needs floodlit and dark frames ({} floodlit, {} dark brackets)",
+                self.flood_raw.len(),
+                self.darks.len()
+            ));
+        }
+        let exposures = self.flood_exposures();
+        for (r, d) in self.darks.iter().enumerate() {
+            let e: Vec<u32> = d.iter().map(|f| f.exposure_us).collect();
+            if e != exposures {
+                return Err(format!(
+                    "dark bracket {r} has exposures {e:?}, the floodlit frame {exposures:?}"
+                ));
+            }
+        }
+        if let Some(f) = self
+            .flood_raw
+            .iter()
+            .chain(self.darks.iter().flatten())
+            .find(|f| f.data.len() != self.pixels)
+        {
+            return Err(format!(
+                "a calibration frame has {} pixels, the camera {}",
+                f.data.len(),
+                self.pixels
+            ));
+        }
+        if self.settings.response == ResponseMode::Recover {
+            // The black level: the median dark value at the shortest exposure.
+            let mut d: Vec<u16> = self.darks[0][0].data.iter().map(|v| v[1]).collect();
+            d.sort_unstable();
+            let black = d[d.len() / 2] as f32;
+            self.response.linearise =
+                recover_response(&self.flood_raw, self.response.max_dn, black, 150, 20.0);
+        }
+        let dark = DarkReference::from_frames(&self.darks, &self.response);
+        self.params.floor_dn = self.settings.noise_sigmas * dark.noise_dn.max(0.29);
+        let noise_floor = dark.noise_floor(
+            self.settings.noise_sigmas,
+            self.settings.bracket.gain,
+            &self.response,
+        );
+        let dark_noise_dn = dark.noise_dn;
+        self.dark = Some(dark);
+        let flood = self.merge(&self.flood_raw)?;
+        let mut tracker = self
+            .settings
+            .scheme
+            .tracker(self.projector, self.pixels, noise_floor);
+        let output = tracker.calibrate(&flood);
+        self.tracker = Some(tracker);
+        self.flood_raw.clear();
+        self.darks.clear();
+        Ok(Calibration {
+            dark_noise_dn,
+            noise_floor,
+            flood,
+            output,
+        })
+    }
+
+    /// Merges one bracket into an HDR image (after calibration).
+    pub fn merge(&self, frames: &[RawFrame]) -> Result<Vec<Rgb>, String> {
+        let dark = self.dark.as_ref().ok_or("merge before calibration")?;
+        if let Some(f) = frames
+            .iter()
+            .find(|f| f.data.len() != self.pixels || !dark.exposures_us.contains(&f.exposure_us))
+        {
+            return Err(format!(
+                "a frame of {} pixels at {} us, the camera has {} pixels and dark frames at {:?} us",
+                f.data.len(),
+                f.exposure_us,
+                self.pixels,
+                dark.exposures_us
+            ));
+        }
+        Ok(merge(frames, dark, &self.response, &self.params))
+    }
+
+    fn tracker(&mut self) -> Result<&mut Box<dyn PixelTracker>, String> {
+        self.tracker
+            .as_mut()
+            .ok_or_else(|| "level before calibration".to_string())
+    }
+
+    pub fn begin_level(&mut self, plan: &LevelPlan) -> Result<(), String> {
+        self.tracker()?.begin_level(plan);
+        Ok(())
+    }
+
+    /// The tracker's view of frame `frame`'s HDR image.
+    pub fn observe(&mut self, frame: usize, image: &[Rgb]) -> Result<(), String> {
+        self.tracker()?.observe(frame, image);
+        Ok(())
+    }
+
+    pub fn end_level(&mut self) -> Result<LevelOutput, String> {
+        Ok(self.tracker()?.end_level())
+    }
+}

@@ -1,0 +1,530 @@
+//! The reflectance field store on disk: per camera (or sub-view) and per level,
+//! the sparse transport in CSC form as plain `.npy` files, and a JSON manifest
+//! that is the truth about what is complete. The format is documented for
+//! readers in other languages in `docs/store.md`.
+//!
+//! Durability: every array file is written and fsynced before the manifest that
+//! names it, and the manifest is replaced atomically (temp file, fsync, rename,
+//! fsync of the directory). A crash leaves either the old manifest or the new
+//! one, never a manifest naming a file that is not whole. Every path is built
+//! here from numbers; nothing a peer sends becomes a path. Reading checks every
+//! file against the manifest and reports the file by name, never panics.
+
+use crate::acquisition::Rgb;
+use crate::geometry::{BlockGrid, ProjectorSize};
+use crate::transport::{CameraTransport, LevelMatrix, Transport};
+use crate::wire::CALIBRATION_LEVEL;
+use serde::{Deserialize, Serialize};
+use std::io::Write;
+use std::path::{Component, Path, PathBuf};
+
+pub const FORMAT: &str = "dual-photography-store";
+pub const FORMAT_VERSION: u32 = 1;
+pub const MANIFEST: &str = "manifest.json";
+
+#[derive(Debug, thiserror::Error)]
+#[error("{}: {message}", path.display())]
+pub struct StoreError {
+    pub path: PathBuf,
+    pub message: String,
+}
+
+fn serr(path: &Path, message: impl Into<String>) -> StoreError {
+    StoreError {
+        path: path.to_path_buf(),
+        message: message.into(),
+    }
+}
+
+/// One stored level of one camera.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct StoredLevel {
+    /// The capture's level index; `null` for the floodlit (calibration) level.
+    pub level: Option<u32>,
+    pub grid: BlockGrid,
+    /// Columns of the CSC matrix: every block id of the grid.
+    pub blocks: u64,
+    pub nnz: u64,
+    /// Directory (relative to the store) of `indptr.npy`, `indices.npy`, `data.npy`.
+    pub path: String,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct StoredCamera {
+    pub name: String,
+    pub width: u32,
+    pub height: u32,
+    /// The merged floodlit image, `(height, width, 3)` float32, if stored.
+    pub flood: Option<String>,
+    pub levels: Vec<StoredLevel>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Manifest {
+    pub format: String,
+    pub version: u32,
+    pub software: String,
+    pub projector: ProjectorSize,
+    /// The rig config the capture ran with (TOML).
+    pub rig_config: String,
+    pub cameras: Vec<StoredCamera>,
+    /// Every level of every camera is stored.
+    pub complete: bool,
+}
+
+/// A store directory.
+pub struct Store {
+    dir: PathBuf,
+    pub manifest: Manifest,
+}
+
+impl Store {
+    /// Creates a new, empty store. Refuses a directory that already holds one.
+    pub fn create(
+        dir: &Path,
+        projector: ProjectorSize,
+        cameras: &[(String, u32, u32)],
+        rig_config: String,
+    ) -> Result<Store, StoreError> {
+        if dir.join(MANIFEST).exists() {
+            return Err(serr(
+                dir,
+                "already holds a store (choose another directory, or resume it)",
+            ));
+        }
+        std::fs::create_dir_all(dir).map_err(|e| serr(dir, e.to_string()))?;
+        let store = Store {
+            dir: dir.to_path_buf(),
+            manifest: Manifest {
+                format: FORMAT.into(),
+                version: FORMAT_VERSION,
+                software: crate::VERSION.into(),
+                projector,
+                rig_config,
+                cameras: cameras
+                    .iter()
+                    .map(|(name, width, height)| StoredCamera {
+                        name: name.clone(),
+                        width: *width,
+                        height: *height,
+                        flood: None,
+                        levels: Vec::new(),
+                    })
+                    .collect(),
+                complete: false,
+            },
+        };
+        store.write_manifest()?;
+        Ok(store)
+    }
+
+    /// Opens an existing store and checks its manifest.
+    pub fn open(dir: &Path) -> Result<Store, StoreError> {
+        let path = dir.join(MANIFEST);
+        let text = std::fs::read_to_string(&path).map_err(|e| serr(&path, e.to_string()))?;
+        let manifest: Manifest =
+            serde_json::from_str(&text).map_err(|e| serr(&path, format!("not a manifest: {e}")))?;
+        if manifest.format != FORMAT || manifest.version != FORMAT_VERSION {
+            return Err(serr(
+                &path,
+                format!(
+                    "format {:?} version {}, this software reads {FORMAT:?} version {FORMAT_VERSION}",
+                    manifest.format, manifest.version
+                ),
+            ));
+        }
+        for c in &manifest.cameras {
+            for p in c.flood.iter().chain(c.levels.iter().map(|l| &l.path)) {
+                let rel = Path::new(p);
+                if rel.is_absolute() || rel.components().any(|c| !matches!(c, Component::Normal(_)))
+                {
+                    return Err(serr(&path, format!("path {p:?} leaves the store")));
+                }
+            }
+        }
+        Ok(Store {
+            dir: dir.to_path_buf(),
+            manifest,
+        })
+    }
+
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    fn camera_dir(camera: usize) -> String {
+        format!("cameras/{camera:03}")
+    }
+
+    fn check_camera(&self, camera: usize) -> Result<&StoredCamera, StoreError> {
+        self.manifest.cameras.get(camera).ok_or_else(|| {
+            serr(
+                &self.dir,
+                format!(
+                    "camera {camera} is not in the store ({} cameras)",
+                    self.manifest.cameras.len()
+                ),
+            )
+        })
+    }
+
+    /// Stores one level of one camera durably, then records it in the manifest.
+    /// `level` is the capture's level index or [`CALIBRATION_LEVEL`].
+    pub fn write_level(
+        &mut self,
+        camera: usize,
+        level: u32,
+        m: &LevelMatrix,
+    ) -> Result<(), StoreError> {
+        let cam = self.check_camera(camera)?;
+        let pixels = cam.width as u64 * cam.height as u64;
+        let grid = m.grid();
+        let blocks = grid.id_count(self.manifest.projector);
+        let name = if level == CALIBRATION_LEVEL {
+            "calibration".to_string()
+        } else {
+            format!("level-{level:02}")
+        };
+        let rel = format!("{}/{name}", Self::camera_dir(camera));
+        let dir = self.dir.join(&rel);
+        std::fs::create_dir_all(&dir).map_err(|e| serr(&dir, e.to_string()))?;
+        // Full CSC indptr over every block id of the grid.
+        let mut indptr = vec![0u64; blocks as usize + 1];
+        for (i, &b) in m.blocks.iter().enumerate() {
+            if b as u64 >= blocks {
+                return Err(serr(&dir, format!("block {b} outside the grid's {blocks}")));
+            }
+            indptr[b as usize + 1] = m.indptr[i + 1] - m.indptr[i];
+        }
+        for i in 0..blocks as usize {
+            indptr[i + 1] += indptr[i];
+        }
+        if let Some(&p) = m.pixels.iter().find(|&&p| p as u64 >= pixels) {
+            return Err(serr(&dir, format!("camera pixel {p} outside {pixels}")));
+        }
+        let nnz = m.pixels.len();
+        write_durable(
+            &dir.join("indptr.npy"),
+            &npy(
+                "<u8",
+                &[indptr.len()],
+                bytes_of(&indptr, |v| v.to_le_bytes()),
+            ),
+        )?;
+        write_durable(
+            &dir.join("indices.npy"),
+            &npy("<u4", &[nnz], bytes_of(&m.pixels, |v| v.to_le_bytes())),
+        )?;
+        let flat: Vec<f32> = m.values.iter().flatten().copied().collect();
+        write_durable(
+            &dir.join("data.npy"),
+            &npy("<f4", &[nnz, 3], bytes_of(&flat, |v| v.to_le_bytes())),
+        )?;
+        sync_dir(&dir)?;
+        let stored = StoredLevel {
+            level: (level != CALIBRATION_LEVEL).then_some(level),
+            grid,
+            blocks,
+            nnz: nnz as u64,
+            path: rel,
+        };
+        let levels = &mut self.manifest.cameras[camera].levels;
+        levels.retain(|l| l.level != stored.level);
+        levels.push(stored);
+        levels.sort_by_key(|l| l.level.map(|v| v as i64).unwrap_or(-1));
+        self.write_manifest()
+    }
+
+    /// Stores a camera's merged floodlit image.
+    pub fn write_flood(&mut self, camera: usize, flood: &[Rgb]) -> Result<(), StoreError> {
+        let cam = self.check_camera(camera)?;
+        let (w, h) = (cam.width as usize, cam.height as usize);
+        let rel = format!("{}/flood.npy", Self::camera_dir(camera));
+        let path = self.dir.join(&rel);
+        if flood.len() != w * h {
+            return Err(serr(
+                &path,
+                format!(
+                    "floodlit image of {} pixels for a {w}x{h} camera",
+                    flood.len()
+                ),
+            ));
+        }
+        std::fs::create_dir_all(path.parent().unwrap()).map_err(|e| serr(&path, e.to_string()))?;
+        let flat: Vec<f32> = flood.iter().flatten().copied().collect();
+        write_durable(
+            &path,
+            &npy("<f4", &[h, w, 3], bytes_of(&flat, |v| v.to_le_bytes())),
+        )?;
+        self.manifest.cameras[camera].flood = Some(rel);
+        self.write_manifest()
+    }
+
+    pub fn mark_complete(&mut self) -> Result<(), StoreError> {
+        self.manifest.complete = true;
+        self.write_manifest()
+    }
+
+    fn write_manifest(&self) -> Result<(), StoreError> {
+        let text = serde_json::to_string_pretty(&self.manifest).expect("manifest serialises");
+        write_durable(&self.dir.join(MANIFEST), text.as_bytes())?;
+        sync_dir(&self.dir)
+    }
+
+    /// Reads one stored level back.
+    pub fn read_level(
+        &self,
+        camera: usize,
+        level: &StoredLevel,
+    ) -> Result<LevelMatrix, StoreError> {
+        let cam = self.check_camera(camera)?;
+        let pixels = cam.width as u64 * cam.height as u64;
+        let dir = self.dir.join(&level.path);
+        let expect_blocks = level.grid.id_count(self.manifest.projector);
+        if level.blocks != expect_blocks {
+            return Err(serr(
+                &self.dir.join(MANIFEST),
+                format!(
+                    "{}: {} blocks, its grid has {expect_blocks}",
+                    level.path, level.blocks
+                ),
+            ));
+        }
+        let indptr: Vec<u64> = read_npy::<u64, 8>(
+            &dir.join("indptr.npy"),
+            "<u8",
+            &[expect_blocks as usize + 1],
+            |b| u64::from_le_bytes(b.try_into().unwrap()),
+        )?;
+        let nnz = level.nnz as usize;
+        let pix: Vec<u32> = read_npy::<u32, 4>(&dir.join("indices.npy"), "<u4", &[nnz], |b| {
+            u32::from_le_bytes(b.try_into().unwrap())
+        })?;
+        let data: Vec<f32> = read_npy::<f32, 4>(&dir.join("data.npy"), "<f4", &[nnz, 3], |b| {
+            f32::from_le_bytes(b.try_into().unwrap())
+        })?;
+        let ip = dir.join("indptr.npy");
+        if indptr[0] != 0
+            || *indptr.last().unwrap() != nnz as u64
+            || indptr.windows(2).any(|w| w[0] > w[1])
+        {
+            return Err(serr(
+                &ip,
+                "indptr is not a CSC pointer array for the stored entries",
+            ));
+        }
+        if let Some(&p) = pix.iter().find(|&&p| p as u64 >= pixels) {
+            return Err(serr(
+                &dir.join("indices.npy"),
+                format!("camera pixel {p} outside the camera's {pixels}"),
+            ));
+        }
+        let mut m = LevelMatrix {
+            grid: Some(level.grid),
+            indptr: vec![0],
+            ..Default::default()
+        };
+        for b in 0..expect_blocks as usize {
+            let (s, e) = (indptr[b] as usize, indptr[b + 1] as usize);
+            if e > s {
+                m.blocks.push(b as u32);
+                m.indptr.push(e as u64);
+            }
+        }
+        m.pixels = pix;
+        m.values = data.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+        Ok(m)
+    }
+
+    /// The whole stored T.
+    pub fn read_transport(&self) -> Result<Transport, StoreError> {
+        let mut t = Transport {
+            projector: self.manifest.projector,
+            cameras: Vec::new(),
+        };
+        for (i, c) in self.manifest.cameras.iter().enumerate() {
+            let mut ct = CameraTransport::new(c.width, c.height);
+            for l in &c.levels {
+                let m = self.read_level(i, l)?;
+                if m.nnz() > 0 {
+                    ct.levels.push(m);
+                }
+            }
+            t.cameras.push(ct);
+        }
+        Ok(t)
+    }
+
+    /// A camera's floodlit image, if stored.
+    pub fn read_flood(&self, camera: usize) -> Result<Option<Vec<Rgb>>, StoreError> {
+        let cam = self.check_camera(camera)?;
+        let Some(rel) = &cam.flood else {
+            return Ok(None);
+        };
+        let (w, h) = (cam.width as usize, cam.height as usize);
+        let data: Vec<f32> = read_npy::<f32, 4>(&self.dir.join(rel), "<f4", &[h, w, 3], |b| {
+            f32::from_le_bytes(b.try_into().unwrap())
+        })?;
+        Ok(Some(
+            data.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
+        ))
+    }
+}
+
+fn bytes_of<T: Copy, const N: usize>(v: &[T], f: impl Fn(T) -> [u8; N]) -> Vec<u8> {
+    let mut out = Vec::with_capacity(v.len() * N);
+    for &x in v {
+        out.extend_from_slice(&f(x));
+    }
+    out
+}
+
+/// An `.npy` (version 1.0, C order) of `descr` holding `data`.
+fn npy(descr: &str, shape: &[usize], data: Vec<u8>) -> Vec<u8> {
+    let shape = match shape {
+        [one] => format!("({one},)"),
+        _ => format!(
+            "({})",
+            shape
+                .iter()
+                .map(|d| d.to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
+    };
+    let mut dict = format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': {shape}, }}");
+    let total = 10 + dict.len() + 1;
+    dict.extend(std::iter::repeat_n(' ', (64 - total % 64) % 64));
+    dict.push('\n');
+    let mut out = Vec::with_capacity(10 + dict.len() + data.len());
+    out.extend_from_slice(b"\x93NUMPY\x01\x00");
+    out.extend_from_slice(&(dict.len() as u16).to_le_bytes());
+    out.extend_from_slice(dict.as_bytes());
+    out.extend_from_slice(&data);
+    out
+}
+
+/// Reads an `.npy` that must have dtype `descr` and shape `shape`.
+fn read_npy<T, const N: usize>(
+    path: &Path,
+    descr: &str,
+    shape: &[usize],
+    f: impl Fn(&[u8]) -> T,
+) -> Result<Vec<T>, StoreError> {
+    let header = crate::io::read_npy_header(path).map_err(|e| serr(path, e.to_string()))?;
+    if header.descr != descr || header.fortran_order || header.shape != shape {
+        return Err(serr(
+            path,
+            format!(
+                "holds {} {:?}{}, the manifest says {descr} {shape:?}",
+                header.descr,
+                header.shape,
+                if header.fortran_order {
+                    " (Fortran order)"
+                } else {
+                    ""
+                }
+            ),
+        ));
+    }
+    let bytes = std::fs::read(path).map_err(|e| serr(path, e.to_string()))?;
+    let count: usize = shape.iter().product();
+    let data = &bytes[(header.data_offset as usize).min(bytes.len())..];
+    if data.len() != count * N {
+        return Err(serr(
+            path,
+            format!(
+                "truncated or padded: {} data bytes, {} expected",
+                data.len(),
+                count * N
+            ),
+        ));
+    }
+    Ok(data.chunks_exact(N).map(f).collect())
+}
+
+/// Writes a file by temp file, fsync and rename.
+fn write_durable(path: &Path, bytes: &[u8]) -> Result<(), StoreError> {
+    let tmp = path.with_extension("tmp");
+    let res = (|| {
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(bytes)?;
+        f.sync_all()?;
+        std::fs::rename(&tmp, path)
+    })();
+    res.map_err(|e| {
+        let _ = std::fs::remove_file(&tmp);
+        serr(path, format!("write failed: {e}"))
+    })
+}
+
+fn sync_dir(dir: &Path) -> Result<(), StoreError> {
+    std::fs::File::open(dir)
+        .and_then(|f| f.sync_all())
+        .map_err(|e| serr(dir, format!("fsync of the directory failed: {e}")))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::acquisition::{LevelEntries, TransportEntry};
+
+    #[test]
+    fn levels_round_trip_and_damage_is_named() {
+        let dir = std::env::temp_dir().join(format!("store-test-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let p = ProjectorSize::new(8, 6);
+        let mut s = Store::create(&dir, p, &[("cam0".into(), 4, 3)], String::new()).unwrap();
+        let entries = vec![
+            TransportEntry {
+                block: 5,
+                pixel: 2,
+                rgb: [1.0, 2.0, 3.0],
+            },
+            TransportEntry {
+                block: 0,
+                pixel: 11,
+                rgb: [0.5, 0.0, 0.25],
+            },
+            TransportEntry {
+                block: 5,
+                pixel: 0,
+                rgb: [4.0, 5.0, 6.0],
+            },
+        ];
+        let m = LevelMatrix::from_entries(LevelEntries {
+            grid: BlockGrid::Quad { level: 2 },
+            entries,
+        });
+        s.write_level(0, 1, &m).unwrap();
+        let flood = vec![[0.5f32, 0.25, 1.0]; 12];
+        s.write_flood(0, &flood).unwrap();
+        assert!(Store::create(&dir, p, &[], String::new()).is_err());
+        let s = Store::open(&dir).unwrap();
+        let t = s.read_transport().unwrap();
+        assert_eq!(t.cameras[0].levels, vec![m]);
+        assert_eq!(s.read_flood(0).unwrap().unwrap(), flood);
+        // A truncated data file is reported by name.
+        let data = dir.join("cameras/000/level-01/data.npy");
+        let len = std::fs::metadata(&data).unwrap().len();
+        std::fs::OpenOptions::new()
+            .write(true)
+            .open(&data)
+            .unwrap()
+            .set_len(len - 4)
+            .unwrap();
+        let e = s.read_transport().unwrap_err().to_string();
+        assert!(
+            e.contains("level-01/data.npy") && e.contains("truncated"),
+            "{e}"
+        );
+        // A manifest path leaving the store is refused.
+        let text = std::fs::read_to_string(dir.join(MANIFEST))
+            .unwrap()
+            .replace("cameras/000/level-01", "../../etc");
+        std::fs::write(dir.join(MANIFEST), text).unwrap();
+        let e = Store::open(&dir).err().unwrap().to_string();
+        assert!(e.contains("leaves the store"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}

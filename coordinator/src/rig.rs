@@ -1,0 +1,76 @@
+//! `coordinator rig ...` (the rig's certificate authority) and
+//! `coordinator capture` (a capture of a configured rig).
+
+use anyhow::{Context, Result};
+use common::config::RigConfig;
+use common::net::RigPki;
+use std::path::{Path, PathBuf};
+
+#[derive(clap::Subcommand, Debug)]
+pub enum RigCommand {
+    /// Create the rig CA and the coordinator's certificate in DIR.
+    ///
+    /// Example:
+    ///   coordinator rig init /etc/dual-photography/pki --name rig-coordinator.lab
+    Init {
+        dir: PathBuf,
+        /// Further DNS names for the coordinator's certificate.
+        #[arg(long)]
+        name: Vec<String>,
+    },
+    /// Issue an agent's certificate and key (files 0600) signed by the rig CA.
+    ///
+    /// Example:
+    ///   coordinator rig issue-agent camhost-1 --pki /etc/dual-photography/pki
+    IssueAgent {
+        name: String,
+        /// The rig's PKI directory.
+        #[arg(long, default_value = "pki")]
+        pki: PathBuf,
+    },
+}
+
+pub fn run(cmd: RigCommand) -> Result<()> {
+    match cmd {
+        RigCommand::Init { dir, name } => {
+            let pki = RigPki::new(&dir);
+            pki.init(&name)?;
+            eprintln!(
+                "wrote the rig CA ({}, {}) and the coordinator's certificate ({}, {})",
+                pki.ca_cert().display(),
+                pki.ca_key().display(),
+                pki.coordinator_cert().display(),
+                pki.coordinator_key().display()
+            );
+            eprintln!("keep ca.key offline if you can: whoever holds it can admit agents");
+        }
+        RigCommand::IssueAgent { name, pki } => {
+            let (cert, key) = RigPki::new(&pki).issue_agent(&name)?;
+            eprintln!(
+                "wrote {} and {}; copy them and {} to the agent's host",
+                cert.display(),
+                key.display(),
+                RigPki::new(&pki).ca_cert().display()
+            );
+        }
+    }
+    Ok(())
+}
+
+pub fn capture(config: &Path, store: &Path, timing: Option<&Path>) -> Result<()> {
+    let cfg = RigConfig::load(config)?;
+    let rt = tokio::runtime::Runtime::new()?;
+    let outcome = rt.block_on(crate::session::capture(cfg, store, None))?;
+    eprintln!(
+        "captured {} patterns, {} frames per camera in {:.1} s into {}",
+        outcome.stats.patterns,
+        outcome.stats.frames,
+        outcome.stats.wall_s,
+        store.display()
+    );
+    if let Some(t) = timing {
+        std::fs::write(t, serde_json::to_string(&outcome.frames)?)
+            .with_context(|| format!("writing {}", t.display()))?;
+    }
+    Ok(())
+}

@@ -1,0 +1,1126 @@
+//! The networked capture session: the QUIC server that admits node agents, and
+//! the capture that drives them frame by frame.
+//!
+//! One task per connection reads the agent's control stream and its column
+//! streams and turns them into [`Event`]s; the session task alone owns the
+//! planner, the schedule and the store, so there are no locks on the capture
+//! state. A bad message closes only the connection it came on, with the reason
+//! as the close reason; once the capture runs, losing an agent stops the
+//! capture with an error naming it (everything acknowledged is already
+//! durable in the store).
+
+use anyhow::{anyhow, bail, Context, Result};
+use common::acquisition::{LevelEntries, LevelSummary, Rgb, TransportEntry};
+use common::capture::{CaptureStats, LevelStats};
+use common::column::{self, DecodeLimits, ValueFormat};
+use common::config::RigConfig;
+use common::geometry::BlockGrid;
+use common::net::{self, Liveness, RigPki};
+use common::pattern::Pattern;
+use common::store::Store;
+use common::transport::LevelMatrix;
+use common::wire::{
+    AgentMessage, CameraLevel, ColumnContent, ColumnHeader, CoordinatorMessage, FrameKind,
+    FrameSchedule, Welcome, CALIBRATION_LEVEL, MAX_COLUMN_BLOB, MAX_COLUMN_HEADER,
+    MAX_CONTROL_MESSAGE, MAX_ENTRIES_PER_BLOB, PROTOCOL_VERSION,
+};
+use serde::Serialize;
+use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
+use std::net::SocketAddr;
+use std::path::Path;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use tokio::sync::{mpsc, oneshot};
+use tracing::{debug, info, warn};
+
+/// Largest join message.
+const MAX_JOIN_MESSAGE: u32 = 64 << 10;
+/// Time a new connection has to send its join.
+const JOIN_WAIT: Duration = Duration::from_secs(10);
+
+/// When one camera exposed one frame.
+#[derive(Clone, Debug, Serialize)]
+pub struct ExposureTiming {
+    pub agent: String,
+    pub camera: u32,
+    pub start_ns: u64,
+    pub end_ns: u64,
+}
+
+/// One showing of one frame: its display window and the exposures in it.
+#[derive(Clone, Debug, Serialize)]
+pub struct FrameTiming {
+    pub frame_id: u64,
+    pub attempt: u32,
+    pub kind: String,
+    pub level: Option<u32>,
+    pub index: Option<u32>,
+    pub display_start_ns: u64,
+    pub window_ns: u64,
+    pub exposures: Vec<ExposureTiming>,
+    /// Agents that exposed outside the window (the frame was retaken for them).
+    pub missed_by: Vec<String>,
+}
+
+/// T columns received.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct Ingest {
+    pub blobs: u64,
+    pub bytes: u64,
+    pub entries: u64,
+    /// Time spent decoding blobs (on the connection tasks).
+    pub decode_s: f64,
+    /// Time spent writing levels to the store (fsync included).
+    pub store_s: f64,
+}
+
+/// What a session did.
+#[derive(Debug)]
+pub struct Outcome {
+    pub stats: CaptureStats,
+    pub frames: Vec<FrameTiming>,
+    /// Sum over frame showings of the bracket's exposure plus readout.
+    pub camera_bound_s: f64,
+    pub ingest: Ingest,
+    pub agents: Vec<String>,
+}
+
+struct Shared {
+    cfg: RigConfig,
+    rig_toml: String,
+    session_id: u64,
+    joined: Mutex<HashSet<String>>,
+}
+
+/// A joined agent, as the session sees it.
+struct AgentLink {
+    name: String,
+    cameras: Vec<u32>,
+    tx: mpsc::UnboundedSender<CoordinatorMessage>,
+    conn: quinn::Connection,
+}
+
+enum Event {
+    Joined(AgentLink),
+    Message {
+        agent: String,
+        msg: AgentMessage,
+    },
+    Columns {
+        agent: String,
+        header: ColumnHeader,
+        entries: Vec<TransportEntry>,
+        bytes: usize,
+        decode_s: f64,
+    },
+    Lost {
+        agent: String,
+        reason: String,
+    },
+}
+
+/// Runs a capture of `cfg` into a new store at `store_dir`. `listening`
+/// receives the bound address once the endpoint is up.
+pub async fn capture(
+    cfg: RigConfig,
+    store_dir: &Path,
+    listening: Option<oneshot::Sender<SocketAddr>>,
+) -> Result<Outcome> {
+    if cfg.agents.is_empty() {
+        bail!("the rig config lists no [[agents]]: a capture needs at least one node agent");
+    }
+    let pki = RigPki::new(&cfg.network.pki);
+    let liveness = Liveness {
+        keep_alive: Duration::from_millis(cfg.network.keep_alive_ms),
+        idle_timeout: Duration::from_millis(cfg.network.idle_timeout_ms),
+    };
+    let server = net::server_config(
+        &pki.ca_cert(),
+        &pki.coordinator_cert(),
+        &pki.coordinator_key(),
+        liveness,
+    )
+    .with_context(|| format!("the rig PKI in {}", pki.dir.display()))?;
+    let listen: SocketAddr = cfg.network.listen.parse()?;
+    let endpoint = quinn::Endpoint::server(server, listen)
+        .with_context(|| format!("listening on {listen}"))?;
+    let addr = endpoint.local_addr()?;
+    info!("listening on {addr} for agents {:?}", agent_names(&cfg));
+    if let Some(tx) = listening {
+        let _ = tx.send(addr);
+    }
+    let shared = Arc::new(Shared {
+        rig_toml: cfg.to_toml(),
+        session_id: net::now_ns(),
+        joined: Mutex::new(HashSet::new()),
+        cfg,
+    });
+    let (ev_tx, ev_rx) = mpsc::unbounded_channel();
+    let acceptor = {
+        let endpoint = endpoint.clone();
+        let shared = shared.clone();
+        tokio::spawn(async move {
+            while let Some(incoming) = endpoint.accept().await {
+                tokio::spawn(connection(incoming, shared.clone(), ev_tx.clone()));
+            }
+        })
+    };
+    let mut session = Session::new(shared, ev_rx, store_dir)?;
+    let result = session.run().await;
+    match &result {
+        Ok(_) => session.broadcast(CoordinatorMessage::Finish),
+        Err(e) => session.broadcast(CoordinatorMessage::Abort {
+            reason: format!("{e:#}"),
+        }),
+    }
+    // Let the last messages go out before the endpoint closes.
+    let _ = tokio::time::timeout(Duration::from_secs(2), async {
+        for a in session.agents.values() {
+            let _ = a.conn.closed().await;
+        }
+    })
+    .await;
+    acceptor.abort();
+    endpoint.close(0u32.into(), b"capture over");
+    let _ = tokio::time::timeout(Duration::from_secs(1), endpoint.wait_idle()).await;
+    result
+}
+
+fn agent_names(cfg: &RigConfig) -> Vec<String> {
+    cfg.agents.iter().map(|a| a.name.clone()).collect()
+}
+
+// ---------------------------------------------------------------------------
+// Connections
+
+async fn connection(
+    incoming: quinn::Incoming,
+    shared: Arc<Shared>,
+    events: mpsc::UnboundedSender<Event>,
+) {
+    let remote = incoming.remote_address();
+    let conn = match incoming.await {
+        Ok(c) => c,
+        Err(e) => {
+            warn!(%remote, "connection refused during the TLS handshake: {e}");
+            return;
+        }
+    };
+    let (name, cameras, send, recv) = match join(&conn, &shared).await {
+        Ok(j) => j,
+        Err(reason) => {
+            warn!(%remote, "join refused: {reason}");
+            conn.close(1u32.into(), reason.as_bytes());
+            return;
+        }
+    };
+    info!(%remote, agent = %name, cameras = ?cameras, "agent joined");
+    serve(conn, shared, events, name, cameras, send, recv).await;
+}
+
+/// Reads and checks the join; answers with the welcome.
+async fn join(
+    conn: &quinn::Connection,
+    shared: &Shared,
+) -> Result<(String, Vec<u32>, quinn::SendStream, quinn::RecvStream), String> {
+    let (mut send, mut recv) = tokio::time::timeout(JOIN_WAIT, conn.accept_bi())
+        .await
+        .map_err(|_| format!("no control stream within {JOIN_WAIT:?}"))?
+        .map_err(|e| e.to_string())?;
+    let msg = tokio::time::timeout(
+        JOIN_WAIT,
+        net::read_message::<AgentMessage>(&mut recv, "join message", MAX_JOIN_MESSAGE),
+    )
+    .await
+    .map_err(|_| format!("no join message within {JOIN_WAIT:?}"))?
+    .map_err(|e| e.to_string())?;
+    let join = match msg {
+        Some(AgentMessage::Join(j)) => j,
+        Some(other) => return Err(format!("expected a join message first, got {other:?}")),
+        None => return Err("the control stream ended before the join message".into()),
+    };
+    if join.protocol_version != PROTOCOL_VERSION {
+        return reject(
+            &mut send,
+            format!(
+                "protocol version {}, this coordinator speaks {PROTOCOL_VERSION}",
+                join.protocol_version
+            ),
+        )
+        .await;
+    }
+    let cfg = &shared.cfg;
+    let Some(entry) = cfg.agents.iter().find(|a| a.name == join.agent) else {
+        return reject(
+            &mut send,
+            format!(
+                "agent '{}' is not in the rig config (it lists {:?})",
+                join.agent,
+                agent_names(cfg)
+            ),
+        )
+        .await;
+    };
+    if let Err(e) = net::peer_is(conn, &join.agent) {
+        return reject(&mut send, format!("agent '{}': {e}", join.agent)).await;
+    }
+    let declared: HashSet<&str> = join.cameras.iter().map(|c| c.name.as_str()).collect();
+    let expected: HashSet<&str> = entry.cameras.iter().map(|c| c.as_str()).collect();
+    if declared != expected || declared.len() != join.cameras.len() {
+        return reject(
+            &mut send,
+            format!(
+                "agent '{}' declares cameras {:?}, the rig config gives it {:?}",
+                join.agent,
+                join.cameras.iter().map(|c| &c.name).collect::<Vec<_>>(),
+                entry.cameras
+            ),
+        )
+        .await;
+    }
+    let mut indices = Vec::new();
+    for c in &join.cameras {
+        let i = cfg
+            .camera_index(&c.name)
+            .expect("checked against the config");
+        let want = &cfg.cameras[i];
+        if (c.width, c.height) != (want.width, want.height) {
+            return reject(
+                &mut send,
+                format!(
+                    "camera '{}' is {}x{}, the rig config says {}x{}",
+                    c.name, c.width, c.height, want.width, want.height
+                ),
+            )
+            .await;
+        }
+        indices.push(i as u32);
+    }
+    if !shared.joined.lock().unwrap().insert(join.agent.clone()) {
+        return reject(
+            &mut send,
+            format!("agent '{}' is already connected", join.agent),
+        )
+        .await;
+    }
+    let welcome = CoordinatorMessage::Welcome(Welcome {
+        protocol_version: PROTOCOL_VERSION,
+        session_id: shared.session_id,
+        rig_config: shared.rig_toml.clone(),
+        camera_indices: indices.clone(),
+        values: ValueFormat::F16,
+    });
+    if let Err(e) = net::write_message(&mut send, &welcome).await {
+        shared.joined.lock().unwrap().remove(&join.agent);
+        return Err(e.to_string());
+    }
+    Ok((join.agent, indices, send, recv))
+}
+
+/// Tells a refused agent why, then fails the join with the same reason.
+async fn reject(
+    send: &mut quinn::SendStream,
+    reason: String,
+) -> Result<(String, Vec<u32>, quinn::SendStream, quinn::RecvStream), String> {
+    let _ = net::write_message(
+        send,
+        &CoordinatorMessage::Reject {
+            reason: reason.clone(),
+        },
+    )
+    .await;
+    let _ = send.finish();
+    Err(reason)
+}
+
+/// Serves a joined agent until its connection ends.
+async fn serve(
+    conn: quinn::Connection,
+    shared: Arc<Shared>,
+    events: mpsc::UnboundedSender<Event>,
+    name: String,
+    cameras: Vec<u32>,
+    mut send: quinn::SendStream,
+    mut recv: quinn::RecvStream,
+) {
+    let (tx, mut rx) = mpsc::unbounded_channel::<CoordinatorMessage>();
+    let writer = tokio::spawn(async move {
+        while let Some(m) = rx.recv().await {
+            if net::write_message(&mut send, &m).await.is_err() {
+                break;
+            }
+        }
+        let _ = send.finish();
+    });
+    let _ = events.send(Event::Joined(AgentLink {
+        name: name.clone(),
+        cameras: cameras.clone(),
+        tx: tx.clone(),
+        conn: conn.clone(),
+    }));
+    let columns = tokio::spawn(column_streams(
+        conn.clone(),
+        shared.clone(),
+        events.clone(),
+        name.clone(),
+        cameras,
+    ));
+    let reason = loop {
+        let msg = tokio::select! {
+            m = net::read_message::<AgentMessage>(&mut recv, "control message", MAX_CONTROL_MESSAGE) => m,
+            r = conn.closed() => break r.to_string(),
+        };
+        match msg {
+            Ok(Some(AgentMessage::ClockPing { seq, agent_sent_ns })) => {
+                let _ = tx.send(CoordinatorMessage::ClockPong {
+                    seq,
+                    agent_sent_ns,
+                    coordinator_ns: net::now_ns(),
+                });
+            }
+            Ok(Some(AgentMessage::Join(_))) => break "a second join on the same connection".into(),
+            Ok(Some(msg)) => {
+                let _ = events.send(Event::Message {
+                    agent: name.clone(),
+                    msg,
+                });
+            }
+            Ok(None) => break "the agent closed its control stream".into(),
+            Err(e) => break e.to_string(),
+        }
+    };
+    let clean = matches!(
+        conn.close_reason(),
+        Some(quinn::ConnectionError::ApplicationClosed(ref a)) if u64::from(a.error_code) == 0
+    );
+    if clean {
+        info!(agent = %name, "disconnected: {reason}");
+    } else {
+        warn!(agent = %name, "connection closed: {reason}");
+    }
+    conn.close(2u32.into(), reason.as_bytes());
+    columns.abort();
+    writer.abort();
+    shared.joined.lock().unwrap().remove(&name);
+    let _ = events.send(Event::Lost {
+        agent: name,
+        reason,
+    });
+}
+
+async fn column_streams(
+    conn: quinn::Connection,
+    shared: Arc<Shared>,
+    events: mpsc::UnboundedSender<Event>,
+    name: String,
+    cameras: Vec<u32>,
+) {
+    while let Ok(mut recv) = conn.accept_uni().await {
+        let (conn, shared, events, name, cameras) = (
+            conn.clone(),
+            shared.clone(),
+            events.clone(),
+            name.clone(),
+            cameras.clone(),
+        );
+        tokio::spawn(async move {
+            match column_stream(&mut recv, &shared, &name, &cameras).await {
+                Ok((header, entries, bytes, decode_s)) => {
+                    let _ = events.send(Event::Columns {
+                        agent: name,
+                        header,
+                        entries,
+                        bytes,
+                        decode_s,
+                    });
+                }
+                Err(reason) => {
+                    warn!(agent = %name, "column stream refused: {reason}");
+                    conn.close(3u32.into(), reason.as_bytes());
+                }
+            }
+        });
+    }
+}
+
+/// Reads, checks and decodes one column stream.
+async fn column_stream(
+    recv: &mut quinn::RecvStream,
+    shared: &Shared,
+    name: &str,
+    cameras: &[u32],
+) -> Result<(ColumnHeader, Vec<TransportEntry>, usize, f64), String> {
+    let header: ColumnHeader = net::read_message(recv, "column header", MAX_COLUMN_HEADER)
+        .await
+        .map_err(|e| e.to_string())?
+        .ok_or("a column stream without a header")?;
+    if header.session_id != shared.session_id {
+        return Err(format!(
+            "columns of session {}, this is session {}",
+            header.session_id, shared.session_id
+        ));
+    }
+    if !cameras.contains(&header.camera) {
+        return Err(format!(
+            "agent '{name}' sent columns for camera {}, which it did not declare (it drives {cameras:?})",
+            header.camera
+        ));
+    }
+    if header.parts == 0
+        || header.part >= header.parts
+        || header.entries > MAX_ENTRIES_PER_BLOB as u64
+    {
+        return Err(format!(
+            "column header part {} of {}, {} entries: out of range",
+            header.part, header.parts, header.entries
+        ));
+    }
+    let cfg = &shared.cfg;
+    let p = cfg.projector_size();
+    let blocks = match header.content {
+        ColumnContent::Flood => 1,
+        ColumnContent::Entries { grid } => {
+            let ok = match grid {
+                BlockGrid::Quad { level } => level <= p.finest_level(),
+                BlockGrid::Square { size } => size > 0,
+            };
+            if !ok {
+                return Err(format!(
+                    "columns on grid {grid:?}, which this projector has not"
+                ));
+            }
+            grid.id_count(p).min(u32::MAX as u64) as u32
+        }
+    };
+    let cam = &cfg.cameras[header.camera as usize];
+    let limits = DecodeLimits {
+        blocks,
+        pixels: cam.width * cam.height,
+        max_entries: header.entries as usize,
+    };
+    let blob = net::read_blob(recv, "column blob", MAX_COLUMN_BLOB)
+        .await
+        .map_err(|e| e.to_string())?
+        .ok_or("a column stream without its blob")?;
+    let bytes = blob.len();
+    let t = Instant::now();
+    let entries = tokio::task::spawn_blocking(move || column::decode(&blob, &limits))
+        .await
+        .map_err(|e| e.to_string())?
+        .map_err(|e| {
+            format!(
+                "column blob of camera {} level {}: {e}",
+                header.camera, header.level
+            )
+        })?;
+    if entries.len() as u64 != header.entries {
+        return Err(format!(
+            "column blob holds {} entries, its header says {}",
+            entries.len(),
+            header.entries
+        ));
+    }
+    Ok((header, entries, bytes, t.elapsed().as_secs_f64()))
+}
+
+// ---------------------------------------------------------------------------
+// The session
+
+/// A frame on its way: shown, waiting for the agents' reports.
+struct InFlight {
+    schedule: FrameSchedule,
+    waiting: HashSet<String>,
+    timing: usize,
+}
+
+/// Columns of one camera and level being received.
+#[derive(Default)]
+struct Incoming {
+    parts: HashSet<u32>,
+    entries: Vec<TransportEntry>,
+    grid: Option<BlockGrid>,
+}
+
+struct Session {
+    shared: Arc<Shared>,
+    events: mpsc::UnboundedReceiver<Event>,
+    agents: BTreeMap<String, AgentLink>,
+    store: Store,
+    stats: CaptureStats,
+    frames: Vec<FrameTiming>,
+    ingest: Ingest,
+    camera_bound_s: f64,
+    next_frame_id: u64,
+    last_end_ns: u64,
+    /// LevelDone reports waiting to be consumed, per agent.
+    level_done: HashMap<String, (u32, Vec<CameraLevel>)>,
+    incoming: HashMap<(u32, u32, bool), Incoming>,
+    retakes: HashMap<(u64, String), u32>,
+}
+
+impl Session {
+    fn new(
+        shared: Arc<Shared>,
+        events: mpsc::UnboundedReceiver<Event>,
+        store_dir: &Path,
+    ) -> Result<Session> {
+        let cfg = &shared.cfg;
+        let cams: Vec<(String, u32, u32)> = cfg
+            .cameras
+            .iter()
+            .map(|c| (c.name.clone(), c.width, c.height))
+            .collect();
+        let store = Store::create(
+            store_dir,
+            cfg.projector_size(),
+            &cams,
+            shared.rig_toml.clone(),
+        )?;
+        Ok(Session {
+            shared,
+            events,
+            agents: BTreeMap::new(),
+            store,
+            stats: CaptureStats::default(),
+            frames: Vec::new(),
+            ingest: Ingest::default(),
+            camera_bound_s: 0.0,
+            next_frame_id: 0,
+            last_end_ns: 0,
+            level_done: HashMap::new(),
+            incoming: HashMap::new(),
+            retakes: HashMap::new(),
+        })
+    }
+
+    fn cfg(&self) -> &RigConfig {
+        &self.shared.cfg
+    }
+
+    fn broadcast(&self, m: CoordinatorMessage) {
+        for a in self.agents.values() {
+            let _ = a.tx.send(m.clone());
+        }
+    }
+
+    /// Next event, with a deadline.
+    async fn next_event(&mut self, deadline: Instant, what: &str) -> Result<Event> {
+        match tokio::time::timeout_at(deadline.into(), self.events.recv()).await {
+            Ok(Some(e)) => Ok(e),
+            Ok(None) => bail!("the server stopped"),
+            Err(_) => bail!("timed out waiting for {what}"),
+        }
+    }
+
+    async fn run(&mut self) -> Result<Outcome> {
+        self.wait_for_agents().await?;
+        let start = Instant::now();
+        // A moment for the agents' clock estimates to settle.
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        let summaries = self.calibrate().await?;
+        self.levels(summaries).await?;
+        if self.cfg().capture.renormalise {
+            self.renormalise()?;
+        }
+        self.store.mark_complete()?;
+        self.stats.wall_s = start.elapsed().as_secs_f64();
+        info!(
+            patterns = self.stats.patterns,
+            frames = self.stats.frames,
+            wall_s = self.stats.wall_s,
+            camera_bound_s = self.camera_bound_s,
+            "capture complete"
+        );
+        Ok(Outcome {
+            stats: self.stats.clone(),
+            frames: std::mem::take(&mut self.frames),
+            camera_bound_s: self.camera_bound_s,
+            ingest: self.ingest.clone(),
+            agents: self.agents.keys().cloned().collect(),
+        })
+    }
+
+    async fn wait_for_agents(&mut self) -> Result<()> {
+        let timeout = Duration::from_secs_f64(self.cfg().network.join_timeout_s);
+        let deadline = Instant::now() + timeout;
+        let listed = agent_names(self.cfg());
+        while self.agents.len() < listed.len() {
+            let ev = tokio::time::timeout_at(deadline.into(), self.events.recv()).await;
+            match ev {
+                Ok(Some(Event::Joined(a))) => {
+                    self.agents.insert(a.name.clone(), a);
+                }
+                Ok(Some(Event::Lost { agent, reason })) => {
+                    warn!(%agent, "left before the capture started: {reason}");
+                    self.agents.remove(&agent);
+                }
+                Ok(Some(_)) => {}
+                Ok(None) => bail!("the server stopped"),
+                Err(_) => {
+                    let missing: Vec<&String> = listed
+                        .iter()
+                        .filter(|n| !self.agents.contains_key(*n))
+                        .collect();
+                    bail!(
+                        "agents {missing:?} did not join within {:.0} s ({} of {} joined: {:?})",
+                        timeout.as_secs_f64(),
+                        self.agents.len(),
+                        listed.len(),
+                        self.agents.keys().collect::<Vec<_>>()
+                    );
+                }
+            }
+        }
+        info!("all {} agents joined", listed.len());
+        Ok(())
+    }
+
+    /// Handles an event that is not the one being waited for.
+    fn background(&mut self, ev: Event) -> Result<Option<(String, AgentMessage)>> {
+        match ev {
+            Event::Lost { agent, reason } => {
+                bail!("agent '{agent}' was lost: {reason}")
+            }
+            Event::Joined(a) => {
+                warn!(agent = %a.name, "joined during the capture; rejoining is not supported yet");
+                a.conn.close(4u32.into(), b"the capture is already running");
+                Ok(None)
+            }
+            Event::Columns {
+                agent,
+                header,
+                entries,
+                bytes,
+                decode_s,
+            } => {
+                self.ingest.blobs += 1;
+                self.ingest.bytes += bytes as u64;
+                self.ingest.entries += entries.len() as u64;
+                self.ingest.decode_s += decode_s;
+                let key = (
+                    header.camera,
+                    header.level,
+                    header.content == ColumnContent::Flood,
+                );
+                let inc = self.incoming.entry(key).or_default();
+                if !inc.parts.insert(header.part) {
+                    bail!(
+                        "agent '{agent}' sent part {} of camera {} level {} twice",
+                        header.part,
+                        header.camera,
+                        header.level
+                    );
+                }
+                if let ColumnContent::Entries { grid } = header.content {
+                    if inc.grid.is_some_and(|g| g != grid) {
+                        bail!(
+                            "agent '{agent}' sent camera {} level {} on two grids",
+                            header.camera,
+                            header.level
+                        );
+                    }
+                    inc.grid = Some(grid);
+                }
+                inc.entries.extend(entries);
+                Ok(None)
+            }
+            Event::Message {
+                agent,
+                msg: AgentMessage::Error { message },
+            } => bail!("agent '{agent}' failed: {message}"),
+            Event::Message { agent, msg } => Ok(Some((agent, msg))),
+        }
+    }
+
+    fn schedule(
+        &mut self,
+        kind: FrameKind,
+        pattern: Option<Pattern>,
+        exposures_us: &[u32],
+        frame_id: Option<(u64, u32)>,
+        to: &[String],
+    ) -> InFlight {
+        let timing = &self.shared.cfg.timing;
+        let window_ns = timing.window_ns(exposures_us);
+        let lead = net::now_ns() + timing.schedule_lead_us * 1000;
+        let display_start_ns = lead.max(self.last_end_ns);
+        self.last_end_ns = display_start_ns + window_ns;
+        let (frame_id, attempt) = frame_id.unwrap_or_else(|| {
+            self.next_frame_id += 1;
+            (self.next_frame_id - 1, 0)
+        });
+        let readout = timing.readout_us * exposures_us.len() as u64;
+        self.camera_bound_s +=
+            (exposures_us.iter().map(|&e| e as u64).sum::<u64>() + readout) as f64 * 1e-6;
+        let schedule = FrameSchedule {
+            frame_id,
+            attempt,
+            kind,
+            pattern,
+            exposures_us: exposures_us.to_vec(),
+            gain: self.cfg().capture.bracket.gain,
+            display_start_ns,
+            window_ns,
+        };
+        for name in to {
+            let _ = self.agents[name]
+                .tx
+                .send(CoordinatorMessage::Frame(schedule.clone()));
+        }
+        let (level, index) = match kind {
+            FrameKind::Level { level, index } => (Some(level), Some(index)),
+            _ => (None, None),
+        };
+        self.frames.push(FrameTiming {
+            frame_id,
+            attempt,
+            kind: match kind {
+                FrameKind::Flood => "flood",
+                FrameKind::Dark => "dark",
+                FrameKind::Level { .. } => "level",
+            }
+            .into(),
+            level,
+            index,
+            display_start_ns,
+            window_ns,
+            exposures: Vec::new(),
+            missed_by: Vec::new(),
+        });
+        InFlight {
+            schedule,
+            waiting: to.iter().cloned().collect(),
+            timing: self.frames.len() - 1,
+        }
+    }
+
+    /// Shows `frames` in order, at most `pipeline_depth` ahead of the slowest
+    /// agent, retaking a frame for an agent that missed its window. Returns
+    /// per frame whether some camera saturated.
+    async fn show(
+        &mut self,
+        frames: Vec<(FrameKind, Option<Pattern>, Vec<u32>)>,
+        new_patterns: bool,
+    ) -> Result<Vec<bool>> {
+        let depth = self.cfg().timing.pipeline_depth as usize;
+        let max_retakes = self.cfg().timing.max_retakes;
+        let everyone: Vec<String> = self.agents.keys().cloned().collect();
+        let mut flight: VecDeque<InFlight> = VecDeque::new();
+        let mut done = vec![false; frames.len()];
+        let mut saturated = vec![false; frames.len()];
+        let first_id = self.next_frame_id;
+        let mut next = 0;
+        let mut finished = 0;
+        // A frame's deadline: generous, the level timeout.
+        let patience = Duration::from_secs_f64(self.cfg().network.level_timeout_s);
+        while finished < frames.len() {
+            while next < frames.len() && flight.len() < depth {
+                let (kind, pattern, exposures) = frames[next].clone();
+                let f = self.schedule(kind, pattern, &exposures, None, &everyone);
+                self.stats.frames += exposures.len() as u64;
+                self.stats.patterns += new_patterns as u64;
+                flight.push_back(f);
+                next += 1;
+            }
+            let ev = self
+                .next_event(Instant::now() + patience, "frame reports")
+                .await?;
+            let Some((agent, msg)) = self.background(ev)? else {
+                continue;
+            };
+            let AgentMessage::FrameDone(d) = msg else {
+                bail!("agent '{agent}' sent {msg:?} while frames were being shown");
+            };
+            let Some(pos) = flight
+                .iter()
+                .position(|f| f.schedule.frame_id == d.frame_id && f.schedule.attempt == d.attempt)
+            else {
+                bail!(
+                    "agent '{agent}' reported frame {} attempt {}, which is not being shown",
+                    d.frame_id,
+                    d.attempt
+                );
+            };
+            let timing = flight[pos].timing;
+            for e in &d.cameras {
+                self.frames[timing].exposures.push(ExposureTiming {
+                    agent: agent.clone(),
+                    camera: e.camera,
+                    start_ns: e.start_ns,
+                    end_ns: e.end_ns,
+                });
+            }
+            if d.missed {
+                self.frames[timing].missed_by.push(agent.clone());
+                let n = self.retakes.entry((d.frame_id, agent.clone())).or_default();
+                *n += 1;
+                if *n > max_retakes {
+                    bail!(
+                        "agent '{agent}' missed the display window of frame {} {} times",
+                        d.frame_id,
+                        n
+                    );
+                }
+                let attempt = *n;
+                warn!(%agent, frame = d.frame_id, attempt, "missed its display window: retaking");
+                flight[pos].waiting.remove(&agent);
+                let s = flight[pos].schedule.clone();
+                let retake = self.schedule(
+                    s.kind,
+                    s.pattern.clone(),
+                    &s.exposures_us,
+                    Some((s.frame_id, attempt)),
+                    std::slice::from_ref(&agent),
+                );
+                // The retake stands in for this agent's share of the frame.
+                flight.push_back(retake);
+            } else {
+                flight[pos].waiting.remove(&agent);
+                saturated[(d.frame_id - first_id) as usize] |=
+                    d.cameras.iter().any(|c| c.saturated);
+            }
+            // A frame is complete once no agent owes a report for any attempt.
+            if flight[pos].waiting.is_empty() {
+                let id = flight.remove(pos).unwrap().schedule.frame_id;
+                if !flight.iter().any(|f| f.schedule.frame_id == id) {
+                    let k = (id - first_id) as usize;
+                    if !done[k] {
+                        done[k] = true;
+                        finished += 1;
+                    }
+                }
+            }
+        }
+        Ok(saturated)
+    }
+
+    /// Floodlit bracket (extended downwards until nothing saturates) and dark
+    /// brackets, then every camera's calibration.
+    async fn calibrate(&mut self) -> Result<Vec<LevelSummary>> {
+        let bracket = self.cfg().capture.bracket.exposures_us.clone();
+        let mut exposures = bracket.clone();
+        let mut flood = exposures.clone();
+        let mut first = true;
+        loop {
+            let sat = self
+                .show(
+                    vec![(FrameKind::Flood, Some(Pattern::Flood), exposures.clone())],
+                    first,
+                )
+                .await?[0];
+            first = false;
+            let shortest = flood[0];
+            if !sat || shortest <= 1 {
+                break;
+            }
+            let shorter = (shortest / 4).max(1);
+            flood.insert(0, shorter);
+            exposures = vec![shorter];
+            debug!(
+                shorter,
+                "the floodlit frame saturates: adding a shorter exposure"
+            );
+        }
+        let repeats = self.cfg().capture.dark_repeats;
+        let darks: Vec<_> = (0..repeats)
+            .map(|_| (FrameKind::Dark, Some(Pattern::Dark), flood.clone()))
+            .collect();
+        // Only the first dark bracket is a new pattern.
+        self.show(darks[..1].to_vec(), true).await?;
+        self.show(darks[1..].to_vec(), false).await?;
+        let level = self.end_level(CALIBRATION_LEVEL).await?;
+        let mut summaries = Vec::new();
+        for c in level {
+            let cal = c
+                .calibration
+                .ok_or_else(|| anyhow!("camera {} sent no calibration figures", c.camera))?;
+            self.stats.dark_noise_dn.push(cal.dark_noise_dn);
+            self.stats.noise_floor.push(cal.noise_floor);
+            summaries.push(c.summary);
+        }
+        Ok(summaries)
+    }
+
+    async fn levels(&mut self, mut summaries: Vec<LevelSummary>) -> Result<()> {
+        let p = self.cfg().projector_size();
+        let mut planner = self.cfg().capture.scheme.planner(p);
+        let bracket = self.cfg().capture.bracket.exposures_us.clone();
+        while let Some(plan) = planner.next_level(&summaries) {
+            let t = Instant::now();
+            info!(
+                level = plan.index,
+                grid = ?plan.grid,
+                frames = plan.frames.len(),
+                "level planned"
+            );
+            self.broadcast(CoordinatorMessage::Level(plan.clone()));
+            let frames = (0..plan.frames.len())
+                .map(|i| {
+                    (
+                        FrameKind::Level {
+                            level: plan.index,
+                            index: i as u32,
+                        },
+                        None,
+                        bracket.clone(),
+                    )
+                })
+                .collect();
+            self.show(frames, true).await?;
+            let cams = self.end_level(plan.index).await?;
+            let nnz = cams.iter().map(|c| c.entries as usize).sum();
+            summaries = cams.into_iter().map(|c| c.summary).collect();
+            let stats = LevelStats {
+                index: plan.index,
+                grid: plan.grid,
+                frames: plan.frames.len(),
+                blocks_lit: plan
+                    .frames
+                    .iter()
+                    .map(|f| match f {
+                        Pattern::Blocks { ids, .. } => ids.len(),
+                        _ => 0,
+                    })
+                    .sum(),
+                nnz,
+                wall_s: t.elapsed().as_secs_f64(),
+            };
+            info!(
+                level = stats.index,
+                frames = stats.frames,
+                entries = stats.nnz,
+                wall_s = format!("{:.2}", stats.wall_s),
+                "level stored"
+            );
+            self.stats.levels.push(stats);
+        }
+        Ok(())
+    }
+
+    /// Ends a level on every agent, collects summaries and columns, stores
+    /// them durably and acknowledges. Returns the cameras' reports by rig index.
+    async fn end_level(&mut self, level: u32) -> Result<Vec<CameraLevel>> {
+        self.broadcast(CoordinatorMessage::EndLevel { level });
+        let deadline = Instant::now() + Duration::from_secs_f64(self.cfg().network.level_timeout_s);
+        loop {
+            let complete = self.agents.keys().all(|a| {
+                self.level_done.get(a).is_some_and(|(l, cams)| {
+                    *l == level
+                        && cams.iter().all(|c| {
+                            let got = |flood| {
+                                self.incoming
+                                    .get(&(c.camera, level, flood))
+                                    .map_or(0, |i| i.parts.len() as u32)
+                            };
+                            got(false) == c.parts && (c.calibration.is_none() || got(true) == 1)
+                        })
+                })
+            });
+            if complete {
+                break;
+            }
+            let waiting: Vec<String> = self
+                .agents
+                .keys()
+                .filter(|a| !self.level_done.contains_key(*a))
+                .cloned()
+                .collect();
+            let ev = self
+                .next_event(
+                    deadline,
+                    &format!("level {level} results (from {waiting:?})"),
+                )
+                .await?;
+            if let Some((agent, msg)) = self.background(ev)? {
+                match msg {
+                    AgentMessage::LevelDone { level: l, cameras } if l == level => {
+                        let own = &self.agents[&agent].cameras;
+                        let mut got: Vec<u32> = cameras.iter().map(|c| c.camera).collect();
+                        got.sort_unstable();
+                        let mut want = own.clone();
+                        want.sort_unstable();
+                        if got != want {
+                            bail!("agent '{agent}' reported cameras {got:?} for level {level}, it drives {want:?}");
+                        }
+                        self.level_done.insert(agent, (l, cameras));
+                    }
+                    other => bail!("agent '{agent}' sent {other:?} at the end of level {level}"),
+                }
+            }
+        }
+        // Store every camera's level, then acknowledge it.
+        let mut reports: Vec<(String, CameraLevel)> = self
+            .level_done
+            .drain()
+            .flat_map(|(a, (_, cams))| cams.into_iter().map(move |c| (a.clone(), c)))
+            .collect();
+        reports.sort_by_key(|(_, c)| c.camera);
+        let t = Instant::now();
+        for (agent, c) in &reports {
+            if let Some(inc) = self.incoming.remove(&(c.camera, level, true)) {
+                let mut flood: Vec<Rgb> = vec![[0.0; 3]; inc.entries.len()];
+                for e in &inc.entries {
+                    if let Some(v) = flood.get_mut(e.pixel as usize) {
+                        *v = e.rgb;
+                    }
+                }
+                self.store.write_flood(c.camera as usize, &flood)?;
+            }
+            if let Some(inc) = self.incoming.remove(&(c.camera, level, false)) {
+                let grid = inc.grid.expect("entries come with their grid");
+                if inc.entries.len() as u64 != c.entries {
+                    bail!(
+                        "agent '{agent}' reported {} entries for camera {} level {level}, sent {}",
+                        c.entries,
+                        c.camera,
+                        inc.entries.len()
+                    );
+                }
+                let m = LevelMatrix::from_entries(LevelEntries {
+                    grid,
+                    entries: inc.entries,
+                });
+                tokio::task::block_in_place(|| {
+                    self.store.write_level(c.camera as usize, level, &m)
+                })?;
+            }
+            let _ = self.agents[agent].tx.send(CoordinatorMessage::Ack {
+                level,
+                camera: c.camera,
+            });
+        }
+        self.ingest.store_s += t.elapsed().as_secs_f64();
+        Ok(reports.into_iter().map(|(_, c)| c).collect())
+    }
+
+    /// Section 3.4's energy renormalisation, applied to the stored levels.
+    fn renormalise(&mut self) -> Result<()> {
+        let mut t = self.store.read_transport()?;
+        for (i, cam) in t.cameras.iter_mut().enumerate() {
+            let flood = self.store.read_flood(i)?.ok_or_else(|| {
+                anyhow!("camera {i} has no floodlit image to renormalise against")
+            })?;
+            cam.renormalise(&flood);
+        }
+        let stored: Vec<Vec<Option<u32>>> = self
+            .store
+            .manifest
+            .cameras
+            .iter()
+            .map(|c| {
+                c.levels
+                    .iter()
+                    .filter(|l| l.nnz > 0)
+                    .map(|l| l.level)
+                    .collect()
+            })
+            .collect();
+        for (i, (cam, ids)) in t.cameras.iter().zip(stored).enumerate() {
+            for (m, id) in cam.levels.iter().zip(ids) {
+                self.store
+                    .write_level(i, id.unwrap_or(CALIBRATION_LEVEL), m)?;
+            }
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,424 @@
+//! The agent's network side: connect to the coordinator (with backoff), join,
+//! keep the clock offset, and run a capture session: the control stream in,
+//! the camera stage (exposes every frame inside its display window), the
+//! processing stage (a thread, see [`crate::process`]) and the streams out.
+
+use crate::camera::{CameraThread, Clock, ExposeCommand, SimShutter};
+use crate::process::{Outgoing, Processor, Work};
+use anyhow::{anyhow, Context, Result};
+use common::config::{AgentConfig, RigConfig};
+use common::net::{self, Liveness};
+use common::wire::{
+    AgentMessage, CameraExposure, CameraInfo, CoordinatorMessage, FrameDone, FrameSchedule, Join,
+    MAX_CONTROL_MESSAGE, PROTOCOL_VERSION,
+};
+use std::net::SocketAddr;
+use std::path::Path;
+use std::time::Duration;
+use tokio::sync::mpsc;
+use tracing::{debug, info, warn};
+
+/// How a session ended badly.
+#[derive(Debug)]
+enum SessionError {
+    /// The coordinator is not there (yet): try again.
+    Unreachable(String),
+    /// The coordinator refused this agent: trying again will not help.
+    Refused(String),
+    /// The connection broke after the join.
+    Lost(String),
+}
+
+/// Runs the agent: connects, serves captures; with `once`, exits after one.
+pub async fn run(cfg: AgentConfig, once: bool) -> Result<()> {
+    let liveness = Liveness::default();
+    let client = net::client_config(&cfg.ca, &cfg.cert, &cfg.key, liveness)?;
+    let addr: SocketAddr = cfg.coordinator.parse()?;
+    let bind: SocketAddr = if addr.is_ipv4() {
+        "0.0.0.0:0".parse()?
+    } else {
+        "[::]:0".parse()?
+    };
+    let mut endpoint = quinn::Endpoint::client(bind).context("opening a UDP socket")?;
+    endpoint.set_default_client_config(client);
+    let first = Duration::from_millis(100);
+    let mut backoff = first;
+    let max = Duration::from_secs_f64(cfg.max_backoff_s);
+    loop {
+        match session(&endpoint, addr, &cfg).await {
+            Ok(()) => {
+                info!("capture finished");
+                if once {
+                    endpoint.wait_idle().await;
+                    return Ok(());
+                }
+                backoff = first;
+            }
+            Err(SessionError::Refused(r)) => {
+                return Err(anyhow!(
+                    "the coordinator at {addr} refused agent {}: {r}",
+                    cfg.name
+                ))
+            }
+            Err(SessionError::Unreachable(e)) => {
+                info!("coordinator {addr} not reachable ({e}); retrying in {backoff:?}");
+                tokio::time::sleep(backoff).await;
+                backoff = (backoff * 2).min(max);
+            }
+            Err(SessionError::Lost(e)) => {
+                if once {
+                    return Err(anyhow!("connection to the coordinator lost: {e}"));
+                }
+                warn!("connection to the coordinator lost: {e}; reconnecting");
+                tokio::time::sleep(backoff).await;
+            }
+        }
+    }
+}
+
+/// A TLS alert from the peer (a refused certificate) is final; anything else
+/// before the join may be a coordinator that is not up yet.
+fn classify(e: quinn::ConnectionError) -> SessionError {
+    use quinn::ConnectionError as C;
+    match &e {
+        C::ConnectionClosed(c) if (0x100..0x200).contains(&u64::from(c.error_code)) => {
+            SessionError::Refused(format!("TLS handshake refused: {e}"))
+        }
+        C::TransportError(t) if (0x100..0x200).contains(&u64::from(t.code)) => {
+            SessionError::Refused(format!("TLS handshake failed: {e}"))
+        }
+        C::ApplicationClosed(a) => {
+            SessionError::Refused(String::from_utf8_lossy(&a.reason).into_owned())
+        }
+        _ => SessionError::Unreachable(e.to_string()),
+    }
+}
+
+async fn session(
+    endpoint: &quinn::Endpoint,
+    addr: SocketAddr,
+    cfg: &AgentConfig,
+) -> Result<(), SessionError> {
+    let conn = endpoint
+        .connect(addr, &cfg.server_name)
+        .map_err(|e| SessionError::Unreachable(e.to_string()))?
+        .await
+        .map_err(classify)?;
+    let (mut send, mut recv) = conn.open_bi().await.map_err(classify)?;
+    let join = Join {
+        protocol_version: PROTOCOL_VERSION,
+        agent: cfg.name.clone(),
+        software: common::VERSION.into(),
+        cameras: cfg
+            .cameras
+            .iter()
+            .map(|c| CameraInfo {
+                name: c.name.clone(),
+                width: c.width,
+                height: c.height,
+                driver: c.driver.clone(),
+            })
+            .collect(),
+    };
+    net::write_message(&mut send, &AgentMessage::Join(join))
+        .await
+        .map_err(|e| SessionError::Unreachable(e.to_string()))?;
+    // The join is complete only when the coordinator answers: a refused client
+    // certificate shows here, not at connect.
+    let first =
+        net::read_message::<CoordinatorMessage>(&mut recv, "welcome", MAX_CONTROL_MESSAGE).await;
+    let welcome = match first {
+        Ok(Some(CoordinatorMessage::Welcome(w))) => w,
+        Ok(Some(CoordinatorMessage::Reject { reason })) => {
+            return Err(SessionError::Refused(reason))
+        }
+        Ok(other) => {
+            return Err(SessionError::Lost(format!(
+                "expected a welcome, got {other:?}"
+            )))
+        }
+        Err(e) => {
+            return Err(match conn.close_reason() {
+                Some(r) => classify(r),
+                None => SessionError::Unreachable(e.to_string()),
+            })
+        }
+    };
+    if welcome.protocol_version != PROTOCOL_VERSION {
+        return Err(SessionError::Refused(format!(
+            "protocol version {}, this agent speaks {PROTOCOL_VERSION}",
+            welcome.protocol_version
+        )));
+    }
+    let rig = RigConfig::parse(
+        &welcome.rig_config,
+        Path::new("(rig config from the coordinator)"),
+    )
+    .map_err(|e| SessionError::Refused(e.to_string()))?;
+    if welcome.camera_indices.len() != cfg.cameras.len() {
+        return Err(SessionError::Refused(
+            "welcome does not map every camera".into(),
+        ));
+    }
+    info!(
+        session = welcome.session_id,
+        cameras = ?welcome.camera_indices,
+        "joined the capture"
+    );
+    run_capture(conn, send, recv, cfg, rig, welcome).await
+}
+
+enum Stage {
+    Frame(FrameSchedule),
+    Pass(Work),
+}
+
+async fn run_capture(
+    conn: quinn::Connection,
+    mut send: quinn::SendStream,
+    mut recv: quinn::RecvStream,
+    cfg: &AgentConfig,
+    rig: RigConfig,
+    welcome: common::wire::Welcome,
+) -> Result<(), SessionError> {
+    let clock = Clock::default();
+    let timing = rig.timing.clone();
+    let cams: Vec<(u32, bool)> = welcome
+        .camera_indices
+        .iter()
+        .zip(&cfg.cameras)
+        .map(|(&i, c)| (i, c.driver == "sim"))
+        .collect();
+    let threads: Vec<CameraThread> = cfg
+        .cameras
+        .iter()
+        .map(|c| {
+            CameraThread::spawn(
+                c.name.clone(),
+                Box::new(SimShutter {
+                    real_time: timing.simulate_exposure_time,
+                }),
+                clock.clone(),
+            )
+        })
+        .collect();
+
+    // Control messages out, in order.
+    let (ctl_tx, mut ctl_rx) = mpsc::unbounded_channel::<AgentMessage>();
+    let writer = tokio::spawn(async move {
+        while let Some(m) = ctl_rx.recv().await {
+            if let Err(e) = net::write_message(&mut send, &m).await {
+                return Err(e.to_string());
+            }
+        }
+        let _ = send.finish();
+        Ok(())
+    });
+
+    // Processing stage.
+    let (out_tx, mut out_rx) = mpsc::unbounded_channel::<Outgoing>();
+    let (work_tx, work_rx) = std::sync::mpsc::channel::<Work>();
+    let session_id = welcome.session_id;
+    let values = welcome.values;
+    let rig2 = rig.clone();
+    let out_tx2 = out_tx.clone();
+    std::thread::Builder::new()
+        .name("processing".into())
+        .spawn(
+            move || match Processor::new(session_id, &rig2, &cams, values) {
+                Ok(p) => p.run(work_rx, out_tx2),
+                Err(e) => {
+                    let _ = out_tx2.send(Outgoing::Failed(e));
+                }
+            },
+        )
+        .expect("spawn processing thread");
+
+    // Outgoing: control messages and column streams.
+    let conn2 = conn.clone();
+    let ctl = ctl_tx.clone();
+    let mut outgoing = tokio::spawn(async move {
+        while let Some(o) = out_rx.recv().await {
+            match o {
+                Outgoing::Control(m) => {
+                    let _ = ctl.send(m);
+                }
+                Outgoing::Columns(header, blob) => {
+                    let mut s = conn2.open_uni().await.map_err(|e| e.to_string())?;
+                    net::write_message(&mut s, &header)
+                        .await
+                        .map_err(|e| e.to_string())?;
+                    net::write_blob(&mut s, &blob)
+                        .await
+                        .map_err(|e| e.to_string())?;
+                    let _ = s.finish();
+                }
+                Outgoing::Failed(e) => {
+                    let _ = ctl.send(AgentMessage::Error { message: e.clone() });
+                    return Err(e);
+                }
+            }
+        }
+        Ok::<(), String>(())
+    });
+
+    // Clock: a burst of pings, then one a second; the lowest-delay sample wins.
+    let ctl = ctl_tx.clone();
+    let pinger = tokio::spawn(async move {
+        for seq in 0u64.. {
+            let m = AgentMessage::ClockPing {
+                seq,
+                agent_sent_ns: net::now_ns(),
+            };
+            if ctl.send(m).is_err() {
+                break;
+            }
+            let wait = if seq < 8 { 20 } else { 1000 };
+            tokio::time::sleep(Duration::from_millis(wait)).await;
+        }
+    });
+
+    // Camera stage: frames in order, each camera on its thread, in parallel.
+    let (stage_tx, mut stage_rx) = mpsc::unbounded_channel::<Stage>();
+    let ctl = ctl_tx.clone();
+    let timing2 = timing.clone();
+    let stage = tokio::spawn(async move {
+        while let Some(s) = stage_rx.recv().await {
+            let schedule = match s {
+                Stage::Pass(w) => {
+                    if work_tx.send(w).is_err() {
+                        break;
+                    }
+                    continue;
+                }
+                Stage::Frame(f) => f,
+            };
+            let cmd = ExposeCommand {
+                exposures_us: schedule.exposures_us.clone(),
+                display_start_ns: schedule.display_start_ns,
+                settle_us: timing2.settle_us,
+                readout_us: timing2.readout_us,
+            };
+            let pending: Vec<_> = threads.iter().map(|t| t.submit(cmd.clone())).collect();
+            let mut exposures = Vec::new();
+            let mut pixels = Vec::new();
+            for (rx, &camera) in pending.into_iter().zip(&welcome.camera_indices) {
+                let e = rx
+                    .await
+                    .unwrap_or_else(|_| Err("camera thread stopped".into()))
+                    .map_err(|e| format!("camera {camera}: {e}"))?;
+                exposures.push(CameraExposure {
+                    camera,
+                    start_ns: e.start_ns,
+                    end_ns: e.end_ns,
+                    saturated: false,
+                });
+                pixels.push(e.pixels);
+            }
+            let end = schedule.display_start_ns + schedule.window_ns;
+            let missed = exposures
+                .iter()
+                .any(|e| e.start_ns < schedule.display_start_ns || e.end_ns > end);
+            if missed {
+                warn!(
+                    frame = schedule.frame_id,
+                    attempt = schedule.attempt,
+                    "exposure outside the display window; the frame will be retaken"
+                );
+                let _ = ctl.send(AgentMessage::FrameDone(FrameDone {
+                    frame_id: schedule.frame_id,
+                    attempt: schedule.attempt,
+                    missed: true,
+                    cameras: exposures,
+                }));
+                continue;
+            }
+            if work_tx
+                .send(Work::Frame {
+                    schedule,
+                    exposures,
+                    pixels,
+                })
+                .is_err()
+            {
+                break;
+            }
+        }
+        Ok::<(), String>(())
+    });
+
+    // Control stream in.
+    let result = loop {
+        let msg = tokio::select! {
+            m = net::read_message::<CoordinatorMessage>(&mut recv, "control message", MAX_CONTROL_MESSAGE) => m,
+            r = &mut outgoing => {
+                break Err(SessionError::Lost(match r {
+                    Ok(Err(e)) => format!("this agent failed: {e}"),
+                    _ => "the outgoing stage stopped".into(),
+                }));
+            }
+        };
+        let msg = match msg {
+            Ok(Some(m)) => m,
+            Ok(None) => {
+                break Err(SessionError::Lost(
+                    "the coordinator closed the control stream".into(),
+                ))
+            }
+            Err(e) => {
+                break Err(SessionError::Lost(match conn.close_reason() {
+                    Some(r) => r.to_string(),
+                    None => e.to_string(),
+                }))
+            }
+        };
+        match msg {
+            CoordinatorMessage::ClockPong {
+                agent_sent_ns,
+                coordinator_ns,
+                ..
+            } => {
+                let back = net::now_ns();
+                let rtt = back.saturating_sub(agent_sent_ns);
+                clock.offer(
+                    rtt,
+                    coordinator_ns as i64 - ((agent_sent_ns + back) / 2) as i64,
+                );
+            }
+            CoordinatorMessage::Level(plan) => {
+                debug!(level = plan.index, frames = plan.frames.len(), "level");
+                let _ = stage_tx.send(Stage::Pass(Work::Level(plan)));
+            }
+            CoordinatorMessage::Frame(f) => {
+                let _ = stage_tx.send(Stage::Frame(f));
+            }
+            CoordinatorMessage::EndLevel { level } => {
+                let _ = stage_tx.send(Stage::Pass(Work::EndLevel(level)));
+            }
+            CoordinatorMessage::Ack { level, camera } => {
+                debug!(level, camera, "columns durable at the coordinator");
+            }
+            CoordinatorMessage::Finish => break Ok(()),
+            CoordinatorMessage::Abort { reason } => {
+                break Err(SessionError::Lost(format!(
+                    "the coordinator stopped the capture: {reason}"
+                )))
+            }
+            other => {
+                break Err(SessionError::Lost(format!(
+                    "unexpected message during a capture: {other:?}"
+                )))
+            }
+        }
+    };
+    pinger.abort();
+    stage.abort();
+    outgoing.abort();
+    writer.abort();
+    drop(ctl_tx);
+    if result.is_ok() {
+        // Everything this agent sent was acknowledged before the coordinator finished.
+        conn.close(0u32.into(), b"capture finished");
+    }
+    result
+}

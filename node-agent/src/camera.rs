@@ -1,0 +1,138 @@
+//! Camera drivers. Each camera runs on an OS thread of its own behind a channel
+//! (vendor SDKs block), takes one exposure command at a time, exposes its
+//! bracket inside the frame's display window and reports when, on the
+//! coordinator's clock. Drivers never process pixels beyond reading them out.
+
+use common::net::now_ns;
+use std::sync::atomic::{AtomicI64, AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+use tokio::sync::{mpsc, oneshot};
+
+/// One bracket to expose.
+#[derive(Clone, Debug)]
+pub struct ExposeCommand {
+    pub exposures_us: Vec<u32>,
+    /// Coordinator clock.
+    pub display_start_ns: u64,
+    pub settle_us: u64,
+    pub readout_us: u64,
+}
+
+/// What a camera captured.
+pub enum Pixels {
+    /// A simulated camera: the frames are rendered, in frame order, by the
+    /// processing stage from the simulated scene (what the sensor integrated
+    /// during the reported interval).
+    Simulated,
+}
+
+pub struct Exposed {
+    /// Start of the first exposure and end of the last, coordinator clock.
+    pub start_ns: u64,
+    pub end_ns: u64,
+    pub pixels: Pixels,
+}
+
+/// A camera driver (runs on its own thread).
+pub trait CameraDriver: Send + 'static {
+    fn expose(&mut self, cmd: &ExposeCommand, clock: &Clock) -> Result<Exposed, String>;
+}
+
+/// This host's estimate of the coordinator's clock.
+#[derive(Clone)]
+pub struct Clock {
+    offset_ns: Arc<AtomicI64>,
+    best_rtt_ns: Arc<AtomicU64>,
+}
+
+impl Default for Clock {
+    fn default() -> Self {
+        Clock {
+            offset_ns: Arc::new(AtomicI64::new(0)),
+            best_rtt_ns: Arc::new(AtomicU64::new(u64::MAX)),
+        }
+    }
+}
+
+impl Clock {
+    /// Coordinator time now.
+    pub fn now(&self) -> u64 {
+        (now_ns() as i64 + self.offset_ns.load(Ordering::Relaxed)) as u64
+    }
+    /// A clock sample: keeps the offset of the lowest round trip seen (it
+    /// has the least queueing in it).
+    pub fn offer(&self, rtt_ns: u64, offset_ns: i64) {
+        if rtt_ns <= self.best_rtt_ns.load(Ordering::Relaxed) {
+            self.best_rtt_ns.store(rtt_ns, Ordering::Relaxed);
+            self.offset_ns.store(offset_ns, Ordering::Relaxed);
+            tracing::debug!(
+                rtt_us = rtt_ns / 1000,
+                offset_us = offset_ns / 1000,
+                "clock offset"
+            );
+        }
+    }
+    /// Sleeps until coordinator time `t_ns`.
+    pub fn sleep_until(&self, t_ns: u64) {
+        let now = self.now();
+        if t_ns > now {
+            std::thread::sleep(Duration::from_nanos(t_ns - now));
+        }
+    }
+}
+
+/// The simulated camera's shutter: waits for the display window and, when the
+/// rig says so, takes the exposure and readout time for real.
+pub struct SimShutter {
+    pub real_time: bool,
+}
+
+impl CameraDriver for SimShutter {
+    fn expose(&mut self, cmd: &ExposeCommand, clock: &Clock) -> Result<Exposed, String> {
+        clock.sleep_until(cmd.display_start_ns + cmd.settle_us * 1000);
+        let start_ns = clock.now();
+        if self.real_time {
+            for &e in &cmd.exposures_us {
+                // The exposure, then the readout.
+                let t = start_ns.max(clock.now()) + (e as u64 + cmd.readout_us) * 1000;
+                clock.sleep_until(t);
+            }
+        }
+        Ok(Exposed {
+            start_ns,
+            end_ns: clock.now(),
+            pixels: Pixels::Simulated,
+        })
+    }
+}
+
+type Job = (ExposeCommand, oneshot::Sender<Result<Exposed, String>>);
+
+/// A camera thread and its command channel.
+pub struct CameraThread {
+    tx: mpsc::UnboundedSender<Job>,
+}
+
+impl CameraThread {
+    pub fn spawn(name: String, mut driver: Box<dyn CameraDriver>, clock: Clock) -> Self {
+        let (tx, mut rx) = mpsc::unbounded_channel::<Job>();
+        std::thread::Builder::new()
+            .name(format!("camera-{name}"))
+            .spawn(move || {
+                while let Some((cmd, reply)) = rx.blocking_recv() {
+                    let _ = reply.send(driver.expose(&cmd, &clock));
+                }
+            })
+            .expect("spawn camera thread");
+        CameraThread { tx }
+    }
+
+    /// Starts exposing one bracket; the receiver resolves when the camera is done.
+    pub fn submit(&self, cmd: ExposeCommand) -> oneshot::Receiver<Result<Exposed, String>> {
+        let (reply, rx) = oneshot::channel();
+        // A stopped thread drops `reply`, which the receiver reports.
+        let _ = self.tx.send((cmd, reply));
+        rx
+    }
+}
