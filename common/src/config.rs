@@ -126,10 +126,10 @@ pub struct TimingConfig {
 }
 
 fn default_lead() -> u64 {
-    3000
+    5000
 }
 fn default_slack() -> u64 {
-    2000
+    10000
 }
 fn default_depth() -> u32 {
     2

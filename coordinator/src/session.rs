@@ -57,6 +57,8 @@ pub struct FrameTiming {
     pub index: Option<u32>,
     pub display_start_ns: u64,
     pub window_ns: u64,
+    /// The bracket, microseconds.
+    pub exposures_us: Vec<u32>,
     pub exposures: Vec<ExposureTiming>,
     /// Agents that exposed outside the window (the frame was retaken for them).
     pub missed_by: Vec<String>,
@@ -742,7 +744,9 @@ impl Session {
     ) -> InFlight {
         let timing = &self.shared.cfg.timing;
         let window_ns = timing.window_ns(exposures_us);
-        let lead = net::now_ns() + timing.schedule_lead_us * 1000;
+        // A retake gets a longer lead: a late schedule is the usual cause of a miss.
+        let attempt_lead = timing.schedule_lead_us << frame_id.map_or(0, |f| f.1.min(6));
+        let lead = net::now_ns() + attempt_lead * 1000;
         let display_start_ns = lead.max(self.last_end_ns);
         self.last_end_ns = display_start_ns + window_ns;
         let (frame_id, attempt) = frame_id.unwrap_or_else(|| {
@@ -784,6 +788,7 @@ impl Session {
             index,
             display_start_ns,
             window_ns,
+            exposures_us: exposures_us.to_vec(),
             exposures: Vec::new(),
             missed_by: Vec::new(),
         });
@@ -831,10 +836,12 @@ impl Session {
             let AgentMessage::FrameDone(d) = msg else {
                 bail!("agent '{agent}' sent {msg:?} while frames were being shown");
             };
-            let Some(pos) = flight
-                .iter()
-                .position(|f| f.schedule.frame_id == d.frame_id && f.schedule.attempt == d.attempt)
-            else {
+            // Several agents may retake one frame: each retake is its own showing.
+            let Some(pos) = flight.iter().position(|f| {
+                f.schedule.frame_id == d.frame_id
+                    && f.schedule.attempt == d.attempt
+                    && f.waiting.contains(&agent)
+            }) else {
                 bail!(
                     "agent '{agent}' reported frame {} attempt {}, which is not being shown",
                     d.frame_id,

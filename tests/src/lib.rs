@@ -1,1 +1,214 @@
-//! Helpers for the end-to-end tests: finding the binaries, temporary rigs, processes.
+//! Helpers for the end-to-end tests: the built binaries, throwaway rigs (a CA,
+//! a rig config, agent configs) and the processes of a capture.
+//!
+//! The tests start the real `coordinator` and `node-agent` binaries, which
+//! `cargo test --workspace` builds before running any test.
+
+use common::config::{AgentCamera, AgentConfig, RigConfig};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// A binary of this workspace, from the same profile as the running test.
+pub fn bin(name: &str) -> PathBuf {
+    let exe = std::env::current_exe().expect("test executable path");
+    let dir = exe.parent().and_then(|d| d.parent()).expect("target dir");
+    let p = dir.join(name);
+    assert!(
+        p.is_file(),
+        "{} is missing: run the tests with `cargo test --release --workspace`, which builds it",
+        p.display()
+    );
+    p
+}
+
+/// A directory removed when the test passes (kept for a look when it fails).
+pub struct TempDir(pub PathBuf);
+
+impl TempDir {
+    pub fn new(name: &str) -> TempDir {
+        let d = std::env::temp_dir().join(format!("dp-e2e-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(&d).unwrap();
+        TempDir(d)
+    }
+    pub fn path(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        if !std::thread::panicking() {
+            let _ = std::fs::remove_dir_all(&self.0);
+        }
+    }
+}
+
+/// A UDP port free on loopback right now.
+pub fn free_port() -> u16 {
+    std::net::UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// Runs a command to completion, panicking with its output if it fails.
+pub fn run_ok(cmd: &mut Command) -> String {
+    let out = cmd.output().expect("spawn");
+    assert!(
+        out.status.success(),
+        "{cmd:?} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+/// A throwaway rig on loopback: its PKI, config and agent configs.
+pub struct Rig {
+    pub dir: TempDir,
+    pub cfg: RigConfig,
+    pub config_path: PathBuf,
+    pub pki: PathBuf,
+    pub addr: String,
+}
+
+impl Rig {
+    /// A simulated rig from `cfg`, one agent per camera unless `cfg` lists agents.
+    pub fn new(name: &str, mut cfg: RigConfig) -> Rig {
+        let dir = TempDir::new(name);
+        let pki = dir.path().join("pki");
+        run_ok(
+            Command::new(bin("coordinator"))
+                .args(["rig", "init"])
+                .arg(&pki),
+        );
+        if cfg.agents.is_empty() {
+            cfg.one_agent_per_camera();
+        }
+        for a in &cfg.agents {
+            run_ok(
+                Command::new(bin("coordinator"))
+                    .args(["rig", "issue-agent", &a.name, "--pki"])
+                    .arg(&pki),
+            );
+        }
+        let addr = format!("127.0.0.1:{}", free_port());
+        cfg.network.listen = addr.clone();
+        cfg.network.pki = pki.clone();
+        let config_path = dir.path().join("rig.toml");
+        std::fs::write(&config_path, cfg.to_toml()).unwrap();
+        Rig {
+            dir,
+            cfg,
+            config_path,
+            pki,
+            addr,
+        }
+    }
+
+    pub fn store(&self) -> PathBuf {
+        self.dir.path().join("store")
+    }
+    pub fn timing(&self) -> PathBuf {
+        self.dir.path().join("timing.json")
+    }
+
+    /// Starts `coordinator capture`; its stderr goes to `coordinator.log`.
+    pub fn start_coordinator(&self) -> Child {
+        let log = std::fs::File::create(self.dir.path().join("coordinator.log")).unwrap();
+        Command::new(bin("coordinator"))
+            .arg("capture")
+            .arg("--config")
+            .arg(&self.config_path)
+            .arg("--store")
+            .arg(self.store())
+            .arg("--timing")
+            .arg(self.timing())
+            .stdout(Stdio::null())
+            .stderr(log)
+            .spawn()
+            .expect("start coordinator")
+    }
+
+    /// Writes the config of agent `name` with the given certificate files.
+    pub fn agent_config(&self, name: &str, cert: &Path, key: &Path, ca: &Path) -> PathBuf {
+        let cameras = self
+            .cfg
+            .agents
+            .iter()
+            .find(|a| a.name == name)
+            .map(|a| a.cameras.clone())
+            .unwrap_or_else(|| vec![self.cfg.cameras[0].name.clone()]);
+        let a = AgentConfig {
+            name: name.into(),
+            coordinator: self.addr.clone(),
+            server_name: common::net::COORDINATOR_NAME.into(),
+            ca: ca.to_path_buf(),
+            cert: cert.to_path_buf(),
+            key: key.to_path_buf(),
+            cameras: cameras
+                .iter()
+                .map(|c| {
+                    let cc = &self.cfg.cameras[self.cfg.camera_index(c).unwrap()];
+                    AgentCamera {
+                        name: c.clone(),
+                        driver: "sim".into(),
+                        width: cc.width,
+                        height: cc.height,
+                    }
+                })
+                .collect(),
+            max_backoff_s: 0.5,
+        };
+        let path = self.dir.path().join(format!("{name}.toml"));
+        std::fs::write(&path, a.to_toml()).unwrap();
+        path
+    }
+
+    /// Starts a node agent of this rig with its own certificate.
+    pub fn start_agent(&self, name: &str) -> Child {
+        let p = common::net::RigPki::new(&self.pki);
+        let cfg = self.agent_config(name, &p.agent_cert(name), &p.agent_key(name), &p.ca_cert());
+        self.spawn_agent(name, &cfg)
+    }
+
+    pub fn spawn_agent(&self, name: &str, config: &Path) -> Child {
+        let log = std::fs::File::create(self.dir.path().join(format!("{name}.log"))).unwrap();
+        Command::new(bin("node-agent"))
+            .args(["run", "--once", "--config"])
+            .arg(config)
+            .stdout(Stdio::null())
+            .stderr(log)
+            .spawn()
+            .expect("start node-agent")
+    }
+
+    pub fn log(&self, name: &str) -> String {
+        std::fs::read_to_string(self.dir.path().join(format!("{name}.log"))).unwrap_or_default()
+    }
+}
+
+/// Waits for a process, killing it after `timeout`.
+pub fn wait(child: &mut Child, timeout: Duration) -> Option<std::process::ExitStatus> {
+    let t = Instant::now();
+    while t.elapsed() < timeout {
+        if let Some(s) = child.try_wait().unwrap() {
+            return Some(s);
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let _ = child.kill();
+    let _ = child.wait();
+    None
+}
+
+/// A small simulated rig: `cameras` cameras of `cam` pixels, projector `proj`.
+pub fn small_rig(cameras: usize, proj: (u32, u32), cam: (u32, u32)) -> RigConfig {
+    let mut cfg = RigConfig::demo();
+    cfg.projector.width = proj.0;
+    cfg.projector.height = proj.1;
+    cfg.set_cameras(cameras, cam.0, cam.1);
+    cfg
+}

@@ -1,0 +1,360 @@
+//! The networked runtime end to end: `coordinator capture` and `node-agent run`
+//! processes on loopback, certificates from `coordinator rig`, T read back from
+//! the store and held against the simulated scene's ground truth.
+
+use common::capture::{capture_in_process, evaluate, CaptureSettings};
+use common::config::RigConfig;
+use common::net::{self, Liveness, RigPki};
+use common::relight::Reconstruction;
+use common::sim::{SceneKind, SimCamera, SimScene};
+use common::store::Store;
+use common::transport::Transport;
+use common::wire::{self, AgentMessage, CameraInfo, CoordinatorMessage, Join, PROTOCOL_VERSION};
+use e2e::{bin, run_ok, small_rig, wait, Rig};
+use std::process::Command;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+/// A rig whose simulated cameras take their exposure time for real: a short
+/// bracket with a sensor 20x as sensitive sees what the demo bracket sees.
+fn real_time_rig(cameras: usize) -> RigConfig {
+    let mut cfg = small_rig(cameras, (64, 48), (48, 36));
+    cfg.scene.kind = SceneKind::Plane;
+    cfg.capture.bracket.exposures_us = vec![50, 200, 800, 3200];
+    cfg.sensor.sensitivity *= 20.0;
+    cfg.timing.simulate_exposure_time = true;
+    cfg.timing.readout_us = 100;
+    cfg
+}
+
+fn in_process(cfg: &RigConfig, scene: &Arc<SimScene>) -> Transport {
+    let mut cams: Vec<SimCamera> = (0..cfg.cameras.len())
+        .map(|i| SimCamera::for_rig(scene.clone(), i, i, cfg.sensor.clone(), cfg.scene.seed))
+        .collect();
+    let settings: &CaptureSettings = &cfg.capture;
+    capture_in_process(&mut cams, settings, &mut |_| {}).transport
+}
+
+#[test]
+fn four_agents_capture_the_truth_and_match_the_in_process_capture() {
+    let rig = Rig::new("four", real_time_rig(4));
+    let mut coordinator = rig.start_coordinator();
+    let mut agents: Vec<_> = (0..4)
+        .map(|i| rig.start_agent(&format!("agent-{i}")))
+        .collect();
+    let status = wait(&mut coordinator, Duration::from_secs(180));
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "coordinator failed: {}",
+        rig.log("coordinator")
+    );
+    for (i, a) in agents.iter_mut().enumerate() {
+        let s = wait(a, Duration::from_secs(10));
+        assert!(
+            s.is_some_and(|s| s.success()),
+            "agent-{i}: {}",
+            rig.log(&format!("agent-{i}"))
+        );
+    }
+
+    // The stored T against the ground truth, with the capture core's thresholds.
+    let store = Store::open(&rig.store()).unwrap();
+    assert!(store.manifest.complete);
+    let t = store.read_transport().unwrap();
+    let scene = Arc::new(SimScene::build(rig.cfg.scene_params()).unwrap());
+    let e = evaluate(&scene, &t, Reconstruction::Bicubic, 8, 9);
+    println!(
+        "networked, 4 agents: dual {:.4}, relight {:?}, energy {:.4}",
+        e.dual_rel_rmse, e.relight_rel_rmse_per_camera, e.energy_ratio
+    );
+    assert!(e.dual_rel_rmse < 0.02, "{e:?}");
+    for err in &e.relight_rel_rmse_per_camera {
+        assert!(*err < 0.03, "{e:?}");
+    }
+    assert!((e.energy_ratio - 1.0).abs() < 0.01, "{e:?}");
+
+    // The same seed in one process: the same entries, values equal up to the
+    // f16 encoding of the columns.
+    let reference = in_process(&rig.cfg, &scene);
+    for (c, (a, b)) in t.cameras.iter().zip(&reference.cameras).enumerate() {
+        assert_eq!(a.levels.len(), b.levels.len(), "camera {c}");
+        for (la, lb) in a.levels.iter().zip(&b.levels) {
+            assert_eq!(la.grid, lb.grid);
+            assert_eq!(la.blocks, lb.blocks, "camera {c} {:?}", la.grid);
+            assert_eq!(la.pixels, lb.pixels, "camera {c} {:?}", la.grid);
+            for (va, vb) in la.values.iter().zip(&lb.values) {
+                for k in 0..3 {
+                    let tol = 1e-3 * vb[k].abs() + 1e-9;
+                    assert!((va[k] - vb[k]).abs() <= tol, "{va:?} vs {vb:?}");
+                }
+            }
+        }
+    }
+
+    // Frame timing: every exposure inside its frame's display window, and the
+    // cameras really took the bracket's time.
+    let timing: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(rig.timing()).unwrap()).unwrap();
+    let frames = timing.as_array().unwrap();
+    let mut exposures = 0;
+    for f in frames {
+        let bracket_ns: u64 = f["exposures_us"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|e| e.as_u64().unwrap() * 1000)
+            .sum();
+        let start = f["display_start_ns"].as_u64().unwrap();
+        let end = start + f["window_ns"].as_u64().unwrap();
+        let missed: Vec<&str> = f["missed_by"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|m| m.as_str().unwrap())
+            .collect();
+        for x in f["exposures"].as_array().unwrap() {
+            if missed.contains(&x["agent"].as_str().unwrap()) {
+                continue;
+            }
+            let (s, e) = (
+                x["start_ns"].as_u64().unwrap(),
+                x["end_ns"].as_u64().unwrap(),
+            );
+            assert!(
+                s >= start && e <= end,
+                "exposure {s}..{e} outside {start}..{end}: {f}"
+            );
+            assert!(e - s >= bracket_ns, "exposure of {} ns", e - s);
+            exposures += 1;
+        }
+    }
+    let showings = frames.iter().filter(|f| f["attempt"] == 0).count();
+    assert!(
+        exposures >= 4 * showings,
+        "{exposures} exposures for {showings} frames"
+    );
+}
+
+#[test]
+fn agents_from_another_ca_or_not_listed_are_refused_and_the_listed_one_captures() {
+    let mut cfg = small_rig(1, (32, 24), (24, 18));
+    cfg.scene.kind = SceneKind::Plane;
+    let rig = Rig::new("refused", cfg);
+    let other = rig.dir.path().join("other-ca");
+    run_ok(
+        Command::new(bin("coordinator"))
+            .args(["rig", "init"])
+            .arg(&other),
+    );
+    run_ok(
+        Command::new(bin("coordinator"))
+            .args(["rig", "issue-agent", "agent-0", "--pki"])
+            .arg(&other),
+    );
+    run_ok(
+        Command::new(bin("coordinator"))
+            .args(["rig", "issue-agent", "intruder", "--pki"])
+            .arg(&rig.pki),
+    );
+    let (ours, theirs) = (RigPki::new(&rig.pki), RigPki::new(&other));
+    let mut coordinator = rig.start_coordinator();
+
+    // A certificate another CA signed, for a listed name.
+    let forged = rig.agent_config(
+        "agent-0",
+        &theirs.agent_cert("agent-0"),
+        &theirs.agent_key("agent-0"),
+        &ours.ca_cert(),
+    );
+    let mut a = rig.spawn_agent("forged", &forged);
+    let s = wait(&mut a, Duration::from_secs(20)).expect("forged agent gave up");
+    assert!(!s.success());
+    let log = rig.log("forged");
+    assert!(log.contains("refused") && log.contains("TLS"), "{log}");
+
+    // A certificate of the rig CA for a name the rig config does not list.
+    let unlisted = rig.agent_config(
+        "intruder",
+        &ours.agent_cert("intruder"),
+        &ours.agent_key("intruder"),
+        &ours.ca_cert(),
+    );
+    let mut a = rig.spawn_agent("intruder", &unlisted);
+    let s = wait(&mut a, Duration::from_secs(20)).expect("unlisted agent gave up");
+    assert!(!s.success());
+    let log = rig.log("intruder");
+    assert!(log.contains("'intruder' is not in the rig config"), "{log}");
+
+    // An agent that trusts another CA does not accept this coordinator.
+    let wrong_root = rig.agent_config(
+        "agent-0",
+        &ours.agent_cert("agent-0"),
+        &ours.agent_key("agent-0"),
+        &theirs.ca_cert(),
+    );
+    let mut a = rig.spawn_agent("wrong-root", &wrong_root);
+    let s = wait(&mut a, Duration::from_secs(20)).expect("agent gave up");
+    assert!(!s.success());
+    assert!(
+        rig.log("wrong-root").contains("TLS"),
+        "{}",
+        rig.log("wrong-root")
+    );
+
+    // The listed agent with its own certificate captures.
+    let mut a = rig.start_agent("agent-0");
+    let s = wait(&mut coordinator, Duration::from_secs(60));
+    assert!(
+        s.is_some_and(|s| s.success()),
+        "{}\n{}",
+        rig.log("coordinator"),
+        rig.log("agent-0")
+    );
+    assert!(wait(&mut a, Duration::from_secs(10)).is_some_and(|s| s.success()));
+    let log = rig.log("coordinator");
+    assert!(log.contains("TLS handshake"), "{log}");
+    assert!(log.contains("not in the rig config"), "{log}");
+    assert!(Store::open(&rig.store()).unwrap().manifest.complete);
+}
+
+/// Connects with agent-1's certificate, optionally joins, sends `bytes` on the
+/// control stream and returns the reason the coordinator closed the connection.
+async fn send_bad(rig: &Rig, join_first: bool, bytes: Vec<u8>, finish: bool) -> String {
+    let p = RigPki::new(&rig.pki);
+    let client = net::client_config(
+        &p.ca_cert(),
+        &p.agent_cert("agent-1"),
+        &p.agent_key("agent-1"),
+        Liveness::default(),
+    )
+    .unwrap();
+    let mut ep = quinn::Endpoint::client("127.0.0.1:0".parse().unwrap()).unwrap();
+    ep.set_default_client_config(client);
+    let conn = ep
+        .connect(rig.addr.parse().unwrap(), net::COORDINATOR_NAME)
+        .unwrap()
+        .await
+        .unwrap();
+    let (mut send, mut recv) = conn.open_bi().await.unwrap();
+    if join_first {
+        let c = &rig.cfg.cameras[1];
+        let join = AgentMessage::Join(Join {
+            protocol_version: PROTOCOL_VERSION,
+            agent: "agent-1".into(),
+            software: "test".into(),
+            cameras: vec![CameraInfo {
+                name: c.name.clone(),
+                width: c.width,
+                height: c.height,
+                driver: "sim".into(),
+            }],
+        });
+        net::write_message(&mut send, &join).await.unwrap();
+        let w: Option<CoordinatorMessage> =
+            net::read_message(&mut recv, "welcome", wire::MAX_CONTROL_MESSAGE)
+                .await
+                .unwrap();
+        assert!(matches!(w, Some(CoordinatorMessage::Welcome(_))), "{w:?}");
+    }
+    send.write_all(&bytes).await.unwrap();
+    if finish {
+        send.finish().unwrap();
+    }
+    let reason = match tokio::time::timeout(Duration::from_secs(10), conn.closed()).await {
+        Ok(quinn::ConnectionError::ApplicationClosed(a)) => {
+            String::from_utf8_lossy(&a.reason).into_owned()
+        }
+        other => format!("{other:?}"),
+    };
+    ep.close(0u32.into(), b"");
+    reason
+}
+
+#[test]
+fn malformed_truncated_and_oversized_messages_close_only_their_connection() {
+    let mut cfg = small_rig(2, (32, 24), (24, 18));
+    cfg.scene.kind = SceneKind::Plane;
+    let rig = Rig::new("malformed", cfg);
+    let mut coordinator = rig.start_coordinator();
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    // Give the coordinator a moment to bind.
+    std::thread::sleep(Duration::from_millis(500));
+    let garbage = vec![5, 0, 0, 0, 0xff, 0xff, 0xff, 0xff, 0xff];
+    let r = rt.block_on(send_bad(&rig, false, garbage, false));
+    assert!(r.contains("malformed join message"), "{r}");
+    let mut truncated = vec![100, 0, 0, 0];
+    truncated.extend([0u8; 10]);
+    let r = rt.block_on(send_bad(&rig, false, truncated, true));
+    assert!(r.contains("truncated: 10 of 100 bytes"), "{r}");
+    let r = rt.block_on(send_bad(&rig, false, vec![0xff, 0xff, 0xff, 0x7f], false));
+    assert!(r.contains("over the limit"), "{r}");
+    // After a successful join, on the control stream.
+    let r = rt.block_on(send_bad(&rig, true, vec![0xff, 0xff, 0xff, 0x7f], false));
+    assert!(
+        r.contains("control message of 2147483647 bytes is over the limit"),
+        "{r}"
+    );
+    let r = rt.block_on(send_bad(&rig, true, vec![3, 0, 0, 0, 0x7f, 0, 0], false));
+    assert!(r.contains("malformed control message"), "{r}");
+    // The coordinator still serves: the real agents join and capture.
+    let mut agents = [rig.start_agent("agent-0"), rig.start_agent("agent-1")];
+    let s = wait(&mut coordinator, Duration::from_secs(60));
+    assert!(
+        s.is_some_and(|s| s.success()),
+        "{}\n{}",
+        rig.log("coordinator"),
+        rig.log("agent-0")
+    );
+    for a in &mut agents {
+        assert!(wait(a, Duration::from_secs(10)).is_some_and(|s| s.success()));
+    }
+}
+
+#[test]
+fn a_vanished_agent_stops_the_capture_naming_it_and_the_store_stays_readable() {
+    let mut cfg = real_time_rig(2);
+    // Longer exposures: the capture lasts long enough to kill an agent mid-way.
+    cfg.capture.bracket.exposures_us = vec![1000, 4000, 16000];
+    cfg.sensor.sensitivity /= 5.0;
+    let rig = Rig::new("vanish", cfg);
+    let mut coordinator = rig.start_coordinator();
+    let mut a0 = rig.start_agent("agent-0");
+    let mut a1 = rig.start_agent("agent-1");
+    // Wait until some level is durable, then kill agent-1 without warning.
+    let t = Instant::now();
+    loop {
+        assert!(
+            t.elapsed() < Duration::from_secs(60),
+            "{}",
+            rig.log("coordinator")
+        );
+        if let Ok(s) = Store::open(&rig.store()) {
+            if s.manifest.cameras.iter().all(|c| c.levels.len() >= 2) {
+                break;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    a1.kill().unwrap();
+    let killed = Instant::now();
+    a1.wait().unwrap();
+    let s = wait(&mut coordinator, Duration::from_secs(30)).expect("the coordinator hangs");
+    let detected = killed.elapsed();
+    println!("agent-1 killed: the coordinator stopped after {detected:?}");
+    assert!(!s.success());
+    let log = rig.log("coordinator");
+    assert!(log.contains("agent 'agent-1' was lost"), "{log}");
+    assert!(detected < Duration::from_secs(8), "{detected:?}");
+    // The other agent is told and stops; what was acknowledged reads back.
+    let s = wait(&mut a0, Duration::from_secs(10)).expect("agent-0 hangs");
+    assert!(!s.success());
+    assert!(
+        rig.log("agent-0").contains("agent-1"),
+        "{}",
+        rig.log("agent-0")
+    );
+    let store = Store::open(&rig.store()).unwrap();
+    assert!(!store.manifest.complete);
+    let t = store.read_transport().unwrap();
+    assert!(t.cameras.iter().all(|c| c.nnz() > 0));
+}
