@@ -158,6 +158,9 @@ pub fn capture_in_process(
 
     // Shows one pattern and exposes every camera at `exposures`.
     // `new_pattern` is false for repeats of the pattern already on screen.
+    // Frames are numbered in the order they are shown, as the coordinator does;
+    // a simulated camera's noise is a function of the frame number.
+    let mut frame_id = 0u64;
     let mut shoot = |pattern: &Pattern,
                      new_pattern: bool,
                      exposures: &[u32],
@@ -167,10 +170,11 @@ pub fn capture_in_process(
         let emitted = scene.emitted(&raster);
         stats.patterns += new_pattern as u64;
         stats.frames += exposures.len() as u64;
+        frame_id += 1;
         cams.iter_mut()
             .map(|c| {
                 let radiance = c.render_emitted(&emitted);
-                c.expose_bracket(&radiance, exposures, bracket.gain)
+                c.expose_bracket(&radiance, exposures, bracket.gain, frame_id - 1)
             })
             .collect::<Vec<Vec<RawFrame>>>()
     };

@@ -109,7 +109,8 @@ pub struct TimingConfig {
     /// Sensor readout after each exposure.
     #[serde(default)]
     pub readout_us: u64,
-    /// Spare time added to every display window.
+    /// Spare time added to every display window (the least; it grows by half, up
+    /// to 50 ms, after a missed window and shrinks back after 25 frames without one).
     #[serde(default = "default_slack")]
     pub slack_us: u64,
     /// Frames scheduled ahead of the slowest agent: 2 lets agents process frame f
@@ -129,7 +130,7 @@ fn default_lead() -> u64 {
     5000
 }
 fn default_slack() -> u64 {
-    10000
+    2000
 }
 fn default_depth() -> u32 {
     2
@@ -153,8 +154,10 @@ impl Default for TimingConfig {
 }
 
 impl TimingConfig {
-    /// The display window of a frame exposed at `exposures_us`.
-    pub fn window_ns(&self, exposures_us: &[u32]) -> u64 {
+    /// The display window of a frame exposed at `exposures_us`, with `slack_us`
+    /// of spare time (at least [`Self::slack_us`]; the coordinator widens it when
+    /// agents miss windows).
+    pub fn window_ns(&self, exposures_us: &[u32], slack_us: u64) -> u64 {
         let exposure: u64 = exposures_us.iter().map(|&e| e as u64).sum();
         let readout = self.readout_us * exposures_us.len() as u64;
         let cameras = if self.simulate_exposure_time {
@@ -162,7 +165,7 @@ impl TimingConfig {
         } else {
             0
         };
-        (self.settle_us + cameras + self.slack_us) * 1000
+        (self.settle_us + cameras + slack_us.max(self.slack_us)) * 1000
     }
 }
 
@@ -577,6 +580,62 @@ impl AgentConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn every_config_in_configs_parses() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+        let mut n = 0;
+        for e in std::fs::read_dir(&dir).unwrap() {
+            let path = e.unwrap().path();
+            if path.extension().is_some_and(|x| x == "toml") {
+                let name = path.file_name().unwrap().to_string_lossy();
+                if name.starts_with("agent") {
+                    AgentConfig::load(&path).unwrap();
+                } else {
+                    RigConfig::load(&path).unwrap();
+                }
+                n += 1;
+            }
+        }
+        assert!(n >= 3);
+        // A rig config survives the TOML round trip the coordinator sends agents.
+        let c = RigConfig::load(&dir.join("rig-two-hosts.toml")).unwrap();
+        assert_eq!(RigConfig::parse(&c.to_toml(), Path::new("x")).unwrap(), c);
+    }
+
+    #[test]
+    fn agent_and_network_errors_name_the_key() {
+        let text = std::fs::read_to_string(
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/agent-camhost-0.toml"),
+        )
+        .unwrap();
+        let bad = text.replace("127.0.0.1:4433", "localhost");
+        let e = AgentConfig::parse(&bad, Path::new("a.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.starts_with("a.toml: coordinator: 'localhost'"), "{e}");
+        let bad = text.replace("driver = \"sim\"", "driver = \"v4l\"");
+        let e = AgentConfig::parse(&bad, Path::new("a.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("cameras[0].driver: 'v4l' is not a driver"),
+            "{e}"
+        );
+        let bad = DEMO_CONFIG.to_string() + "\n[[agents]]\nname = \"h0\"\ncameras = [\"cam9\"]\n";
+        let e = RigConfig::parse(&bad, Path::new("r.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("r.toml: agents[0].cameras: 'cam9' is not a camera"),
+            "{e}"
+        );
+        let bad = DEMO_CONFIG.to_string() + "\n[network]\nlisten = \"4433\"\n";
+        let e = RigConfig::parse(&bad, Path::new("r.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("r.toml: network.listen"), "{e}");
+    }
 
     #[test]
     fn the_demo_config_parses() {

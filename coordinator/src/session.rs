@@ -558,6 +558,9 @@ struct Session {
     level_done: HashMap<String, (u32, Vec<CameraLevel>)>,
     incoming: HashMap<(u32, u32, bool), Incoming>,
     retakes: HashMap<(u64, String), u32>,
+    /// Current display-window slack, and frames reported since the last miss.
+    slack_us: u64,
+    clean_frames: u64,
 }
 
 impl Session {
@@ -572,6 +575,7 @@ impl Session {
             .iter()
             .map(|c| (c.name.clone(), c.width, c.height))
             .collect();
+        let slack_us = cfg.timing.slack_us;
         let store = Store::create(
             store_dir,
             cfg.projector_size(),
@@ -592,6 +596,8 @@ impl Session {
             level_done: HashMap::new(),
             incoming: HashMap::new(),
             retakes: HashMap::new(),
+            slack_us,
+            clean_frames: 0,
         })
     }
 
@@ -743,7 +749,7 @@ impl Session {
         to: &[String],
     ) -> InFlight {
         let timing = &self.shared.cfg.timing;
-        let window_ns = timing.window_ns(exposures_us);
+        let window_ns = timing.window_ns(exposures_us, self.slack_us);
         // A retake gets a longer lead: a late schedule is the usual cause of a miss.
         let attempt_lead = timing.schedule_lead_us << frame_id.map_or(0, |f| f.1.min(6));
         let lead = net::now_ns() + attempt_lead * 1000;
@@ -796,6 +802,26 @@ impl Session {
             schedule,
             waiting: to.iter().cloned().collect(),
             timing: self.frames.len() - 1,
+        }
+    }
+
+    /// Widens the display windows after a miss (timing jitter is larger than
+    /// the slack allowed for), and narrows them again after a clean stretch.
+    fn adapt_slack(&mut self, missed: bool) {
+        let floor = self.cfg().timing.slack_us;
+        if missed {
+            self.slack_us = (self.slack_us * 3 / 2).clamp(floor, floor.max(50_000));
+            self.clean_frames = 0;
+            info!(
+                slack_us = self.slack_us,
+                "display windows widened after a miss"
+            );
+        } else {
+            self.clean_frames += 1;
+            if self.clean_frames >= 25 && self.slack_us > floor {
+                self.slack_us = (self.slack_us * 4 / 5).max(floor);
+                self.clean_frames = 0;
+            }
         }
     }
 
@@ -857,6 +883,7 @@ impl Session {
                     end_ns: e.end_ns,
                 });
             }
+            self.adapt_slack(d.missed);
             if d.missed {
                 self.frames[timing].missed_by.push(agent.clone());
                 let n = self.retakes.entry((d.frame_id, agent.clone())).or_default();

@@ -416,9 +416,12 @@ async fn run_capture(
     outgoing.abort();
     writer.abort();
     drop(ctl_tx);
-    if result.is_ok() {
+    match &result {
         // Everything this agent sent was acknowledged before the coordinator finished.
-        conn.close(0u32.into(), b"capture finished");
+        Ok(()) => conn.close(0u32.into(), b"capture finished"),
+        Err(SessionError::Lost(e))
+        | Err(SessionError::Refused(e))
+        | Err(SessionError::Unreachable(e)) => conn.close(1u32.into(), e.as_bytes()),
     }
     result
 }

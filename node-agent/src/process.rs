@@ -189,7 +189,12 @@ impl Processor {
             .map(|(c, px)| match (px, &mut c.sim) {
                 (Pixels::Simulated, Some(sim)) => {
                     let radiance = sim.render_emitted(&emitted);
-                    Ok(sim.expose_bracket(&radiance, &schedule.exposures_us, schedule.gain))
+                    Ok(sim.expose_bracket(
+                        &radiance,
+                        &schedule.exposures_us,
+                        schedule.gain,
+                        schedule.frame_id,
+                    ))
                 }
                 (Pixels::Simulated, None) => Err("a simulated frame from a real camera".into()),
             })

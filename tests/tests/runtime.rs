@@ -358,3 +358,28 @@ fn a_vanished_agent_stops_the_capture_naming_it_and_the_store_stays_readable() {
     let t = store.read_transport().unwrap();
     assert!(t.cameras.iter().all(|c| c.nnz() > 0));
 }
+
+#[test]
+fn an_agent_started_before_the_coordinator_retries_until_it_is_up() {
+    let mut cfg = small_rig(1, (32, 24), (24, 18));
+    cfg.scene.kind = SceneKind::Plane;
+    let rig = Rig::new("early", cfg);
+    let mut a = rig.start_agent("agent-0");
+    // Nobody listens yet: the agent backs off and tries again.
+    std::thread::sleep(Duration::from_millis(2500));
+    assert!(a.try_wait().unwrap().is_none(), "{}", rig.log("agent-0"));
+    let mut coordinator = rig.start_coordinator();
+    let s = wait(&mut coordinator, Duration::from_secs(60));
+    assert!(
+        s.is_some_and(|s| s.success()),
+        "{}\n{}",
+        rig.log("coordinator"),
+        rig.log("agent-0")
+    );
+    assert!(wait(&mut a, Duration::from_secs(10)).is_some_and(|s| s.success()));
+    assert!(
+        rig.log("agent-0").contains("not reachable"),
+        "{}",
+        rig.log("agent-0")
+    );
+}

@@ -130,7 +130,6 @@ pub struct SimCamera {
     pub seed: u64,
     /// Noise stream of this camera (its rig camera index).
     pub noise_stream: u64,
-    exposures: u64,
 }
 
 impl SimCamera {
@@ -141,7 +140,6 @@ impl SimCamera {
             sensor,
             seed,
             noise_stream: camera as u64,
-            exposures: 0,
         }
     }
 
@@ -185,18 +183,22 @@ impl SimCamera {
         self.scene.cameras[self.camera].apply(self.scene.projector(), emitted)
     }
 
-    /// Exposes an already rendered radiance image once per bracket entry.
+    /// Exposes an already rendered radiance image once per bracket entry. The
+    /// noise is a function of the camera, `frame_id` (the frame's number in the
+    /// capture) and the exposure's place in the bracket, so a frame retaken or
+    /// processed out of order sees the noise it would have seen in order.
     pub fn expose_bracket(
         &mut self,
         radiance: &[Rgb],
         exposures_us: &[u32],
         gain: f32,
+        frame_id: u64,
     ) -> Vec<RawFrame> {
         exposures_us
             .iter()
-            .map(|&t| {
-                self.exposures += 1;
-                let rng = Rng::derive(self.seed, self.noise_stream, self.exposures);
+            .enumerate()
+            .map(|(k, &t)| {
+                let rng = Rng::derive(self.seed, self.noise_stream, (frame_id << 8) | k as u64);
                 self.sensor.expose(radiance, t, gain, rng)
             })
             .collect()
