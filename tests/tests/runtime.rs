@@ -383,3 +383,22 @@ fn an_agent_started_before_the_coordinator_retries_until_it_is_up() {
         rig.log("agent-0")
     );
 }
+
+#[test]
+fn a_missing_agent_is_named_when_the_join_times_out() {
+    let mut cfg = small_rig(2, (32, 24), (24, 18));
+    cfg.scene.kind = SceneKind::Plane;
+    cfg.network.join_timeout_s = 2.0;
+    let rig = Rig::new("missing", cfg);
+    let mut coordinator = rig.start_coordinator();
+    let mut a = rig.start_agent("agent-0");
+    let s = wait(&mut coordinator, Duration::from_secs(30)).expect("coordinator hangs");
+    assert!(!s.success());
+    let log = rig.log("coordinator");
+    assert!(
+        log.contains("agents [\"agent-1\"] did not join within 2 s (1 of 2 joined"),
+        "{log}"
+    );
+    let s = wait(&mut a, Duration::from_secs(10)).expect("agent hangs");
+    assert!(!s.success());
+}
