@@ -85,7 +85,7 @@ impl SensorResponse {
 
 /// The dark reference: mean raw frame per exposure with the projector black,
 /// and the temporal noise measured from it.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct DarkReference {
     pub exposures_us: Vec<u32>,
     /// Per exposure, the mean linearised dark value of every pixel.
@@ -162,7 +162,7 @@ impl DarkReference {
 }
 
 /// How samples are weighted.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct MergeParams {
     /// Samples less than this many DN above the dark level get zero weight.
     pub floor_dn: f32,

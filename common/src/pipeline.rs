@@ -10,6 +10,7 @@ use crate::acquisition::{LevelOutput, LevelPlan, PixelTracker, Rgb};
 use crate::capture::{CaptureSettings, ResponseMode};
 use crate::geometry::ProjectorSize;
 use crate::hdr::{merge, recover_response, DarkReference, MergeParams, RawFrame, SensorResponse};
+use serde::{Deserialize, Serialize};
 
 /// Figures of a camera's calibration.
 #[derive(Clone, Debug, PartialEq)]
@@ -23,6 +24,19 @@ pub struct Calibration {
     /// The tracker's output for the floodlit frame (the root level).
     pub output: LevelOutput,
 }
+
+/// What a pipeline keeps between levels: enough to resume a capture.
+#[derive(Serialize, Deserialize)]
+struct Checkpoint {
+    version: u32,
+    pixels: u64,
+    response: SensorResponse,
+    dark: DarkReference,
+    params: MergeParams,
+    tracker: Vec<u8>,
+}
+
+const CHECKPOINT_VERSION: u32 = 1;
 
 /// One camera's frame pipeline.
 pub struct CameraPipeline {
@@ -192,5 +206,45 @@ impl CameraPipeline {
 
     pub fn end_level(&mut self) -> Result<LevelOutput, String> {
         Ok(self.tracker()?.end_level())
+    }
+
+    /// The pipeline's state after calibration or a level (opaque bytes).
+    pub fn checkpoint(&self) -> Result<Vec<u8>, String> {
+        let (Some(dark), Some(tracker)) = (&self.dark, &self.tracker) else {
+            return Err("checkpoint before calibration".into());
+        };
+        let c = Checkpoint {
+            version: CHECKPOINT_VERSION,
+            pixels: self.pixels as u64,
+            response: self.response.clone(),
+            dark: dark.clone(),
+            params: self.params,
+            tracker: tracker.save_state(),
+        };
+        Ok(postcard::to_allocvec(&c).expect("checkpoint serialises"))
+    }
+
+    /// Restores a [`Self::checkpoint`] of a pipeline of the same camera and settings.
+    pub fn restore(&mut self, bytes: &[u8]) -> Result<(), String> {
+        let c: Checkpoint =
+            postcard::from_bytes(bytes).map_err(|e| format!("pipeline checkpoint: {e}"))?;
+        if c.version != CHECKPOINT_VERSION || c.pixels != self.pixels as u64 {
+            return Err(format!(
+                "pipeline checkpoint version {} of {} pixels, this camera has {} (version {CHECKPOINT_VERSION})",
+                c.version, c.pixels, self.pixels
+            ));
+        }
+        let mut tracker = self
+            .settings
+            .scheme
+            .tracker(self.projector, self.pixels, 0.0);
+        tracker.load_state(&c.tracker)?;
+        self.response = c.response;
+        self.dark = Some(c.dark);
+        self.params = c.params;
+        self.tracker = Some(tracker);
+        self.flood_raw.clear();
+        self.darks.clear();
+        Ok(())
     }
 }

@@ -45,8 +45,39 @@ pub struct StoredLevel {
     /// Columns of the CSC matrix: every block id of the grid.
     pub blocks: u64,
     pub nnz: u64,
-    /// Directory (relative to the store) of `indptr.npy`, `indices.npy`, `data.npy`.
+    /// Directory (relative to the store) of `indptr.npy`, `indices.npy`, `data.npy`
+    /// and, for resuming, `summary.json` (the level summary the planner read) and
+    /// `state.bin` (the camera pipeline's opaque checkpoint).
     pub path: String,
+    /// `summary.json` and `state.bin` are stored.
+    #[serde(default)]
+    pub checkpoint: bool,
+}
+
+/// A level every camera has stored: where a resumed capture continues.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LevelProgress {
+    /// `null` for the calibration level.
+    pub level: Option<u32>,
+    /// The frame number the next frame gets (simulated noise follows it).
+    pub next_frame_id: u64,
+    /// Patterns shown and exposures taken per camera so far.
+    pub patterns: u64,
+    pub frames: u64,
+    /// The level's figures (absent for calibration).
+    pub stats: Option<crate::capture::LevelStats>,
+}
+
+/// What the capture was and when.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct CaptureInfo {
+    /// The capture settings (scheme and thresholds, bracket, noise floor rule).
+    pub settings: Option<crate::capture::CaptureSettings>,
+    pub started_unix_s: Option<f64>,
+    pub finished_unix_s: Option<f64>,
+    /// Per camera: dark noise (DN) and HDR noise floor, from calibration.
+    pub dark_noise_dn: Vec<f32>,
+    pub noise_floor: Vec<f32>,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -68,6 +99,11 @@ pub struct Manifest {
     /// The rig config the capture ran with (TOML).
     pub rig_config: String,
     pub cameras: Vec<StoredCamera>,
+    #[serde(default)]
+    pub capture: CaptureInfo,
+    /// Levels every camera has stored, in order.
+    #[serde(default)]
+    pub progress: Vec<LevelProgress>,
     /// Every level of every camera is stored.
     pub complete: bool,
 }
@@ -111,6 +147,8 @@ impl Store {
                         levels: Vec::new(),
                     })
                     .collect(),
+                capture: CaptureInfo::default(),
+                progress: Vec::new(),
                 complete: false,
             },
         };
@@ -169,12 +207,14 @@ impl Store {
     }
 
     /// Stores one level of one camera durably, then records it in the manifest.
-    /// `level` is the capture's level index or [`CALIBRATION_LEVEL`].
+    /// `level` is the capture's level index or [`CALIBRATION_LEVEL`];
+    /// `checkpoint` is the level summary and the pipeline state to resume from.
     pub fn write_level(
         &mut self,
         camera: usize,
         level: u32,
         m: &LevelMatrix,
+        checkpoint: Option<(&crate::acquisition::LevelSummary, &[u8])>,
     ) -> Result<(), StoreError> {
         let cam = self.check_camera(camera)?;
         let pixels = cam.width as u64 * cam.height as u64;
@@ -220,6 +260,11 @@ impl Store {
             &dir.join("data.npy"),
             &npy("<f4", &[nnz, 3], bytes_of(&flat, |v| v.to_le_bytes())),
         )?;
+        if let Some((summary, state)) = checkpoint {
+            let json = serde_json::to_vec(summary).expect("summary serialises");
+            write_durable(&dir.join("summary.json"), &json)?;
+            write_durable(&dir.join("state.bin"), state)?;
+        }
         sync_dir(&dir)?;
         let stored = StoredLevel {
             level: (level != CALIBRATION_LEVEL).then_some(level),
@@ -227,12 +272,41 @@ impl Store {
             blocks,
             nnz: nnz as u64,
             path: rel,
+            checkpoint: checkpoint.is_some(),
         };
         let levels = &mut self.manifest.cameras[camera].levels;
         levels.retain(|l| l.level != stored.level);
         levels.push(stored);
         levels.sort_by_key(|l| l.level.map(|v| v as i64).unwrap_or(-1));
         self.write_manifest()
+    }
+
+    /// Replaces the values of a stored level (same entries), e.g. after energy
+    /// renormalisation; the file is replaced atomically.
+    pub fn replace_values(
+        &mut self,
+        camera: usize,
+        level: Option<u32>,
+        m: &LevelMatrix,
+    ) -> Result<(), StoreError> {
+        let cam = self.check_camera(camera)?;
+        let l = cam
+            .levels
+            .iter()
+            .find(|l| l.level == level)
+            .ok_or_else(|| serr(&self.dir, format!("camera {camera} has no level {level:?}")))?;
+        let path = self.dir.join(&l.path).join("data.npy");
+        if l.nnz != m.nnz() as u64 {
+            return Err(serr(
+                &path,
+                format!("{} values for a level of {} entries", m.nnz(), l.nnz),
+            ));
+        }
+        let flat: Vec<f32> = m.values.iter().flatten().copied().collect();
+        write_durable(
+            &path,
+            &npy("<f4", &[m.nnz(), 3], bytes_of(&flat, |v| v.to_le_bytes())),
+        )
     }
 
     /// Stores a camera's merged floodlit image.
@@ -258,6 +332,50 @@ impl Store {
         )?;
         self.manifest.cameras[camera].flood = Some(rel);
         self.write_manifest()
+    }
+
+    /// Records that every camera stored `p.level`.
+    pub fn record_progress(&mut self, p: LevelProgress) -> Result<(), StoreError> {
+        self.manifest.progress.retain(|q| q.level != p.level);
+        self.manifest.progress.push(p);
+        self.write_manifest()
+    }
+
+    /// Forgets everything after the last level every camera stored (what a
+    /// crashed capture left half done), so a resumed capture rewrites it.
+    pub fn truncate_to_progress(&mut self) -> Result<(), StoreError> {
+        let done: Vec<Option<u32>> = self.manifest.progress.iter().map(|p| p.level).collect();
+        for c in &mut self.manifest.cameras {
+            c.levels.retain(|l| done.contains(&l.level));
+        }
+        self.manifest.complete = false;
+        self.write_manifest()
+    }
+
+    /// A stored level's summary and pipeline state.
+    pub fn read_checkpoint(
+        &self,
+        camera: usize,
+        level: Option<u32>,
+    ) -> Result<(crate::acquisition::LevelSummary, Vec<u8>), StoreError> {
+        let cam = self.check_camera(camera)?;
+        let l = cam
+            .levels
+            .iter()
+            .find(|l| l.level == level && l.checkpoint)
+            .ok_or_else(|| {
+                serr(
+                    &self.dir.join(MANIFEST),
+                    format!("camera {camera} has no checkpoint of level {level:?}"),
+                )
+            })?;
+        let dir = self.dir.join(&l.path);
+        let p = dir.join("summary.json");
+        let text = std::fs::read(&p).map_err(|e| serr(&p, e.to_string()))?;
+        let summary = serde_json::from_slice(&text).map_err(|e| serr(&p, e.to_string()))?;
+        let p = dir.join("state.bin");
+        let state = std::fs::read(&p).map_err(|e| serr(&p, e.to_string()))?;
+        Ok((summary, state))
     }
 
     pub fn mark_complete(&mut self) -> Result<(), StoreError> {
@@ -496,7 +614,7 @@ mod tests {
             grid: BlockGrid::Quad { level: 2 },
             entries,
         });
-        s.write_level(0, 1, &m).unwrap();
+        s.write_level(0, 1, &m, None).unwrap();
         let flood = vec![[0.5f32, 0.25, 1.0]; 12];
         s.write_flood(0, &flood).unwrap();
         assert!(Store::create(&dir, p, &[], String::new()).is_err());

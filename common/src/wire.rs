@@ -134,6 +134,13 @@ pub enum CoordinatorMessage {
     Abort {
         reason: String,
     },
+    /// Resuming a capture: camera `camera`'s pipeline state after `level`
+    /// ([`CALIBRATION_LEVEL`] for the calibration), as the agent sent it.
+    Restore {
+        camera: u32,
+        level: u32,
+        state: Vec<u8>,
+    },
 }
 
 /// When one camera exposed a frame's bracket, coordinator clock.
@@ -201,6 +208,8 @@ pub enum ColumnContent {
     Entries { grid: BlockGrid },
     /// The merged floodlit image as one column (block 0, every pixel).
     Flood,
+    /// The camera pipeline's state after the level (opaque), stored to resume.
+    State,
 }
 
 /// Header of a column stream; the encoded blob follows as a second message.

@@ -318,7 +318,9 @@ fn capture_networked(cfg: &RigConfig, out: &Path) -> Result<Captured> {
     let outcome = rt.block_on(async {
         let (tx, rx) = tokio::sync::oneshot::channel();
         let (c2, sd) = (cfg.clone(), store_dir.clone());
-        let session = tokio::spawn(async move { session::capture(c2, &sd, Some(tx)).await });
+        let session = tokio::spawn(async move {
+            session::capture(c2, &sd, session::StoreMode::Create, Some(tx)).await
+        });
         let Ok(addr) = rx.await else {
             return session.await?;
         };

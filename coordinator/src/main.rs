@@ -34,15 +34,19 @@ enum Command {
     Rig(rig::RigCommand),
     /// Run a capture: wait for the agents the rig config lists, capture, store.
     ///
-    /// Example:
+    /// Examples:
     ///   coordinator capture --config rig.toml --store captures/scene1
+    ///   coordinator capture --resume captures/scene1     # after a crash
     Capture {
-        /// The rig config.
+        /// The rig config (a resumed capture uses the store's own by default).
         #[arg(long)]
-        config: PathBuf,
+        config: Option<PathBuf>,
         /// The store directory to create.
+        #[arg(long, required_unless_present = "resume", conflicts_with = "resume")]
+        store: Option<PathBuf>,
+        /// Continue the interrupted capture in this store from its last complete level.
         #[arg(long)]
-        store: PathBuf,
+        resume: Option<PathBuf>,
         /// Where to write the per-frame timing (JSON).
         #[arg(long)]
         timing: Option<PathBuf>,
@@ -67,8 +71,17 @@ fn main() {
         Command::Capture {
             config,
             store,
+            resume,
             timing,
-        } => rig::capture(&config, &store, timing.as_deref()),
+        } => rig::capture(
+            config.as_deref(),
+            store
+                .as_ref()
+                .or(resume.as_ref())
+                .expect("clap requires one"),
+            resume.is_some(),
+            timing.as_deref(),
+        ),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

@@ -57,10 +57,29 @@ pub fn run(cmd: RigCommand) -> Result<()> {
     Ok(())
 }
 
-pub fn capture(config: &Path, store: &Path, timing: Option<&Path>) -> Result<()> {
-    let cfg = RigConfig::load(config)?;
+pub fn capture(
+    config: Option<&Path>,
+    store: &Path,
+    resume: bool,
+    timing: Option<&Path>,
+) -> Result<()> {
+    use crate::session::StoreMode;
+    let cfg = match (config, resume) {
+        (Some(c), _) => RigConfig::load(c)?,
+        (None, true) => {
+            // The store's own rig config, with its paths as the capture had them.
+            let s = common::store::Store::open(store)?;
+            RigConfig::parse(&s.manifest.rig_config, &store.join("manifest.json"))?
+        }
+        (None, false) => anyhow::bail!("--config is needed to start a capture"),
+    };
+    let mode = if resume {
+        StoreMode::Resume
+    } else {
+        StoreMode::Create
+    };
     let rt = tokio::runtime::Runtime::new()?;
-    let outcome = rt.block_on(crate::session::capture(cfg, store, None))?;
+    let outcome = rt.block_on(crate::session::capture(cfg, store, mode, None))?;
     eprintln!(
         "captured {} patterns, {} frames per camera in {:.1} s into {}",
         outcome.stats.patterns,

@@ -17,7 +17,7 @@ use common::config::RigConfig;
 use common::geometry::BlockGrid;
 use common::net::{self, Liveness, RigPki};
 use common::pattern::Pattern;
-use common::store::Store;
+use common::store::{LevelProgress, Store};
 use common::transport::LevelMatrix;
 use common::wire::{
     AgentMessage, CameraLevel, ColumnContent, ColumnHeader, CoordinatorMessage, FrameKind,
@@ -111,7 +111,7 @@ enum Event {
     Columns {
         agent: String,
         header: ColumnHeader,
-        entries: Vec<TransportEntry>,
+        payload: Payload,
         bytes: usize,
         decode_s: f64,
     },
@@ -121,16 +121,66 @@ enum Event {
     },
 }
 
-/// Runs a capture of `cfg` into a new store at `store_dir`. `listening`
-/// receives the bound address once the endpoint is up.
+/// Whether a capture starts a new store or continues an interrupted one.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum StoreMode {
+    Create,
+    Resume,
+}
+
+/// Opens the store a capture writes: a new one, or an interrupted one whose
+/// capture matches `cfg`, cut back to the last level every camera stored.
+pub fn open_store(cfg: &RigConfig, rig_toml: &str, dir: &Path, mode: StoreMode) -> Result<Store> {
+    let cams: Vec<(String, u32, u32)> = cfg
+        .cameras
+        .iter()
+        .map(|c| (c.name.clone(), c.width, c.height))
+        .collect();
+    if mode == StoreMode::Create {
+        return Ok(Store::create(
+            dir,
+            cfg.projector_size(),
+            &cams,
+            rig_toml.to_string(),
+        )?);
+    }
+    let mut store = Store::open(dir)?;
+    if store.manifest.complete {
+        bail!(
+            "{}: the capture in this store is complete; nothing to resume",
+            dir.display()
+        );
+    }
+    let stored = RigConfig::parse(&store.manifest.rig_config, &dir.join("manifest.json"))
+        .context("the store's rig config")?;
+    let same = stored.projector == cfg.projector
+        && stored.cameras == cfg.cameras
+        && stored.capture == cfg.capture
+        && stored.scene == cfg.scene
+        && stored.sensor == cfg.sensor;
+    if !same {
+        bail!(
+            "{}: the store was captured with another rig (projector, cameras, capture, scene or sensor differ); resume with its own config (leave out --config)",
+            dir.display()
+        );
+    }
+    store.truncate_to_progress()?;
+    Ok(store)
+}
+
+/// Runs a capture of `cfg` into the store at `store_dir` (new, or resumed).
+/// `listening` receives the bound address once the endpoint is up.
 pub async fn capture(
     cfg: RigConfig,
     store_dir: &Path,
+    mode: StoreMode,
     listening: Option<oneshot::Sender<SocketAddr>>,
 ) -> Result<Outcome> {
     if cfg.agents.is_empty() {
         bail!("the rig config lists no [[agents]]: a capture needs at least one node agent");
     }
+    let rig_toml = cfg.to_toml();
+    let store = open_store(&cfg, &rig_toml, store_dir, mode)?;
     let pki = RigPki::new(&cfg.network.pki);
     let liveness = Liveness {
         keep_alive: Duration::from_millis(cfg.network.keep_alive_ms),
@@ -152,7 +202,7 @@ pub async fn capture(
         let _ = tx.send(addr);
     }
     let shared = Arc::new(Shared {
-        rig_toml: cfg.to_toml(),
+        rig_toml,
         session_id: net::now_ns(),
         joined: Mutex::new(HashSet::new()),
         cfg,
@@ -167,7 +217,7 @@ pub async fn capture(
             }
         })
     };
-    let mut session = Session::new(shared, ev_rx, store_dir)?;
+    let mut session = Session::new(shared, ev_rx, store);
     let result = session.run().await;
     match &result {
         Ok(_) => session.broadcast(CoordinatorMessage::Finish),
@@ -186,6 +236,10 @@ pub async fn capture(
     endpoint.close(0u32.into(), b"capture over");
     let _ = tokio::time::timeout(Duration::from_secs(1), endpoint.wait_idle()).await;
     result
+}
+
+fn unix_s() -> f64 {
+    net::now_ns() as f64 * 1e-9
 }
 
 fn agent_names(cfg: &RigConfig) -> Vec<String> {
@@ -427,11 +481,11 @@ async fn column_streams(
         );
         tokio::spawn(async move {
             match column_stream(&mut recv, &shared, &name, &cameras).await {
-                Ok((header, entries, bytes, decode_s)) => {
+                Ok((header, payload, bytes, decode_s)) => {
                     let _ = events.send(Event::Columns {
                         agent: name,
                         header,
-                        entries,
+                        payload,
                         bytes,
                         decode_s,
                     });
@@ -451,7 +505,7 @@ async fn column_stream(
     shared: &Shared,
     name: &str,
     cameras: &[u32],
-) -> Result<(ColumnHeader, Vec<TransportEntry>, usize, f64), String> {
+) -> Result<(ColumnHeader, Payload, usize, f64), String> {
     let header: ColumnHeader = net::read_message(recv, "column header", MAX_COLUMN_HEADER)
         .await
         .map_err(|e| e.to_string())?
@@ -481,6 +535,14 @@ async fn column_stream(
     let p = cfg.projector_size();
     let blocks = match header.content {
         ColumnContent::Flood => 1,
+        ColumnContent::State => {
+            let blob = net::read_blob(recv, "state blob", MAX_COLUMN_BLOB)
+                .await
+                .map_err(|e| e.to_string())?
+                .ok_or("a state stream without its blob")?;
+            let bytes = blob.len();
+            return Ok((header, Payload::State(blob), bytes, 0.0));
+        }
         ColumnContent::Entries { grid } => {
             let ok = match grid {
                 BlockGrid::Quad { level } => level <= p.finest_level(),
@@ -522,7 +584,18 @@ async fn column_stream(
             header.entries
         ));
     }
-    Ok((header, entries, bytes, t.elapsed().as_secs_f64()))
+    Ok((
+        header,
+        Payload::Entries(entries),
+        bytes,
+        t.elapsed().as_secs_f64(),
+    ))
+}
+
+/// What a column stream carried.
+enum Payload {
+    Entries(Vec<TransportEntry>),
+    State(Vec<u8>),
 }
 
 // ---------------------------------------------------------------------------
@@ -541,6 +614,19 @@ struct Incoming {
     parts: HashSet<u32>,
     entries: Vec<TransportEntry>,
     grid: Option<BlockGrid>,
+    state: Option<Vec<u8>>,
+}
+
+const ENTRIES: u8 = 0;
+const FLOOD: u8 = 1;
+const STATE: u8 = 2;
+
+fn content_kind(c: ColumnContent) -> u8 {
+    match c {
+        ColumnContent::Entries { .. } => ENTRIES,
+        ColumnContent::Flood => FLOOD,
+        ColumnContent::State => STATE,
+    }
 }
 
 struct Session {
@@ -556,7 +642,7 @@ struct Session {
     last_end_ns: u64,
     /// LevelDone reports waiting to be consumed, per agent.
     level_done: HashMap<String, (u32, Vec<CameraLevel>)>,
-    incoming: HashMap<(u32, u32, bool), Incoming>,
+    incoming: HashMap<(u32, u32, u8), Incoming>,
     retakes: HashMap<(u64, String), u32>,
     /// Current display-window slack, and frames reported since the last miss.
     slack_us: u64,
@@ -564,25 +650,9 @@ struct Session {
 }
 
 impl Session {
-    fn new(
-        shared: Arc<Shared>,
-        events: mpsc::UnboundedReceiver<Event>,
-        store_dir: &Path,
-    ) -> Result<Session> {
-        let cfg = &shared.cfg;
-        let cams: Vec<(String, u32, u32)> = cfg
-            .cameras
-            .iter()
-            .map(|c| (c.name.clone(), c.width, c.height))
-            .collect();
-        let slack_us = cfg.timing.slack_us;
-        let store = Store::create(
-            store_dir,
-            cfg.projector_size(),
-            &cams,
-            shared.rig_toml.clone(),
-        )?;
-        Ok(Session {
+    fn new(shared: Arc<Shared>, events: mpsc::UnboundedReceiver<Event>, store: Store) -> Session {
+        let slack_us = shared.cfg.timing.slack_us;
+        Session {
             shared,
             events,
             agents: BTreeMap::new(),
@@ -598,7 +668,7 @@ impl Session {
             retakes: HashMap::new(),
             slack_us,
             clean_frames: 0,
-        })
+        }
     }
 
     fn cfg(&self) -> &RigConfig {
@@ -625,11 +695,18 @@ impl Session {
         let start = Instant::now();
         // A moment for the agents' clock estimates to settle.
         tokio::time::sleep(Duration::from_millis(200)).await;
-        let summaries = self.calibrate().await?;
-        self.levels(summaries).await?;
+        let history = if self.store.manifest.progress.is_empty() {
+            self.store.manifest.capture.started_unix_s = Some(unix_s());
+            self.store.manifest.capture.settings = Some(self.cfg().capture.clone());
+            vec![self.calibrate().await?]
+        } else {
+            self.restore()?
+        };
+        self.levels(history).await?;
         if self.cfg().capture.renormalise {
             self.renormalise()?;
         }
+        self.store.manifest.capture.finished_unix_s = Some(unix_s());
         self.store.mark_complete()?;
         self.stats.wall_s = start.elapsed().as_secs_f64();
         info!(
@@ -697,19 +774,11 @@ impl Session {
             Event::Columns {
                 agent,
                 header,
-                entries,
+                payload,
                 bytes,
                 decode_s,
             } => {
-                self.ingest.blobs += 1;
-                self.ingest.bytes += bytes as u64;
-                self.ingest.entries += entries.len() as u64;
-                self.ingest.decode_s += decode_s;
-                let key = (
-                    header.camera,
-                    header.level,
-                    header.content == ColumnContent::Flood,
-                );
+                let key = (header.camera, header.level, content_kind(header.content));
                 let inc = self.incoming.entry(key).or_default();
                 if !inc.parts.insert(header.part) {
                     bail!(
@@ -729,7 +798,16 @@ impl Session {
                     }
                     inc.grid = Some(grid);
                 }
-                inc.entries.extend(entries);
+                match payload {
+                    Payload::Entries(entries) => {
+                        self.ingest.blobs += 1;
+                        self.ingest.bytes += bytes as u64;
+                        self.ingest.entries += entries.len() as u64;
+                        self.ingest.decode_s += decode_s;
+                        inc.entries.extend(entries);
+                    }
+                    Payload::State(state) => inc.state = Some(state),
+                }
                 Ok(None)
             }
             Event::Message {
@@ -962,7 +1040,9 @@ impl Session {
         // Only the first dark bracket is a new pattern.
         self.show(darks[..1].to_vec(), true).await?;
         self.show(darks[1..].to_vec(), false).await?;
-        let level = self.end_level(CALIBRATION_LEVEL).await?;
+        let level = self
+            .end_level(CALIBRATION_LEVEL, BlockGrid::Quad { level: 0 })
+            .await?;
         let mut summaries = Vec::new();
         for c in level {
             let cal = c
@@ -972,13 +1052,80 @@ impl Session {
             self.stats.noise_floor.push(cal.noise_floor);
             summaries.push(c.summary);
         }
+        self.store.manifest.capture.dark_noise_dn = self.stats.dark_noise_dn.clone();
+        self.store.manifest.capture.noise_floor = self.stats.noise_floor.clone();
+        self.record_progress(None, None)?;
         Ok(summaries)
     }
 
-    async fn levels(&mut self, mut summaries: Vec<LevelSummary>) -> Result<()> {
+    fn record_progress(&mut self, level: Option<u32>, stats: Option<LevelStats>) -> Result<()> {
+        self.store.record_progress(LevelProgress {
+            level,
+            next_frame_id: self.next_frame_id,
+            patterns: self.stats.patterns,
+            frames: self.stats.frames,
+            stats,
+        })?;
+        Ok(())
+    }
+
+    /// Resuming: the last level every camera stored becomes every agent's
+    /// pipeline state again; returns the summaries of every stored level, in
+    /// order, for the planner to replay.
+    fn restore(&mut self) -> Result<Vec<Vec<LevelSummary>>> {
+        let progress = self.store.manifest.progress.clone();
+        let last = progress.last().expect("resuming after some level");
+        info!(
+            levels = progress.len(),
+            next_frame = last.next_frame_id,
+            "resuming after level {:?}",
+            last.level
+        );
+        let mut history = Vec::new();
+        for p in &progress {
+            let mut summaries = Vec::new();
+            for c in 0..self.cfg().cameras.len() {
+                summaries.push(self.store.read_checkpoint(c, p.level)?.0);
+            }
+            history.push(summaries);
+        }
+        for (name, a) in &self.agents {
+            for &c in &a.cameras {
+                let (_, state) = self.store.read_checkpoint(c as usize, last.level)?;
+                debug!(agent = %name, camera = c, bytes = state.len(), "restoring");
+                let _ = a.tx.send(CoordinatorMessage::Restore {
+                    camera: c,
+                    level: last.level.unwrap_or(CALIBRATION_LEVEL),
+                    state,
+                });
+            }
+        }
+        self.next_frame_id = last.next_frame_id;
+        self.stats.patterns = last.patterns;
+        self.stats.frames = last.frames;
+        self.stats.levels = progress.iter().filter_map(|p| p.stats.clone()).collect();
+        self.stats.dark_noise_dn = self.store.manifest.capture.dark_noise_dn.clone();
+        self.stats.noise_floor = self.store.manifest.capture.noise_floor.clone();
+        Ok(history)
+    }
+
+    /// Plans and shows levels until the planner is done. `history` holds the
+    /// summaries of the calibration and of every level already stored (when
+    /// resuming): the planner, being deterministic, replays them.
+    async fn levels(&mut self, mut history: Vec<Vec<LevelSummary>>) -> Result<()> {
         let p = self.cfg().projector_size();
         let mut planner = self.cfg().capture.scheme.planner(p);
         let bracket = self.cfg().capture.bracket.exposures_us.clone();
+        let mut summaries = history.pop().expect("the calibration's summaries");
+        for (i, s) in history.iter().enumerate() {
+            match planner.next_level(s) {
+                Some(plan) if plan.index as usize == i => {}
+                other => bail!(
+                    "replaying the stored levels: level {i} planned as {:?}",
+                    other.map(|p| p.index)
+                ),
+            }
+        }
         while let Some(plan) = planner.next_level(&summaries) {
             let t = Instant::now();
             info!(
@@ -1001,7 +1148,7 @@ impl Session {
                 })
                 .collect();
             self.show(frames, true).await?;
-            let cams = self.end_level(plan.index).await?;
+            let cams = self.end_level(plan.index, plan.grid).await?;
             let nnz = cams.iter().map(|c| c.entries as usize).sum();
             summaries = cams.into_iter().map(|c| c.summary).collect();
             let stats = LevelStats {
@@ -1026,14 +1173,15 @@ impl Session {
                 wall_s = format!("{:.2}", stats.wall_s),
                 "level stored"
             );
-            self.stats.levels.push(stats);
+            self.stats.levels.push(stats.clone());
+            self.record_progress(Some(plan.index), Some(stats))?;
         }
         Ok(())
     }
 
     /// Ends a level on every agent, collects summaries and columns, stores
     /// them durably and acknowledges. Returns the cameras' reports by rig index.
-    async fn end_level(&mut self, level: u32) -> Result<Vec<CameraLevel>> {
+    async fn end_level(&mut self, level: u32, grid: BlockGrid) -> Result<Vec<CameraLevel>> {
         self.broadcast(CoordinatorMessage::EndLevel { level });
         let deadline = Instant::now() + Duration::from_secs_f64(self.cfg().network.level_timeout_s);
         loop {
@@ -1041,12 +1189,14 @@ impl Session {
                 self.level_done.get(a).is_some_and(|(l, cams)| {
                     *l == level
                         && cams.iter().all(|c| {
-                            let got = |flood| {
+                            let got = |kind| {
                                 self.incoming
-                                    .get(&(c.camera, level, flood))
+                                    .get(&(c.camera, level, kind))
                                     .map_or(0, |i| i.parts.len() as u32)
                             };
-                            got(false) == c.parts && (c.calibration.is_none() || got(true) == 1)
+                            got(ENTRIES) == c.parts
+                                && got(STATE) == 1
+                                && (c.calibration.is_none() || got(FLOOD) == 1)
                         })
                 })
             });
@@ -1091,7 +1241,7 @@ impl Session {
         reports.sort_by_key(|(_, c)| c.camera);
         let t = Instant::now();
         for (agent, c) in &reports {
-            if let Some(inc) = self.incoming.remove(&(c.camera, level, true)) {
+            if let Some(inc) = self.incoming.remove(&(c.camera, level, FLOOD)) {
                 let mut flood: Vec<Rgb> = vec![[0.0; 3]; inc.entries.len()];
                 for e in &inc.entries {
                     if let Some(v) = flood.get_mut(e.pixel as usize) {
@@ -1100,24 +1250,31 @@ impl Session {
                 }
                 self.store.write_flood(c.camera as usize, &flood)?;
             }
-            if let Some(inc) = self.incoming.remove(&(c.camera, level, false)) {
-                let grid = inc.grid.expect("entries come with their grid");
-                if inc.entries.len() as u64 != c.entries {
-                    bail!(
-                        "agent '{agent}' reported {} entries for camera {} level {level}, sent {}",
-                        c.entries,
-                        c.camera,
-                        inc.entries.len()
-                    );
-                }
-                let m = LevelMatrix::from_entries(LevelEntries {
-                    grid,
-                    entries: inc.entries,
-                });
-                tokio::task::block_in_place(|| {
-                    self.store.write_level(c.camera as usize, level, &m)
-                })?;
+            let inc = self
+                .incoming
+                .remove(&(c.camera, level, ENTRIES))
+                .unwrap_or_default();
+            if inc.entries.len() as u64 != c.entries {
+                bail!(
+                    "agent '{agent}' reported {} entries for camera {} level {level}, sent {}",
+                    c.entries,
+                    c.camera,
+                    inc.entries.len()
+                );
             }
+            let m = LevelMatrix::from_entries(LevelEntries {
+                grid: inc.grid.unwrap_or(grid),
+                entries: inc.entries,
+            });
+            let state = self
+                .incoming
+                .remove(&(c.camera, level, STATE))
+                .and_then(|i| i.state)
+                .expect("checked above");
+            tokio::task::block_in_place(|| {
+                self.store
+                    .write_level(c.camera as usize, level, &m, Some((&c.summary, &state)))
+            })?;
             let _ = self.agents[agent].tx.send(CoordinatorMessage::Ack {
                 level,
                 camera: c.camera,
@@ -1151,8 +1308,7 @@ impl Session {
             .collect();
         for (i, (cam, ids)) in t.cameras.iter().zip(stored).enumerate() {
             for (m, id) in cam.levels.iter().zip(ids) {
-                self.store
-                    .write_level(i, id.unwrap_or(CALIBRATION_LEVEL), m)?;
+                self.store.replace_values(i, id, m)?;
             }
         }
         Ok(())

@@ -395,6 +395,19 @@ async fn run_capture(
             CoordinatorMessage::EndLevel { level } => {
                 let _ = stage_tx.send(Stage::Pass(Work::EndLevel(level)));
             }
+            CoordinatorMessage::Restore {
+                camera,
+                level,
+                state,
+            } => {
+                info!(
+                    camera,
+                    level,
+                    bytes = state.len(),
+                    "resuming from the stored state"
+                );
+                let _ = stage_tx.send(Stage::Pass(Work::Restore { camera, state }));
+            }
             CoordinatorMessage::Ack { level, camera } => {
                 debug!(level, camera, "columns durable at the coordinator");
             }

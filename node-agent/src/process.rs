@@ -31,6 +31,11 @@ pub enum Work {
         pixels: Vec<Pixels>,
     },
     EndLevel(u32),
+    /// A resumed capture: camera `camera` continues from this state.
+    Restore {
+        camera: u32,
+        state: Vec<u8>,
+    },
 }
 
 /// What the processing stage sends back to the network.
@@ -131,12 +136,28 @@ impl Processor {
                     pixels,
                 } => self.frame(schedule, exposures, pixels, &out),
                 Work::EndLevel(level) => self.end_level(level, &out),
+                Work::Restore { camera, state } => self.restore(camera, &state),
             };
             if let Err(e) = r {
                 let _ = out.send(Outgoing::Failed(e));
                 return;
             }
         }
+    }
+
+    fn restore(&mut self, camera: u32, state: &[u8]) -> Result<(), String> {
+        let c = self
+            .cameras
+            .iter_mut()
+            .find(|c| c.rig_index == camera)
+            .ok_or_else(|| {
+                format!("restore of camera {camera}, which this agent does not drive")
+            })?;
+        c.pipeline
+            .restore(state)
+            .map_err(|e| format!("camera {camera}: {e}"))?;
+        self.plan = None;
+        Ok(())
     }
 
     fn begin_level(&mut self, plan: LevelPlan) -> Result<(), String> {
@@ -288,6 +309,25 @@ impl Processor {
                 );
                 entries = e.len() as u64;
             }
+            let state = self
+                .cameras
+                .iter()
+                .find(|c| c.rig_index == camera)
+                .expect("own camera")
+                .pipeline
+                .checkpoint()?;
+            let _ = out.send(Outgoing::Columns(
+                ColumnHeader {
+                    session_id: self.session_id,
+                    camera,
+                    level,
+                    content: ColumnContent::State,
+                    part: 0,
+                    parts: 1,
+                    entries: 0,
+                },
+                state,
+            ));
             cameras.push(CameraLevel {
                 camera,
                 summary: output.summary,

@@ -117,14 +117,31 @@ impl Rig {
 
     /// Starts `coordinator capture`; its stderr goes to `coordinator.log`.
     pub fn start_coordinator(&self) -> Child {
-        let log = std::fs::File::create(self.dir.path().join("coordinator.log")).unwrap();
-        Command::new(bin("coordinator"))
-            .arg("capture")
-            .arg("--config")
-            .arg(&self.config_path)
-            .arg("--store")
-            .arg(self.store())
-            .arg("--timing")
+        self.coordinator(false)
+    }
+
+    /// Starts `coordinator capture --resume STORE`; stderr appended to `coordinator.log`.
+    pub fn resume_coordinator(&self) -> Child {
+        self.coordinator(true)
+    }
+
+    fn coordinator(&self, resume: bool) -> Child {
+        let log = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(self.dir.path().join("coordinator.log"))
+            .unwrap();
+        let mut cmd = Command::new(bin("coordinator"));
+        cmd.arg("capture");
+        if resume {
+            cmd.arg("--resume").arg(self.store());
+        } else {
+            cmd.arg("--config")
+                .arg(&self.config_path)
+                .arg("--store")
+                .arg(self.store());
+        }
+        cmd.arg("--timing")
             .arg(self.timing())
             .stdout(Stdio::null())
             .stderr(log)
@@ -175,9 +192,25 @@ impl Rig {
     }
 
     pub fn spawn_agent(&self, name: &str, config: &Path) -> Child {
+        self.spawn_agent_with(name, config, true)
+    }
+
+    /// Starts a node agent that serves capture after capture (reconnecting when
+    /// the coordinator goes away), as a deployed agent does.
+    pub fn start_persistent_agent(&self, name: &str) -> Child {
+        let p = common::net::RigPki::new(&self.pki);
+        let cfg = self.agent_config(name, &p.agent_cert(name), &p.agent_key(name), &p.ca_cert());
+        self.spawn_agent_with(name, &cfg, false)
+    }
+
+    fn spawn_agent_with(&self, name: &str, config: &Path, once: bool) -> Child {
         let log = std::fs::File::create(self.dir.path().join(format!("{name}.log"))).unwrap();
-        Command::new(bin("node-agent"))
-            .args(["run", "--once", "--config"])
+        let mut cmd = Command::new(bin("node-agent"));
+        cmd.arg("run");
+        if once {
+            cmd.arg("--once");
+        }
+        cmd.arg("--config")
             .arg(config)
             .stdout(Stdio::null())
             .stderr(log)

@@ -402,3 +402,72 @@ fn a_missing_agent_is_named_when_the_join_times_out() {
     let s = wait(&mut a, Duration::from_secs(10)).expect("agent hangs");
     assert!(!s.success());
 }
+
+/// The coordinator SIGKILLed twice (during calibration, and in the middle of a
+/// level) and resumed each time: the agents reconnect by themselves and the
+/// stored T equals an uninterrupted capture's.
+#[test]
+fn a_coordinator_killed_and_resumed_yields_the_uninterrupted_t() {
+    let rig = Rig::new("resume", real_time_rig(2));
+    let mut agents: Vec<_> = (0..2)
+        .map(|i| rig.start_persistent_agent(&format!("agent-{i}")))
+        .collect();
+    let progress = || {
+        Store::open(&rig.store())
+            .map(|s| s.manifest.progress.len())
+            .unwrap_or(0)
+    };
+    let mut coordinator = rig.start_coordinator();
+    for (i, (levels, extra_ms)) in [(0usize, 150u64), (3, 40)].into_iter().enumerate() {
+        let t = Instant::now();
+        while progress() < levels || (levels == 0 && !rig.store().join("manifest.json").exists()) {
+            assert!(
+                t.elapsed() < Duration::from_secs(60),
+                "{}",
+                rig.log("coordinator")
+            );
+            assert!(
+                coordinator.try_wait().unwrap().is_none(),
+                "{}",
+                rig.log("coordinator")
+            );
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        std::thread::sleep(Duration::from_millis(extra_ms));
+        coordinator.kill().unwrap();
+        coordinator.wait().unwrap();
+        println!("kill {i}: after {} stored levels", progress());
+        coordinator = rig.resume_coordinator();
+    }
+    let s = wait(&mut coordinator, Duration::from_secs(120));
+    assert!(
+        s.is_some_and(|s| s.success()),
+        "{}\n{}",
+        rig.log("coordinator"),
+        rig.log("agent-0")
+    );
+    for a in &mut agents {
+        a.kill().unwrap();
+        a.wait().unwrap();
+    }
+    assert!(rig.log("coordinator").contains("resuming after level"));
+    let store = Store::open(&rig.store()).unwrap();
+    assert!(store.manifest.complete);
+    let t = store.read_transport().unwrap();
+    let scene = Arc::new(SimScene::build(rig.cfg.scene_params()).unwrap());
+    let reference = in_process(&rig.cfg, &scene);
+    for (c, (a, b)) in t.cameras.iter().zip(&reference.cameras).enumerate() {
+        assert_eq!(a.levels.len(), b.levels.len(), "camera {c}");
+        for (la, lb) in a.levels.iter().zip(&b.levels) {
+            assert_eq!(
+                (la.grid, &la.blocks, &la.pixels),
+                (lb.grid, &lb.blocks, &lb.pixels)
+            );
+            for (va, vb) in la.values.iter().zip(&lb.values) {
+                for k in 0..3 {
+                    assert!((va[k] - vb[k]).abs() <= 1e-3 * vb[k].abs() + 1e-9);
+                }
+            }
+        }
+    }
+}

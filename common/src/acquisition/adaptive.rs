@@ -120,7 +120,7 @@ impl Planner for AdaptivePlanner {
 
 /// When the hierarchical tracker stores a measurement at its level instead of
 /// subdividing the block.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct StoreRule {
     /// Store measurements below this (radiometric units).
     pub below: f32,
@@ -143,6 +143,7 @@ impl StoreRule {
 }
 
 /// Per camera pixel candidate blocks, the paper's `B_k`, and the measurements.
+#[derive(serde::Serialize, serde::Deserialize)]
 pub struct AdaptiveTracker {
     projector: ProjectorSize,
     pixels: usize,
@@ -395,6 +396,14 @@ impl LitTable {
 }
 
 impl PixelTracker for AdaptiveTracker {
+    fn save_state(&self) -> Vec<u8> {
+        super::save(self)
+    }
+    fn load_state(&mut self, state: &[u8]) -> Result<(), String> {
+        *self = super::load(state)?;
+        Ok(())
+    }
+
     fn calibrate(&mut self, flood: &[Rgb]) -> LevelOutput {
         assert_eq!(flood.len(), self.pixels);
         self.level = 0;

@@ -47,6 +47,7 @@ impl Planner for BruteForcePlanner {
     }
 }
 
+#[derive(serde::Serialize, serde::Deserialize)]
 pub struct BruteForceTracker {
     pixels: usize,
     noise_floor: f32,
@@ -68,6 +69,14 @@ impl BruteForceTracker {
 }
 
 impl PixelTracker for BruteForceTracker {
+    fn save_state(&self) -> Vec<u8> {
+        super::save(self)
+    }
+    fn load_state(&mut self, state: &[u8]) -> Result<(), String> {
+        *self = super::load(state)?;
+        Ok(())
+    }
+
     fn calibrate(&mut self, flood: &[Rgb]) -> LevelOutput {
         assert_eq!(flood.len(), self.pixels);
         LevelOutput {

@@ -66,6 +66,7 @@ impl Planner for FixedBlockPlanner {
     }
 }
 
+#[derive(serde::Serialize, serde::Deserialize)]
 pub struct FixedBlockTracker {
     projector: ProjectorSize,
     pixels: usize,
@@ -103,6 +104,14 @@ fn luminance(v: Rgb) -> f32 {
 }
 
 impl PixelTracker for FixedBlockTracker {
+    fn save_state(&self) -> Vec<u8> {
+        super::save(self)
+    }
+    fn load_state(&mut self, state: &[u8]) -> Result<(), String> {
+        *self = super::load(state)?;
+        Ok(())
+    }
+
     fn calibrate(&mut self, flood: &[Rgb]) -> LevelOutput {
         assert_eq!(flood.len(), self.pixels);
         self.flood = flood.iter().map(|&v| luminance(v)).collect();

@@ -103,6 +103,19 @@ pub trait PixelTracker: Send {
     /// The HDR measurement of frame `frame` of the current level.
     fn observe(&mut self, frame: usize, image: &[Rgb]);
     fn end_level(&mut self) -> LevelOutput;
+    /// The tracker's whole state (between levels), to resume a capture: an
+    /// opaque postcard blob that [`PixelTracker::load_state`] of the same
+    /// scheme and software version reads back.
+    fn save_state(&self) -> Vec<u8>;
+    fn load_state(&mut self, state: &[u8]) -> Result<(), String>;
+}
+
+fn save<T: Serialize>(t: &T) -> Vec<u8> {
+    postcard::to_allocvec(t).expect("tracker state serialises")
+}
+
+fn load<T: serde::de::DeserializeOwned>(state: &[u8]) -> Result<T, String> {
+    postcard::from_bytes(state).map_err(|e| format!("tracker state: {e}"))
 }
 
 /// The acquisition scheme and its parameters, as the rig config names them.
