@@ -591,6 +591,8 @@ mod tests {
                 let name = path.file_name().unwrap().to_string_lossy();
                 if name.starts_with("agent") {
                     AgentConfig::load(&path).unwrap();
+                } else if name.starts_with("light") {
+                    crate::lightfield::LightField::load(&path).unwrap();
                 } else {
                     RigConfig::load(&path).unwrap();
                 }

@@ -20,6 +20,8 @@
 //! - [`wire`]: the coordinator-agent protocol: messages, framing, limits.
 //! - [`net`]: the rig CA, QUIC endpoints with mutual TLS, framed streams.
 //! - [`store`]: the reflectance field store on disk.
+//! - [`npz`]: export of one camera's full-resolution T for scipy.
+//! - [`lightfield`]: 4D light fields (one pattern per virtual projector) for relighting.
 
 // Pixel loops index several parallel arrays by the same index on purpose.
 #![allow(clippy::needless_range_loop)]
@@ -33,7 +35,9 @@ pub mod geometry;
 pub mod hamming;
 pub mod hdr;
 pub mod io;
+pub mod lightfield;
 pub mod net;
+pub mod npz;
 pub mod pattern;
 pub mod pipeline;
 pub mod relight;

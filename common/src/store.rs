@@ -85,6 +85,9 @@ pub struct StoredCamera {
     pub name: String,
     pub width: u32,
     pub height: u32,
+    /// Where the camera stands, if the rig config (or the simulated world) says.
+    #[serde(default)]
+    pub pose: Option<crate::sim::CameraPose>,
     /// The merged floodlit image, `(height, width, 3)` float32, if stored.
     pub flood: Option<String>,
     pub levels: Vec<StoredLevel>,
@@ -119,7 +122,7 @@ impl Store {
     pub fn create(
         dir: &Path,
         projector: ProjectorSize,
-        cameras: &[(String, u32, u32)],
+        cameras: &[(String, u32, u32, Option<crate::sim::CameraPose>)],
         rig_config: String,
     ) -> Result<Store, StoreError> {
         if dir.join(MANIFEST).exists() {
@@ -139,10 +142,11 @@ impl Store {
                 rig_config,
                 cameras: cameras
                     .iter()
-                    .map(|(name, width, height)| StoredCamera {
+                    .map(|(name, width, height, pose)| StoredCamera {
                         name: name.clone(),
                         width: *width,
                         height: *height,
+                        pose: pose.clone(),
                         flood: None,
                         levels: Vec::new(),
                     })
@@ -489,7 +493,7 @@ impl Store {
     }
 }
 
-fn bytes_of<T: Copy, const N: usize>(v: &[T], f: impl Fn(T) -> [u8; N]) -> Vec<u8> {
+pub(crate) fn bytes_of<T: Copy, const N: usize>(v: &[T], f: impl Fn(T) -> [u8; N]) -> Vec<u8> {
     let mut out = Vec::with_capacity(v.len() * N);
     for &x in v {
         out.extend_from_slice(&f(x));
@@ -498,7 +502,7 @@ fn bytes_of<T: Copy, const N: usize>(v: &[T], f: impl Fn(T) -> [u8; N]) -> Vec<u
 }
 
 /// An `.npy` (version 1.0, C order) of `descr` holding `data`.
-fn npy(descr: &str, shape: &[usize], data: Vec<u8>) -> Vec<u8> {
+pub(crate) fn npy(descr: &str, shape: &[usize], data: Vec<u8>) -> Vec<u8> {
     let shape = match shape {
         [one] => format!("({one},)"),
         _ => format!(
@@ -592,7 +596,7 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("store-test-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         let p = ProjectorSize::new(8, 6);
-        let mut s = Store::create(&dir, p, &[("cam0".into(), 4, 3)], String::new()).unwrap();
+        let mut s = Store::create(&dir, p, &[("cam0".into(), 4, 3, None)], String::new()).unwrap();
         let entries = vec![
             TransportEntry {
                 block: 5,

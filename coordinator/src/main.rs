@@ -3,6 +3,7 @@
 //! transport into the store and relights it.
 
 mod demo;
+mod relight_cmd;
 mod rig;
 mod session;
 
@@ -29,6 +30,20 @@ enum Command {
     ///   coordinator demo --scene diffuse-box --scheme all --projector 64x48 --camera 64x48
     ///   coordinator demo --transport cam0.npy --projector 32x24 --camera 16x12
     Demo(demo::DemoArgs),
+    /// Relight a captured store: dual images (floodlight or a 4D light field),
+    /// primal relighting of a camera's view.
+    ///
+    /// Examples:
+    ///   coordinator relight out/demo/store --out dual.png
+    ///   coordinator relight out/demo/store --cameras 0,2 --out dual02.exr
+    ///   coordinator relight out/demo/store --light-field configs/light-beam-sweep.toml --out beam.png
+    ///   coordinator relight out/demo/store --primal 0 --pattern stripes.png --out relit.png
+    Relight(relight_cmd::RelightArgs),
+    /// Export one camera's full-resolution T for scipy (load_npz).
+    ///
+    /// Example:
+    ///   coordinator export out/demo/store --camera 0 --format npz --out cam0.npz
+    Export(relight_cmd::ExportArgs),
     /// The rig's certificate authority.
     #[command(subcommand)]
     Rig(rig::RigCommand),
@@ -68,6 +83,8 @@ fn main() {
     let result = match cli.command {
         Command::Demo(args) => demo::run(args),
         Command::Rig(cmd) => rig::run(cmd),
+        Command::Relight(a) => relight_cmd::relight(a),
+        Command::Export(a) => relight_cmd::export(a),
         Command::Capture {
             config,
             store,

@@ -131,10 +131,19 @@ pub enum StoreMode {
 /// Opens the store a capture writes: a new one, or an interrupted one whose
 /// capture matches `cfg`, cut back to the last level every camera stored.
 pub fn open_store(cfg: &RigConfig, rig_toml: &str, dir: &Path, mode: StoreMode) -> Result<Store> {
-    let cams: Vec<(String, u32, u32)> = cfg
+    let poses = cfg.scene_params().cameras;
+    let cams: Vec<_> = cfg
         .cameras
         .iter()
-        .map(|c| (c.name.clone(), c.width, c.height))
+        .zip(poses)
+        .map(|(c, s)| {
+            (
+                c.name.clone(),
+                c.width,
+                c.height,
+                c.pose.clone().or(Some(s.pose)),
+            )
+        })
         .collect();
     if mode == StoreMode::Create {
         return Ok(Store::create(

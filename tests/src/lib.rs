@@ -45,6 +45,30 @@ impl Drop for TempDir {
     }
 }
 
+/// A Python with numpy and scipy: `$DP_PYTHON`, or a venv the tests make once
+/// in `target/py-venv` (pip from PyPI).
+pub fn python() -> PathBuf {
+    if let Some(p) = std::env::var_os("DP_PYTHON") {
+        return PathBuf::from(p);
+    }
+    let exe = std::env::current_exe().unwrap();
+    let target = exe.ancestors().nth(3).expect("target dir").to_path_buf();
+    let venv = target.join("py-venv");
+    let py = venv.join("bin").join("python");
+    let ok = |py: &Path| {
+        Command::new(py)
+            .args(["-c", "import numpy, scipy"])
+            .status()
+            .is_ok_and(|s| s.success())
+    };
+    if !ok(&py) {
+        run_ok(Command::new("python3").args(["-m", "venv"]).arg(&venv));
+        run_ok(Command::new(&py).args(["-m", "pip", "install", "-q", "numpy", "scipy"]));
+    }
+    assert!(ok(&py), "{} cannot import numpy and scipy", py.display());
+    py
+}
+
 /// A UDP port free on loopback right now.
 pub fn free_port() -> u16 {
     std::net::UdpSocket::bind("127.0.0.1:0")
