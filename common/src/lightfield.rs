@@ -377,7 +377,7 @@ mod tests {
         let c = cams();
         let pose = c[0].pose.clone().unwrap();
         let text = format!(
-            "[[light]]\nkind = \"area\"\nazimuth_deg = {}\nelevation_deg = {}\nspread_deg = 10.0\n",
+            "[[light]]\nkind = \"area\"\nazimuth_deg = {}\nelevation_deg = {}\nspread_deg = 5.0\n",
             pose.azimuth_deg, pose.elevation_deg
         );
         let lf = LightField::parse(&text, Path::new("lf.toml")).unwrap();
