@@ -223,6 +223,39 @@ pub struct CameraConfig {
     /// Where the camera stands (simulated rig); a ring around the scene by default.
     #[serde(default)]
     pub pose: Option<CameraPose>,
+    /// A mirror array (or any split of one sensor): the frame is cut into
+    /// `cols x rows` equal sub-views, each stored as a camera of its own named
+    /// `NAME.rRcC`. The camera's width and height must divide evenly.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub subviews: Option<Subviews>,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Subviews {
+    pub cols: u32,
+    pub rows: u32,
+}
+
+/// What the store holds as one camera: a whole camera's frame, or a sub-view
+/// (a rectangle of one camera's frame, e.g. one mirror of a mirror array).
+#[derive(Clone, Debug, PartialEq)]
+pub struct View {
+    pub name: String,
+    /// The physical camera (index into `cameras`).
+    pub camera: usize,
+    /// The rectangle of that camera's frame.
+    pub x: u32,
+    pub y: u32,
+    pub width: u32,
+    pub height: u32,
+    pub pose: Option<CameraPose>,
+}
+
+impl View {
+    pub fn pixels(&self) -> usize {
+        self.width as usize * self.height as usize
+    }
 }
 
 /// A config error: the file, the key and what is wrong.
@@ -389,15 +422,31 @@ impl RigConfig {
         if self.timing.pipeline_depth == 0 {
             return e("timing.pipeline_depth", "must be at least 1".into());
         }
-        if self.scene.kind == SceneKind::File
-            && self.scene.transport_files.len() != self.cameras.len()
-        {
+        for (i, c) in self.cameras.iter().enumerate() {
+            if let Some(s) = c.subviews {
+                if s.cols == 0
+                    || s.rows == 0
+                    || s.cols * s.rows > 4096
+                    || c.width % s.cols != 0
+                    || c.height % s.rows != 0
+                {
+                    return e(
+                        &format!("cameras[{i}].subviews"),
+                        format!(
+                            "{}x{} sub-views must divide the {}x{} frame evenly (at most 4096)",
+                            s.cols, s.rows, c.width, c.height
+                        ),
+                    );
+                }
+            }
+        }
+        let views = self.views().len();
+        if self.scene.kind == SceneKind::File && self.scene.transport_files.len() != views {
             return e(
                 "scene.transport_files",
                 format!(
-                    "{} files for {} cameras: one per camera",
+                    "{} files for {views} cameras (sub-views count one each): one per camera",
                     self.scene.transport_files.len(),
-                    self.cameras.len()
                 ),
             );
         }
@@ -409,20 +458,66 @@ impl RigConfig {
     }
 
     /// The simulated scene this config describes.
+    /// The stored cameras: every camera, or its sub-views, in order. A view's
+    /// index here is its camera index in the store and on the wire.
+    pub fn views(&self) -> Vec<View> {
+        let mut out = Vec::new();
+        for (i, c) in self.cameras.iter().enumerate() {
+            match c.subviews {
+                None => out.push(View {
+                    name: c.name.clone(),
+                    camera: i,
+                    x: 0,
+                    y: 0,
+                    width: c.width,
+                    height: c.height,
+                    pose: c.pose.clone(),
+                }),
+                Some(s) => {
+                    let (w, h) = (c.width / s.cols, c.height / s.rows);
+                    for r in 0..s.rows {
+                        for k in 0..s.cols {
+                            out.push(View {
+                                name: format!("{}.r{r}c{k}", c.name),
+                                camera: i,
+                                x: k * w,
+                                y: r * h,
+                                width: w,
+                                height: h,
+                                pose: None,
+                            });
+                        }
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    /// The views (store camera indices) of physical camera `camera`.
+    pub fn views_of(&self, camera: usize) -> Vec<u32> {
+        self.views()
+            .iter()
+            .enumerate()
+            .filter(|(_, v)| v.camera == camera)
+            .map(|(i, _)| i as u32)
+            .collect()
+    }
+
     pub fn scene_params(&self) -> SceneParams {
-        let n = self.cameras.len();
+        let views = self.views();
+        let n = views.len();
         SceneParams {
             kind: self.scene.kind.clone(),
             seed: self.scene.seed,
             projector: self.projector_size(),
-            cameras: self
-                .cameras
+            cameras: views
                 .iter()
                 .enumerate()
-                .map(|(i, c)| SimCameraSpec {
-                    width: c.width,
-                    height: c.height,
-                    pose: c.pose.clone().unwrap_or_else(|| CameraPose::ring(n, i)),
+                .map(|(i, v)| SimCameraSpec {
+                    width: v.width,
+                    height: v.height,
+                    pose: v.pose.clone().unwrap_or_else(|| CameraPose::ring(n, i)),
                 })
                 .collect(),
             psf_sigma_px: self.projector.psf_sigma_px,
@@ -432,13 +527,16 @@ impl RigConfig {
     }
 
     /// Replaces the cameras with `n` cameras of one size, named `cam0..`.
+    /// Sub-views of the first camera are kept (a mirror array stays one).
     pub fn set_cameras(&mut self, n: usize, width: u32, height: u32) {
+        let subviews = self.cameras.first().and_then(|c| c.subviews);
         self.cameras = (0..n)
             .map(|i| CameraConfig {
                 name: format!("cam{i}"),
                 width,
                 height,
                 pose: None,
+                subviews,
             })
             .collect();
         self.agents.clear();

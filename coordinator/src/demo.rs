@@ -181,11 +181,11 @@ fn build_config(args: &DemoArgs) -> Result<RigConfig> {
             bail!("--bracket: {e}");
         }
     }
-    if cfg.scene.kind == SceneKind::File && cfg.scene.transport_files.len() != cfg.cameras.len() {
+    if cfg.scene.kind == SceneKind::File && cfg.scene.transport_files.len() != cfg.views().len() {
         bail!(
             "--transport: {} files for {} cameras (one file per camera)",
             cfg.scene.transport_files.len(),
-            cfg.cameras.len()
+            cfg.views().len()
         );
     }
     if let Err(e) = cfg.capture.scheme.validate(cfg.projector_size()) {
@@ -217,7 +217,7 @@ struct Captured {
 }
 
 fn capture_here(cfg: &RigConfig, scene: &Arc<SimScene>) -> Captured {
-    let mut cams: Vec<SimCamera> = (0..cfg.cameras.len())
+    let mut cams: Vec<SimCamera> = (0..cfg.views().len())
         .map(|i| SimCamera::for_rig(scene.clone(), i, i, cfg.sensor.clone(), cfg.scene.seed))
         .collect();
     let scheme_name = cfg.capture.scheme.name();
@@ -468,8 +468,8 @@ fn make_report(
         scene: cfg.scene.kind.name().to_string(),
         algorithm: cfg.capture.scheme.name().to_string(),
         projector: [p.width, p.height],
-        camera: [cfg.cameras[0].width, cfg.cameras[0].height],
-        cameras: cfg.cameras.len(),
+        camera: [cfg.views()[0].width, cfg.views()[0].height],
+        cameras: cfg.views().len(),
         levels: stats.levels.len(),
         patterns: stats.patterns,
         frames: stats.frames,

@@ -13,7 +13,7 @@ use anyhow::{anyhow, bail, Context, Result};
 use common::acquisition::{LevelEntries, LevelSummary, Rgb, TransportEntry};
 use common::capture::{CaptureStats, LevelStats};
 use common::column::{self, DecodeLimits, ValueFormat};
-use common::config::RigConfig;
+use common::config::{RigConfig, View};
 use common::geometry::BlockGrid;
 use common::net::{self, Liveness, RigPki};
 use common::pattern::Pattern;
@@ -89,6 +89,8 @@ pub struct Outcome {
 
 struct Shared {
     cfg: RigConfig,
+    /// The stored cameras (cameras and sub-views).
+    views: Vec<View>,
     rig_toml: String,
     session_id: u64,
     joined: Mutex<HashSet<String>>,
@@ -133,17 +135,10 @@ pub enum StoreMode {
 pub fn open_store(cfg: &RigConfig, rig_toml: &str, dir: &Path, mode: StoreMode) -> Result<Store> {
     let poses = cfg.scene_params().cameras;
     let cams: Vec<_> = cfg
-        .cameras
-        .iter()
+        .views()
+        .into_iter()
         .zip(poses)
-        .map(|(c, s)| {
-            (
-                c.name.clone(),
-                c.width,
-                c.height,
-                c.pose.clone().or(Some(s.pose)),
-            )
-        })
+        .map(|(v, s)| (v.name, v.width, v.height, v.pose.or(Some(s.pose))))
         .collect();
     if mode == StoreMode::Create {
         return Ok(Store::create(
@@ -211,6 +206,7 @@ pub async fn capture(
         let _ = tx.send(addr);
     }
     let shared = Arc::new(Shared {
+        views: cfg.views(),
         rig_toml,
         session_id: net::now_ns(),
         joined: Mutex::new(HashSet::new()),
@@ -279,8 +275,13 @@ async fn connection(
             return;
         }
     };
-    info!(%remote, agent = %name, cameras = ?cameras, "agent joined");
-    serve(conn, shared, events, name, cameras, send, recv).await;
+    // Columns come per stored camera: the views of the agent's cameras.
+    let views: Vec<u32> = cameras
+        .iter()
+        .flat_map(|&c| shared.cfg.views_of(c as usize))
+        .collect();
+    info!(%remote, agent = %name, cameras = ?views, "agent joined");
+    serve(conn, shared, events, name, views, send, recv).await;
 }
 
 /// Reads and checks the join; answers with the welcome.
@@ -565,7 +566,7 @@ async fn column_stream(
             grid.id_count(p).min(u32::MAX as u64) as u32
         }
     };
-    let cam = &cfg.cameras[header.camera as usize];
+    let cam = &shared.views[header.camera as usize];
     let limits = DecodeLimits {
         blocks,
         pixels: cam.width * cam.height,
@@ -1093,7 +1094,7 @@ impl Session {
         let mut history = Vec::new();
         for p in &progress {
             let mut summaries = Vec::new();
-            for c in 0..self.cfg().cameras.len() {
+            for c in 0..self.shared.views.len() {
                 summaries.push(self.store.read_checkpoint(c, p.level)?.0);
             }
             history.push(summaries);

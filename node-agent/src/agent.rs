@@ -282,6 +282,11 @@ async fn run_capture(
     let (stage_tx, mut stage_rx) = mpsc::unbounded_channel::<Stage>();
     let ctl = ctl_tx.clone();
     let timing2 = timing.clone();
+    let view_lists: Vec<Vec<u32>> = welcome
+        .camera_indices
+        .iter()
+        .map(|&c| rig.views_of(c as usize))
+        .collect();
     let stage = tokio::spawn(async move {
         while let Some(s) = stage_rx.recv().await {
             let schedule = match s {
@@ -302,17 +307,24 @@ async fn run_capture(
             let pending: Vec<_> = threads.iter().map(|t| t.submit(cmd.clone())).collect();
             let mut exposures = Vec::new();
             let mut pixels = Vec::new();
-            for (rx, &camera) in pending.into_iter().zip(&welcome.camera_indices) {
+            for ((rx, &camera), views) in pending
+                .into_iter()
+                .zip(&welcome.camera_indices)
+                .zip(&view_lists)
+            {
                 let e = rx
                     .await
                     .unwrap_or_else(|_| Err("camera thread stopped".into()))
                     .map_err(|e| format!("camera {camera}: {e}"))?;
-                exposures.push(CameraExposure {
-                    camera,
-                    start_ns: e.start_ns,
-                    end_ns: e.end_ns,
-                    saturated: false,
-                });
+                // Every view of a camera was exposed with it.
+                for &view in views {
+                    exposures.push(CameraExposure {
+                        camera: view,
+                        start_ns: e.start_ns,
+                        end_ns: e.end_ns,
+                        saturated: false,
+                    });
+                }
                 pixels.push(e.pixels);
             }
             let end = schedule.display_start_ns + schedule.window_ns;

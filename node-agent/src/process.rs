@@ -12,7 +12,7 @@ use common::geometry::{BlockGrid, ProjectorSize};
 use common::hdr::RawFrame;
 use common::pattern::Pattern;
 use common::pipeline::CameraPipeline;
-use common::sim::{SimCamera, SimScene};
+use common::sim::{Rng, SimCamera, SimScene};
 use common::wire::{
     AgentMessage, CameraCalibration, CameraExposure, CameraLevel, ColumnContent, ColumnHeader,
     FrameDone, FrameKind, FrameSchedule, CALIBRATION_LEVEL, MAX_ENTRIES_PER_BLOB,
@@ -46,8 +46,11 @@ pub enum Outgoing {
     Failed(String),
 }
 
+/// A stored camera (a whole camera or a sub-view) and its pipeline.
 struct Camera {
     rig_index: u32,
+    /// Its rectangle of the physical camera's frame: x, y, width, height.
+    rect: (u32, u32, u32, u32),
     pipeline: CameraPipeline,
     sim: Option<SimCamera>,
 }
@@ -57,9 +60,23 @@ pub struct Processor {
     projector: ProjectorSize,
     values: ValueFormat,
     cameras: Vec<Camera>,
+    physical: Vec<Physical>,
     scene: Option<Arc<SimScene>>,
+    seed: u64,
     plan: Option<LevelPlan>,
     raster: Vec<u8>,
+}
+
+/// A camera this agent drives: one sensor, one or more views (sub-views of a
+/// mirror array) that the store keeps as cameras of their own.
+struct Physical {
+    /// Rig camera index.
+    index: u32,
+    width: u32,
+    /// Indices into `Processor::cameras`.
+    views: Vec<usize>,
+    /// One view covering the whole frame.
+    whole: bool,
 }
 
 impl Processor {
@@ -72,10 +89,13 @@ impl Processor {
         values: ValueFormat,
     ) -> Result<Processor, String> {
         let projector = rig.projector_size();
+        let all_views = rig.views();
+        // The simulated world holds the views of the simulated cameras.
         let simulated: Vec<usize> = cameras
             .iter()
             .filter(|c| c.1)
-            .map(|c| c.0 as usize)
+            .flat_map(|c| rig.views_of(c.0 as usize))
+            .map(|v| v as usize)
             .collect();
         let scene = if simulated.is_empty() {
             None
@@ -87,39 +107,51 @@ impl Processor {
             ))
         };
         let mut local = 0;
-        let cameras = cameras
-            .iter()
-            .map(|&(rig_index, sim)| {
-                let c = &rig.cameras[rig_index as usize];
-                let pixels = c.width as usize * c.height as usize;
+        let mut views = Vec::new();
+        let mut physical = Vec::new();
+        for &(index, sim) in cameras {
+            let c = &rig.cameras[index as usize];
+            let mine = rig.views_of(index as usize);
+            let first = views.len();
+            for &v in &mine {
+                let view = &all_views[v as usize];
                 let sim = sim.then(|| {
                     local += 1;
                     SimCamera::for_rig(
                         scene.clone().unwrap(),
                         local - 1,
-                        rig_index as usize,
+                        v as usize,
                         rig.sensor.clone(),
                         rig.scene.seed,
                     )
                 });
-                Camera {
-                    rig_index,
+                views.push(Camera {
+                    rig_index: v,
+                    rect: (view.x, view.y, view.width, view.height),
                     pipeline: CameraPipeline::new(
                         &rig.capture,
                         projector,
-                        pixels,
+                        view.pixels(),
                         rig.sensor.response(),
                     ),
                     sim,
-                }
-            })
-            .collect();
+                });
+            }
+            physical.push(Physical {
+                index,
+                width: c.width,
+                views: (first..views.len()).collect(),
+                whole: c.subviews.is_none(),
+            });
+        }
         Ok(Processor {
             session_id,
             projector,
             values,
-            cameras,
+            cameras: views,
+            physical,
             scene,
+            seed: rig.scene.seed,
             plan: None,
             raster: vec![0; projector.pixels()],
         })
@@ -203,23 +235,7 @@ impl Processor {
             }
             None => Vec::new(),
         };
-        let raws: Vec<Vec<RawFrame>> = self
-            .cameras
-            .par_iter_mut()
-            .zip(pixels)
-            .map(|(c, px)| match (px, &mut c.sim) {
-                (Pixels::Simulated, Some(sim)) => {
-                    let radiance = sim.render_emitted(&emitted);
-                    Ok(sim.expose_bracket(
-                        &radiance,
-                        &schedule.exposures_us,
-                        schedule.gain,
-                        schedule.frame_id,
-                    ))
-                }
-                (Pixels::Simulated, None) => Err("a simulated frame from a real camera".into()),
-            })
-            .collect::<Result<_, String>>()?;
+        let raws = self.raw_frames(&schedule, &emitted, pixels)?;
         let kind = schedule.kind;
         let saturated: Vec<bool> = self
             .cameras
@@ -250,6 +266,92 @@ impl Processor {
             cameras: exposures,
         })));
         Ok(())
+    }
+
+    /// Every stored camera's raw bracket of one frame, from its physical camera.
+    fn raw_frames(
+        &mut self,
+        schedule: &FrameSchedule,
+        emitted: &[common::acquisition::Rgb],
+        pixels: Vec<Pixels>,
+    ) -> Result<Vec<Vec<RawFrame>>, String> {
+        let mut raws: Vec<Vec<RawFrame>> = vec![Vec::new(); self.cameras.len()];
+        for (ph, px) in self.physical.iter().zip(pixels) {
+            let Pixels::Simulated = px;
+            let first = ph.views[0];
+            if self.cameras[first].sim.is_none() {
+                return Err(format!(
+                    "camera {}: a simulated frame from a real camera",
+                    ph.index
+                ));
+            }
+            if ph.whole {
+                let sim = self.cameras[first].sim.as_mut().unwrap();
+                let radiance = sim.render_emitted(emitted);
+                raws[first] = sim.expose_bracket(
+                    &radiance,
+                    &schedule.exposures_us,
+                    schedule.gain,
+                    schedule.frame_id,
+                );
+                continue;
+            }
+            // A mirror array: every view renders its viewpoint into its
+            // rectangle of one sensor frame, the sensor exposes the frame once,
+            // and the frame is cut back into views, as for a real camera.
+            let height = ph
+                .views
+                .iter()
+                .map(|&v| self.cameras[v].rect.1 + self.cameras[v].rect.3)
+                .max()
+                .unwrap();
+            let mut full = vec![[0.0f32; 3]; (ph.width * height) as usize];
+            let sims: Vec<&SimCamera> = ph
+                .views
+                .iter()
+                .map(|&v| self.cameras[v].sim.as_ref().unwrap())
+                .collect();
+            let renders: Vec<Vec<common::acquisition::Rgb>> =
+                sims.par_iter().map(|s| s.render_emitted(emitted)).collect();
+            for (&v, r) in ph.views.iter().zip(&renders) {
+                let (x, y, w, _) = self.cameras[v].rect;
+                for (row, src) in r.chunks(w as usize).enumerate() {
+                    let at = ((y + row as u32) * ph.width + x) as usize;
+                    full[at..at + w as usize].copy_from_slice(src);
+                }
+            }
+            let sensor = &self.cameras[first].sim.as_ref().unwrap().sensor;
+            let frames: Vec<RawFrame> = schedule
+                .exposures_us
+                .iter()
+                .enumerate()
+                .map(|(k, &t)| {
+                    let rng = Rng::derive(
+                        self.seed,
+                        (1 << 32) | ph.index as u64,
+                        (schedule.frame_id << 8) | k as u64,
+                    );
+                    sensor.expose(&full, t, schedule.gain, rng)
+                })
+                .collect();
+            for &v in &ph.views {
+                let (x, y, w, h) = self.cameras[v].rect;
+                raws[v] = frames
+                    .iter()
+                    .map(|f| RawFrame {
+                        exposure_us: f.exposure_us,
+                        gain: f.gain,
+                        data: (y..y + h)
+                            .flat_map(|row| {
+                                let at = (row * ph.width + x) as usize;
+                                f.data[at..at + w as usize].iter().copied()
+                            })
+                            .collect(),
+                    })
+                    .collect();
+            }
+        }
+        Ok(raws)
     }
 
     fn end_level(&mut self, level: u32, out: &UnboundedSender<Outgoing>) -> Result<(), String> {

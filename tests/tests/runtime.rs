@@ -28,7 +28,7 @@ fn real_time_rig(cameras: usize) -> RigConfig {
 }
 
 fn in_process(cfg: &RigConfig, scene: &Arc<SimScene>) -> Transport {
-    let mut cams: Vec<SimCamera> = (0..cfg.cameras.len())
+    let mut cams: Vec<SimCamera> = (0..cfg.views().len())
         .map(|i| SimCamera::for_rig(scene.clone(), i, i, cfg.sensor.clone(), cfg.scene.seed))
         .collect();
     let settings: &CaptureSettings = &cfg.capture;

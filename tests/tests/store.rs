@@ -148,3 +148,51 @@ fn python_reads_the_store_as_documented_and_relighting_agrees() {
         assert!(e < 0.1, "step {step}: {e}");
     }
 }
+
+#[test]
+fn a_mirror_array_camera_is_stored_as_sixteen_cameras_that_match_the_truth() {
+    let dir = TempDir::new("mirror");
+    let out = dir.path().join("demo");
+    let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/mirror-array-4x4.toml");
+    coordinator!(
+        "demo",
+        "--config",
+        &config,
+        "--projector",
+        "64x48",
+        "--camera",
+        "96x72",
+        "--out",
+        &out
+    );
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["cameras"], 16);
+    assert_eq!(report["network"]["agents"], 1);
+    let store = Store::open(&out.join("store")).unwrap();
+    let names: Vec<&str> = store
+        .manifest
+        .cameras
+        .iter()
+        .map(|c| c.name.as_str())
+        .collect();
+    assert_eq!(names.len(), 16);
+    assert_eq!((names[0], names[15]), ("cam0.r0c0", "cam0.r3c3"));
+    assert!(store
+        .manifest
+        .cameras
+        .iter()
+        .all(|c| (c.width, c.height) == (24, 18)));
+    let errs: Vec<f64> = report["relight_rel_rmse_per_camera"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect();
+    println!(
+        "mirror array: dual {}, per view {errs:?}",
+        report["dual_rel_rmse"]
+    );
+    assert!(errs.iter().all(|&e| e < 0.05), "{errs:?}");
+    assert!(report["dual_rel_rmse"].as_f64().unwrap() < 0.05);
+}
