@@ -68,6 +68,15 @@ pub struct LevelProgress {
     pub stats: Option<crate::capture::LevelStats>,
 }
 
+/// A capture appended to a store.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct AppendedCapture {
+    /// Index of its first camera in `cameras`.
+    pub first_camera: usize,
+    pub cameras: usize,
+    pub rig_config: String,
+}
+
 /// What the capture was and when.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct CaptureInfo {
@@ -104,9 +113,14 @@ pub struct Manifest {
     pub cameras: Vec<StoredCamera>,
     #[serde(default)]
     pub capture: CaptureInfo,
-    /// Levels every camera has stored, in order.
+    /// Levels every camera has stored, in order (of the latest capture).
     #[serde(default)]
     pub progress: Vec<LevelProgress>,
+    /// Captures appended to the first (a camera moved to a new pose, the
+    /// paper's gantry): the cameras each added, and its rig config. `capture`
+    /// and `progress` describe the latest.
+    #[serde(default)]
+    pub appended: Vec<AppendedCapture>,
     /// Every level of every camera is stored.
     pub complete: bool,
 }
@@ -153,6 +167,7 @@ impl Store {
                     .collect(),
                 capture: CaptureInfo::default(),
                 progress: Vec::new(),
+                appended: Vec::new(),
                 complete: false,
             },
         };
@@ -338,6 +353,51 @@ impl Store {
         self.write_manifest()
     }
 
+    /// Appends the cameras of a new capture (same projector) to a complete
+    /// store; returns the index of the first. The store is then the new
+    /// capture's: progress starts empty and `complete` is false until it ends.
+    pub fn append_capture(
+        &mut self,
+        cameras: &[(String, u32, u32, Option<crate::sim::CameraPose>)],
+        rig_config: String,
+    ) -> Result<usize, StoreError> {
+        if !self.manifest.complete {
+            return Err(serr(
+                &self.dir.join(MANIFEST),
+                "the capture in this store is not complete: resume it before appending",
+            ));
+        }
+        let first = self.manifest.cameras.len();
+        for (name, width, height, pose) in cameras {
+            self.manifest.cameras.push(StoredCamera {
+                name: name.clone(),
+                width: *width,
+                height: *height,
+                pose: pose.clone(),
+                flood: None,
+                levels: Vec::new(),
+            });
+        }
+        self.manifest.appended.push(AppendedCapture {
+            first_camera: first,
+            cameras: cameras.len(),
+            rig_config,
+        });
+        self.manifest.progress.clear();
+        self.manifest.capture = CaptureInfo::default();
+        self.manifest.complete = false;
+        self.write_manifest()?;
+        Ok(first)
+    }
+
+    /// The first camera and the rig config of the latest capture.
+    pub fn latest_capture(&self) -> (usize, &str) {
+        match self.manifest.appended.last() {
+            Some(a) => (a.first_camera, &a.rig_config),
+            None => (0, &self.manifest.rig_config),
+        }
+    }
+
     /// Records that every camera stored `p.level`.
     pub fn record_progress(&mut self, p: LevelProgress) -> Result<(), StoreError> {
         self.manifest.progress.retain(|q| q.level != p.level);
@@ -349,7 +409,8 @@ impl Store {
     /// crashed capture left half done), so a resumed capture rewrites it.
     pub fn truncate_to_progress(&mut self) -> Result<(), StoreError> {
         let done: Vec<Option<u32>> = self.manifest.progress.iter().map(|p| p.level).collect();
-        for c in &mut self.manifest.cameras {
+        let first = self.latest_capture().0;
+        for c in &mut self.manifest.cameras[first..] {
             c.levels.retain(|l| done.contains(&l.level));
         }
         self.manifest.complete = false;
@@ -640,6 +701,20 @@ mod tests {
             e.contains("level-01/data.npy") && e.contains("truncated"),
             "{e}"
         );
+        // A truncated manifest, and one with a wrong dtype behind it, are named.
+        let full = std::fs::read_to_string(dir.join(MANIFEST)).unwrap();
+        std::fs::write(dir.join(MANIFEST), &full[..full.len() / 2]).unwrap();
+        let e = Store::open(&dir).err().unwrap().to_string();
+        assert!(e.contains("manifest.json: not a manifest"), "{e}");
+        std::fs::write(dir.join(MANIFEST), &full).unwrap();
+        let s = Store::open(&dir).unwrap();
+        std::fs::copy(
+            dir.join("cameras/000/level-01/indices.npy"),
+            dir.join("cameras/000/level-01/indptr.npy"),
+        )
+        .unwrap();
+        let e = s.read_transport().unwrap_err().to_string();
+        assert!(e.contains("level-01/indptr.npy: holds <u4"), "{e}");
         // A manifest path leaving the store is refused.
         let text = std::fs::read_to_string(dir.join(MANIFEST))
             .unwrap()

@@ -52,16 +52,21 @@ enum Command {
     /// Examples:
     ///   coordinator capture --config rig.toml --store captures/scene1
     ///   coordinator capture --resume captures/scene1     # after a crash
+    ///   coordinator capture --config rig-pose2.toml --append captures/scene1
     Capture {
         /// The rig config (a resumed capture uses the store's own by default).
         #[arg(long)]
         config: Option<PathBuf>,
         /// The store directory to create.
-        #[arg(long, required_unless_present = "resume", conflicts_with = "resume")]
+        #[arg(long, required_unless_present_any = ["resume", "append"], conflicts_with_all = ["resume", "append"])]
         store: Option<PathBuf>,
         /// Continue the interrupted capture in this store from its last complete level.
-        #[arg(long)]
+        #[arg(long, conflicts_with = "append")]
         resume: Option<PathBuf>,
+        /// Add this rig's cameras to a complete store with the same projector (a
+        /// camera moved to a new pose, as on the paper's gantry).
+        #[arg(long, requires = "config")]
+        append: Option<PathBuf>,
         /// Where to write the per-frame timing (JSON).
         #[arg(long)]
         timing: Option<PathBuf>,
@@ -89,16 +94,18 @@ fn main() {
             config,
             store,
             resume,
+            append,
             timing,
-        } => rig::capture(
-            config.as_deref(),
-            store
-                .as_ref()
-                .or(resume.as_ref())
-                .expect("clap requires one"),
-            resume.is_some(),
-            timing.as_deref(),
-        ),
+        } => {
+            use session::StoreMode;
+            let (dir, mode) = match (store, resume, append) {
+                (Some(s), _, _) => (s, StoreMode::Create),
+                (_, Some(s), _) => (s, StoreMode::Resume),
+                (_, _, Some(s)) => (s, StoreMode::Append),
+                _ => unreachable!("clap requires one"),
+            };
+            rig::capture(config.as_deref(), &dir, mode, timing.as_deref())
+        }
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

@@ -60,23 +60,18 @@ pub fn run(cmd: RigCommand) -> Result<()> {
 pub fn capture(
     config: Option<&Path>,
     store: &Path,
-    resume: bool,
+    mode: crate::session::StoreMode,
     timing: Option<&Path>,
 ) -> Result<()> {
     use crate::session::StoreMode;
-    let cfg = match (config, resume) {
+    let cfg = match (config, mode) {
         (Some(c), _) => RigConfig::load(c)?,
-        (None, true) => {
+        (None, StoreMode::Resume) => {
             // The store's own rig config, with its paths as the capture had them.
             let s = common::store::Store::open(store)?;
-            RigConfig::parse(&s.manifest.rig_config, &store.join("manifest.json"))?
+            RigConfig::parse(s.latest_capture().1, &store.join("manifest.json"))?
         }
-        (None, false) => anyhow::bail!("--config is needed to start a capture"),
-    };
-    let mode = if resume {
-        StoreMode::Resume
-    } else {
-        StoreMode::Create
+        (None, _) => anyhow::bail!("--config is needed to start or append a capture"),
     };
     let rt = tokio::runtime::Runtime::new()?;
     let outcome = rt.block_on(crate::session::capture(cfg, store, mode, None))?;

@@ -128,11 +128,19 @@ enum Event {
 pub enum StoreMode {
     Create,
     Resume,
+    /// Add this capture's cameras to a complete store (a camera moved to a new
+    /// pose; the paper's gantry).
+    Append,
 }
 
 /// Opens the store a capture writes: a new one, or an interrupted one whose
 /// capture matches `cfg`, cut back to the last level every camera stored.
-pub fn open_store(cfg: &RigConfig, rig_toml: &str, dir: &Path, mode: StoreMode) -> Result<Store> {
+pub fn open_store(
+    cfg: &RigConfig,
+    rig_toml: &str,
+    dir: &Path,
+    mode: StoreMode,
+) -> Result<(Store, usize)> {
     let poses = cfg.scene_params().cameras;
     let cams: Vec<_> = cfg
         .views()
@@ -141,21 +149,37 @@ pub fn open_store(cfg: &RigConfig, rig_toml: &str, dir: &Path, mode: StoreMode) 
         .map(|(v, s)| (v.name, v.width, v.height, v.pose.or(Some(s.pose))))
         .collect();
     if mode == StoreMode::Create {
-        return Ok(Store::create(
-            dir,
-            cfg.projector_size(),
-            &cams,
-            rig_toml.to_string(),
-        )?);
+        let store = Store::create(dir, cfg.projector_size(), &cams, rig_toml.to_string())?;
+        return Ok((store, 0));
     }
     let mut store = Store::open(dir)?;
+    if mode == StoreMode::Append {
+        if store.manifest.projector != cfg.projector_size() {
+            bail!(
+                "{}: the store's projector is {}x{}, this rig's {}x{}: an appended capture shares the projector",
+                dir.display(),
+                store.manifest.projector.width,
+                store.manifest.projector.height,
+                cfg.projector.width,
+                cfg.projector.height
+            );
+        }
+        let first = store.append_capture(&cams, rig_toml.to_string())?;
+        info!(
+            first,
+            cameras = cams.len(),
+            "appending a capture to the store"
+        );
+        return Ok((store, first));
+    }
     if store.manifest.complete {
         bail!(
             "{}: the capture in this store is complete; nothing to resume",
             dir.display()
         );
     }
-    let stored = RigConfig::parse(&store.manifest.rig_config, &dir.join("manifest.json"))
+    let (first, stored_toml) = store.latest_capture();
+    let stored = RigConfig::parse(stored_toml, &dir.join("manifest.json"))
         .context("the store's rig config")?;
     let same = stored.projector == cfg.projector
         && stored.cameras == cfg.cameras
@@ -169,7 +193,7 @@ pub fn open_store(cfg: &RigConfig, rig_toml: &str, dir: &Path, mode: StoreMode) 
         );
     }
     store.truncate_to_progress()?;
-    Ok(store)
+    Ok((store, first))
 }
 
 /// Runs a capture of `cfg` into the store at `store_dir` (new, or resumed).
@@ -184,7 +208,7 @@ pub async fn capture(
         bail!("the rig config lists no [[agents]]: a capture needs at least one node agent");
     }
     let rig_toml = cfg.to_toml();
-    let store = open_store(&cfg, &rig_toml, store_dir, mode)?;
+    let (store, first_camera) = open_store(&cfg, &rig_toml, store_dir, mode)?;
     let pki = RigPki::new(&cfg.network.pki);
     let liveness = Liveness {
         keep_alive: Duration::from_millis(cfg.network.keep_alive_ms),
@@ -222,7 +246,7 @@ pub async fn capture(
             }
         })
     };
-    let mut session = Session::new(shared, ev_rx, store);
+    let mut session = Session::new(shared, ev_rx, store, first_camera);
     let result = session.run().await;
     match &result {
         Ok(_) => session.broadcast(CoordinatorMessage::Finish),
@@ -656,11 +680,18 @@ struct Session {
     retakes: HashMap<(u64, String), u32>,
     /// Current display-window slack, and frames reported since the last miss.
     slack_us: u64,
+    /// Store index of this capture's camera 0 (non-zero for an appended capture).
+    first_camera: usize,
     clean_frames: u64,
 }
 
 impl Session {
-    fn new(shared: Arc<Shared>, events: mpsc::UnboundedReceiver<Event>, store: Store) -> Session {
+    fn new(
+        shared: Arc<Shared>,
+        events: mpsc::UnboundedReceiver<Event>,
+        store: Store,
+        first_camera: usize,
+    ) -> Session {
         let slack_us = shared.cfg.timing.slack_us;
         Session {
             shared,
@@ -677,6 +708,7 @@ impl Session {
             incoming: HashMap::new(),
             retakes: HashMap::new(),
             slack_us,
+            first_camera,
             clean_frames: 0,
         }
     }
@@ -1095,13 +1127,19 @@ impl Session {
         for p in &progress {
             let mut summaries = Vec::new();
             for c in 0..self.shared.views.len() {
-                summaries.push(self.store.read_checkpoint(c, p.level)?.0);
+                summaries.push(
+                    self.store
+                        .read_checkpoint(self.first_camera + c, p.level)?
+                        .0,
+                );
             }
             history.push(summaries);
         }
         for (name, a) in &self.agents {
             for &c in &a.cameras {
-                let (_, state) = self.store.read_checkpoint(c as usize, last.level)?;
+                let (_, state) = self
+                    .store
+                    .read_checkpoint(self.first_camera + c as usize, last.level)?;
                 debug!(agent = %name, camera = c, bytes = state.len(), "restoring");
                 let _ = a.tx.send(CoordinatorMessage::Restore {
                     camera: c,
@@ -1258,7 +1296,8 @@ impl Session {
                         *v = e.rgb;
                     }
                 }
-                self.store.write_flood(c.camera as usize, &flood)?;
+                self.store
+                    .write_flood(self.first_camera + c.camera as usize, &flood)?;
             }
             let inc = self
                 .incoming
@@ -1282,8 +1321,12 @@ impl Session {
                 .and_then(|i| i.state)
                 .expect("checked above");
             tokio::task::block_in_place(|| {
-                self.store
-                    .write_level(c.camera as usize, level, &m, Some((&c.summary, &state)))
+                self.store.write_level(
+                    self.first_camera + c.camera as usize,
+                    level,
+                    &m,
+                    Some((&c.summary, &state)),
+                )
             })?;
             let _ = self.agents[agent].tx.send(CoordinatorMessage::Ack {
                 level,
@@ -1297,7 +1340,8 @@ impl Session {
     /// Section 3.4's energy renormalisation, applied to the stored levels.
     fn renormalise(&mut self) -> Result<()> {
         let mut t = self.store.read_transport()?;
-        for (i, cam) in t.cameras.iter_mut().enumerate() {
+        // Only this capture's cameras (an appended capture leaves the others).
+        for (i, cam) in t.cameras.iter_mut().enumerate().skip(self.first_camera) {
             let flood = self.store.read_flood(i)?.ok_or_else(|| {
                 anyhow!("camera {i} has no floodlit image to renormalise against")
             })?;
@@ -1316,7 +1360,13 @@ impl Session {
                     .collect()
             })
             .collect();
-        for (i, (cam, ids)) in t.cameras.iter().zip(stored).enumerate() {
+        for (i, (cam, ids)) in t
+            .cameras
+            .iter()
+            .zip(stored)
+            .enumerate()
+            .skip(self.first_camera)
+        {
             for (m, id) in cam.levels.iter().zip(ids) {
                 self.store.replace_values(i, id, m)?;
             }

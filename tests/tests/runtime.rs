@@ -471,3 +471,71 @@ fn a_coordinator_killed_and_resumed_yields_the_uninterrupted_t() {
         }
     }
 }
+
+/// A camera moved to a new pose and captured again is appended to the store
+/// (the paper's gantry, Figure 11): the earlier cameras are untouched, the new
+/// one matches its own ground truth.
+#[test]
+fn a_capture_from_a_new_pose_is_appended_to_the_store() {
+    let mut first = small_rig(2, (32, 24), (24, 18));
+    first.scene.kind = SceneKind::Plane;
+    let rig = Rig::new("append-a", first);
+    let mut c = rig.start_coordinator();
+    let mut agents: Vec<_> = (0..2)
+        .map(|i| rig.start_agent(&format!("agent-{i}")))
+        .collect();
+    assert!(
+        wait(&mut c, Duration::from_secs(60)).is_some_and(|s| s.success()),
+        "{}",
+        rig.log("coordinator")
+    );
+    for a in &mut agents {
+        assert!(wait(a, Duration::from_secs(10)).is_some_and(|s| s.success()));
+    }
+    let before = Store::open(&rig.store()).unwrap().read_transport().unwrap();
+
+    let mut moved = rig.cfg.clone();
+    moved.set_cameras(1, 24, 18);
+    moved.cameras[0].pose = Some(common::sim::CameraPose {
+        azimuth_deg: 60.0,
+        elevation_deg: 40.0,
+        distance: 1.6,
+    });
+    let rig2 = Rig::new("append-b", moved);
+    let log = std::fs::File::create(rig2.dir.path().join("coordinator.log")).unwrap();
+    let mut c = Command::new(bin("coordinator"))
+        .arg("capture")
+        .arg("--config")
+        .arg(&rig2.config_path)
+        .arg("--append")
+        .arg(rig.store())
+        .stderr(log)
+        .spawn()
+        .unwrap();
+    let mut a = rig2.start_agent("agent-0");
+    assert!(
+        wait(&mut c, Duration::from_secs(60)).is_some_and(|s| s.success()),
+        "{}",
+        rig2.log("coordinator")
+    );
+    assert!(wait(&mut a, Duration::from_secs(10)).is_some_and(|s| s.success()));
+
+    let store = Store::open(&rig.store()).unwrap();
+    assert!(store.manifest.complete);
+    assert_eq!(store.manifest.cameras.len(), 3);
+    assert_eq!(store.manifest.appended.len(), 1);
+    assert_eq!(
+        store.manifest.cameras[2].pose.as_ref().unwrap().azimuth_deg,
+        60.0
+    );
+    let after = store.read_transport().unwrap();
+    assert_eq!(after.cameras[..2], before.cameras[..]);
+    let scene = SimScene::build(rig2.cfg.scene_params()).unwrap();
+    let only_new = Transport {
+        projector: after.projector,
+        cameras: vec![after.cameras[2].clone()],
+    };
+    let e = evaluate(&scene, &only_new, Reconstruction::Bicubic, 4, 9);
+    println!("appended camera: relight {:.4}", e.relight_rel_rmse);
+    assert!(e.relight_rel_rmse < 0.05, "{e:?}");
+}
