@@ -634,7 +634,7 @@ fn parse_npy_dict(text: &str) -> Result<(String, bool, Vec<usize>), String> {
 }
 
 /// Reads and parses the header from `r`, leaving `r` at the start of the data.
-fn read_npy_header_from(path: &Path, r: &mut impl Read) -> Result<NpyHeader, IoError> {
+pub(crate) fn read_npy_header_from(path: &Path, r: &mut impl Read) -> Result<NpyHeader, IoError> {
     let eof_as = |e: std::io::Error, what: &str| {
         if e.kind() == std::io::ErrorKind::UnexpectedEof {
             IoError::format(path, format!("not a valid .npy file: truncated {what}"))

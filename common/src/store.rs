@@ -125,9 +125,11 @@ pub struct Manifest {
     pub complete: bool,
 }
 
-/// A store directory.
+/// A store: a local directory, or (with the `s3` feature) a prefix of an
+/// S3-compatible bucket named `s3://bucket/prefix`.
 pub struct Store {
     dir: PathBuf,
+    backend: Backend,
     pub manifest: Manifest,
 }
 
@@ -139,15 +141,16 @@ impl Store {
         cameras: &[(String, u32, u32, Option<crate::sim::CameraPose>)],
         rig_config: String,
     ) -> Result<Store, StoreError> {
-        if dir.join(MANIFEST).exists() {
+        let backend = Backend::at(dir)?;
+        if backend.exists(MANIFEST)? {
             return Err(serr(
                 dir,
                 "already holds a store (choose another directory, or resume it)",
             ));
         }
-        std::fs::create_dir_all(dir).map_err(|e| serr(dir, e.to_string()))?;
         let store = Store {
             dir: dir.to_path_buf(),
+            backend,
             manifest: Manifest {
                 format: FORMAT.into(),
                 version: FORMAT_VERSION,
@@ -178,7 +181,9 @@ impl Store {
     /// Opens an existing store and checks its manifest.
     pub fn open(dir: &Path) -> Result<Store, StoreError> {
         let path = dir.join(MANIFEST);
-        let text = std::fs::read_to_string(&path).map_err(|e| serr(&path, e.to_string()))?;
+        let backend = Backend::at(dir)?;
+        let text = String::from_utf8(backend.get(MANIFEST)?)
+            .map_err(|_| serr(&path, "not a manifest: not UTF-8"))?;
         let manifest: Manifest =
             serde_json::from_str(&text).map_err(|e| serr(&path, format!("not a manifest: {e}")))?;
         if manifest.format != FORMAT || manifest.version != FORMAT_VERSION {
@@ -201,6 +206,7 @@ impl Store {
         }
         Ok(Store {
             dir: dir.to_path_buf(),
+            backend,
             manifest,
         })
     }
@@ -246,7 +252,6 @@ impl Store {
         };
         let rel = format!("{}/{name}", Self::camera_dir(camera));
         let dir = self.dir.join(&rel);
-        std::fs::create_dir_all(&dir).map_err(|e| serr(&dir, e.to_string()))?;
         // Full CSC indptr over every block id of the grid.
         let mut indptr = vec![0u64; blocks as usize + 1];
         for (i, &b) in m.blocks.iter().enumerate() {
@@ -262,29 +267,28 @@ impl Store {
             return Err(serr(&dir, format!("camera pixel {p} outside {pixels}")));
         }
         let nnz = m.pixels.len();
-        write_durable(
-            &dir.join("indptr.npy"),
+        self.backend.put(
+            &format!("{rel}/indptr.npy"),
             &npy(
                 "<u8",
                 &[indptr.len()],
                 bytes_of(&indptr, |v| v.to_le_bytes()),
             ),
         )?;
-        write_durable(
-            &dir.join("indices.npy"),
+        self.backend.put(
+            &format!("{rel}/indices.npy"),
             &npy("<u4", &[nnz], bytes_of(&m.pixels, |v| v.to_le_bytes())),
         )?;
         let flat: Vec<f32> = m.values.iter().flatten().copied().collect();
-        write_durable(
-            &dir.join("data.npy"),
+        self.backend.put(
+            &format!("{rel}/data.npy"),
             &npy("<f4", &[nnz, 3], bytes_of(&flat, |v| v.to_le_bytes())),
         )?;
         if let Some((summary, state)) = checkpoint {
             let json = serde_json::to_vec(summary).expect("summary serialises");
-            write_durable(&dir.join("summary.json"), &json)?;
-            write_durable(&dir.join("state.bin"), state)?;
+            self.backend.put(&format!("{rel}/summary.json"), &json)?;
+            self.backend.put(&format!("{rel}/state.bin"), state)?;
         }
-        sync_dir(&dir)?;
         let stored = StoredLevel {
             level: (level != CALIBRATION_LEVEL).then_some(level),
             grid,
@@ -314,7 +318,8 @@ impl Store {
             .iter()
             .find(|l| l.level == level)
             .ok_or_else(|| serr(&self.dir, format!("camera {camera} has no level {level:?}")))?;
-        let path = self.dir.join(&l.path).join("data.npy");
+        let key = format!("{}/data.npy", l.path);
+        let path = self.dir.join(&key);
         if l.nnz != m.nnz() as u64 {
             return Err(serr(
                 &path,
@@ -322,8 +327,8 @@ impl Store {
             ));
         }
         let flat: Vec<f32> = m.values.iter().flatten().copied().collect();
-        write_durable(
-            &path,
+        self.backend.put(
+            &key,
             &npy("<f4", &[m.nnz(), 3], bytes_of(&flat, |v| v.to_le_bytes())),
         )
     }
@@ -343,10 +348,9 @@ impl Store {
                 ),
             ));
         }
-        std::fs::create_dir_all(path.parent().unwrap()).map_err(|e| serr(&path, e.to_string()))?;
         let flat: Vec<f32> = flood.iter().flatten().copied().collect();
-        write_durable(
-            &path,
+        self.backend.put(
+            &rel,
             &npy("<f4", &[h, w, 3], bytes_of(&flat, |v| v.to_le_bytes())),
         )?;
         self.manifest.cameras[camera].flood = Some(rel);
@@ -434,12 +438,11 @@ impl Store {
                     format!("camera {camera} has no checkpoint of level {level:?}"),
                 )
             })?;
-        let dir = self.dir.join(&l.path);
-        let p = dir.join("summary.json");
-        let text = std::fs::read(&p).map_err(|e| serr(&p, e.to_string()))?;
-        let summary = serde_json::from_slice(&text).map_err(|e| serr(&p, e.to_string()))?;
-        let p = dir.join("state.bin");
-        let state = std::fs::read(&p).map_err(|e| serr(&p, e.to_string()))?;
+        let key = format!("{}/summary.json", l.path);
+        let text = self.backend.get(&key)?;
+        let summary =
+            serde_json::from_slice(&text).map_err(|e| serr(&self.dir.join(&key), e.to_string()))?;
+        let state = self.backend.get(&format!("{}/state.bin", l.path))?;
         Ok((summary, state))
     }
 
@@ -450,8 +453,7 @@ impl Store {
 
     fn write_manifest(&self) -> Result<(), StoreError> {
         let text = serde_json::to_string_pretty(&self.manifest).expect("manifest serialises");
-        write_durable(&self.dir.join(MANIFEST), text.as_bytes())?;
-        sync_dir(&self.dir)
+        self.backend.put(MANIFEST, text.as_bytes())
     }
 
     /// Reads one stored level back.
@@ -474,18 +476,27 @@ impl Store {
             ));
         }
         let indptr: Vec<u64> = read_npy::<u64, 8>(
-            &dir.join("indptr.npy"),
+            &self.backend,
+            &format!("{}/indptr.npy", level.path),
             "<u8",
             &[expect_blocks as usize + 1],
             |b| u64::from_le_bytes(b.try_into().unwrap()),
         )?;
         let nnz = level.nnz as usize;
-        let pix: Vec<u32> = read_npy::<u32, 4>(&dir.join("indices.npy"), "<u4", &[nnz], |b| {
-            u32::from_le_bytes(b.try_into().unwrap())
-        })?;
-        let data: Vec<f32> = read_npy::<f32, 4>(&dir.join("data.npy"), "<f4", &[nnz, 3], |b| {
-            f32::from_le_bytes(b.try_into().unwrap())
-        })?;
+        let pix: Vec<u32> = read_npy::<u32, 4>(
+            &self.backend,
+            &format!("{}/indices.npy", level.path),
+            "<u4",
+            &[nnz],
+            |b| u32::from_le_bytes(b.try_into().unwrap()),
+        )?;
+        let data: Vec<f32> = read_npy::<f32, 4>(
+            &self.backend,
+            &format!("{}/data.npy", level.path),
+            "<f4",
+            &[nnz, 3],
+            |b| f32::from_le_bytes(b.try_into().unwrap()),
+        )?;
         let ip = dir.join("indptr.npy");
         if indptr[0] != 0
             || *indptr.last().unwrap() != nnz as u64
@@ -545,7 +556,7 @@ impl Store {
             return Ok(None);
         };
         let (w, h) = (cam.width as usize, cam.height as usize);
-        let data: Vec<f32> = read_npy::<f32, 4>(&self.dir.join(rel), "<f4", &[h, w, 3], |b| {
+        let data: Vec<f32> = read_npy::<f32, 4>(&self.backend, rel, "<f4", &[h, w, 3], |b| {
             f32::from_le_bytes(b.try_into().unwrap())
         })?;
         Ok(Some(
@@ -589,15 +600,19 @@ pub(crate) fn npy(descr: &str, shape: &[usize], data: Vec<u8>) -> Vec<u8> {
 
 /// Reads an `.npy` that must have dtype `descr` and shape `shape`.
 fn read_npy<T, const N: usize>(
-    path: &Path,
+    backend: &Backend,
+    key: &str,
     descr: &str,
     shape: &[usize],
     f: impl Fn(&[u8]) -> T,
 ) -> Result<Vec<T>, StoreError> {
-    let header = crate::io::read_npy_header(path).map_err(|e| serr(path, e.to_string()))?;
+    let path = backend.name(key);
+    let bytes = backend.get(key)?;
+    let header = crate::io::read_npy_header_from(&path, &mut &bytes[..])
+        .map_err(|e| serr(&path, e.to_string()))?;
     if header.descr != descr || header.fortran_order || header.shape != shape {
         return Err(serr(
-            path,
+            &path,
             format!(
                 "holds {} {:?}{}, the manifest says {descr} {shape:?}",
                 header.descr,
@@ -610,12 +625,11 @@ fn read_npy<T, const N: usize>(
             ),
         ));
     }
-    let bytes = std::fs::read(path).map_err(|e| serr(path, e.to_string()))?;
     let count: usize = shape.iter().product();
     let data = &bytes[(header.data_offset as usize).min(bytes.len())..];
     if data.len() != count * N {
         return Err(serr(
-            path,
+            &path,
             format!(
                 "truncated or padded: {} data bytes, {} expected",
                 data.len(),
@@ -645,6 +659,189 @@ fn sync_dir(dir: &Path) -> Result<(), StoreError> {
     std::fs::File::open(dir)
         .and_then(|f| f.sync_all())
         .map_err(|e| serr(dir, format!("fsync of the directory failed: {e}")))
+}
+
+/// Where a store's files live.
+enum Backend {
+    Local(PathBuf),
+    #[cfg(feature = "s3")]
+    S3(s3::Bucket),
+}
+
+impl Backend {
+    fn at(dir: &Path) -> Result<Backend, StoreError> {
+        let s = dir.to_string_lossy();
+        if let Some(url) = s.strip_prefix("s3://") {
+            #[cfg(feature = "s3")]
+            return s3::Bucket::connect(url)
+                .map(Backend::S3)
+                .map_err(|e| serr(dir, e));
+            #[cfg(not(feature = "s3"))]
+            {
+                let _ = url;
+                return Err(serr(
+                    dir,
+                    "object storage needs the `s3` feature (cargo build --features coordinator/s3)",
+                ));
+            }
+        }
+        Ok(Backend::Local(dir.to_path_buf()))
+    }
+
+    /// A file's name in errors.
+    fn name(&self, key: &str) -> PathBuf {
+        match self {
+            Backend::Local(d) => d.join(key),
+            #[cfg(feature = "s3")]
+            Backend::S3(b) => PathBuf::from(b.url(key)),
+        }
+    }
+
+    /// Writes a file durably and atomically: temp file, fsync, rename, fsync of
+    /// the directory (a PUT, on object storage, is atomic by itself).
+    fn put(&self, key: &str, bytes: &[u8]) -> Result<(), StoreError> {
+        match self {
+            Backend::Local(d) => {
+                let path = d.join(key);
+                let parent = path.parent().expect("a store file has a directory");
+                std::fs::create_dir_all(parent).map_err(|e| serr(parent, e.to_string()))?;
+                write_durable(&path, bytes)?;
+                sync_dir(parent)
+            }
+            #[cfg(feature = "s3")]
+            Backend::S3(b) => b.put(key, bytes).map_err(|e| serr(&self.name(key), e)),
+        }
+    }
+
+    fn get(&self, key: &str) -> Result<Vec<u8>, StoreError> {
+        match self {
+            Backend::Local(d) => {
+                let path = d.join(key);
+                std::fs::read(&path).map_err(|e| serr(&path, e.to_string()))
+            }
+            #[cfg(feature = "s3")]
+            Backend::S3(b) => b
+                .get(key)
+                .and_then(|o| o.ok_or_else(|| "no such object".to_string()))
+                .map_err(|e| serr(&self.name(key), e)),
+        }
+    }
+
+    fn exists(&self, key: &str) -> Result<bool, StoreError> {
+        match self {
+            Backend::Local(d) => Ok(d.join(key).exists()),
+            #[cfg(feature = "s3")]
+            Backend::S3(b) => b
+                .get(key)
+                .map(|o| o.is_some())
+                .map_err(|e| serr(&self.name(key), e)),
+        }
+    }
+}
+
+#[cfg(feature = "s3")]
+mod s3 {
+    //! An S3-compatible bucket through object_store, driven from a thread of
+    //! its own so that the store stays synchronous (and callable from inside
+    //! or outside a tokio runtime). Credentials and endpoint come from the
+    //! usual `AWS_*` environment variables (`AWS_ENDPOINT`, `AWS_ALLOW_HTTP`,
+    //! `AWS_ACCESS_KEY_ID`, `AWS_SECRET_ACCESS_KEY`, `AWS_DEFAULT_REGION`).
+
+    use object_store::{path::Path as Key, ObjectStoreExt, PutPayload};
+    use std::sync::mpsc;
+
+    enum Op {
+        Put(String, Vec<u8>),
+        Get(String),
+    }
+
+    type Reply = Result<Option<Vec<u8>>, String>;
+
+    pub struct Bucket {
+        bucket: String,
+        prefix: String,
+        jobs: mpsc::Sender<(Op, mpsc::Sender<Reply>)>,
+    }
+
+    impl Bucket {
+        /// `url` is `bucket/prefix` (what follows `s3://`).
+        pub fn connect(url: &str) -> Result<Bucket, String> {
+            let (bucket, prefix) = url.split_once('/').unwrap_or((url, ""));
+            if bucket.is_empty() {
+                return Err("an object store URL is s3://bucket/prefix".into());
+            }
+            let store = object_store::aws::AmazonS3Builder::from_env()
+                .with_bucket_name(bucket)
+                .build()
+                .map_err(|e| format!("object storage: {e}"))?;
+            let (jobs, rx) = mpsc::channel::<(Op, mpsc::Sender<Reply>)>();
+            std::thread::Builder::new()
+                .name("object-store".into())
+                .spawn(move || {
+                    let rt = tokio::runtime::Builder::new_current_thread()
+                        .enable_all()
+                        .build()
+                        .expect("a runtime for object storage");
+                    for (op, reply) in rx {
+                        let r = rt.block_on(async {
+                            match op {
+                                Op::Put(k, v) => store
+                                    .put(&Key::from(k), PutPayload::from(v))
+                                    .await
+                                    .map(|_| None)
+                                    .map_err(|e| e.to_string()),
+                                Op::Get(k) => match store.get(&Key::from(k)).await {
+                                    Ok(r) => r
+                                        .bytes()
+                                        .await
+                                        .map(|b| Some(b.to_vec()))
+                                        .map_err(|e| e.to_string()),
+                                    Err(object_store::Error::NotFound { .. }) => Ok(None),
+                                    Err(e) => Err(e.to_string()),
+                                },
+                            }
+                        });
+                        let _ = reply.send(r);
+                    }
+                })
+                .map_err(|e| e.to_string())?;
+            Ok(Bucket {
+                bucket: bucket.into(),
+                prefix: prefix.trim_matches('/').into(),
+                jobs,
+            })
+        }
+
+        fn key(&self, key: &str) -> String {
+            if self.prefix.is_empty() {
+                key.into()
+            } else {
+                format!("{}/{key}", self.prefix)
+            }
+        }
+
+        pub fn url(&self, key: &str) -> String {
+            format!("s3://{}/{}", self.bucket, self.key(key))
+        }
+
+        fn call(&self, op: Op) -> Reply {
+            let (tx, rx) = mpsc::channel();
+            self.jobs
+                .send((op, tx))
+                .map_err(|_| "the object store thread stopped".to_string())?;
+            rx.recv()
+                .map_err(|_| "the object store thread stopped".to_string())?
+        }
+
+        pub fn put(&self, key: &str, bytes: &[u8]) -> Result<(), String> {
+            self.call(Op::Put(self.key(key), bytes.to_vec()))
+                .map(|_| ())
+        }
+
+        pub fn get(&self, key: &str) -> Result<Option<Vec<u8>>, String> {
+            self.call(Op::Get(self.key(key)))
+        }
+    }
 }
 
 #[cfg(test)]

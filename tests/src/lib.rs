@@ -48,25 +48,43 @@ impl Drop for TempDir {
 /// A Python with numpy and scipy: `$DP_PYTHON`, or a venv the tests make once
 /// in `target/py-venv` (pip from PyPI).
 pub fn python() -> PathBuf {
-    if let Some(p) = std::env::var_os("DP_PYTHON") {
-        return PathBuf::from(p);
-    }
-    let exe = std::env::current_exe().unwrap();
-    let target = exe.ancestors().nth(3).expect("target dir").to_path_buf();
-    let venv = target.join("py-venv");
-    let py = venv.join("bin").join("python");
+    python_with(&[("numpy", "numpy"), ("scipy", "scipy")])
+}
+
+/// The tests' Python venv with these `(module, pip requirement)` importable.
+pub fn python_with(modules: &[(&str, &str)]) -> PathBuf {
+    let imports = modules.iter().map(|m| m.0).collect::<Vec<_>>().join(", ");
     let ok = |py: &Path| {
         Command::new(py)
-            .args(["-c", "import numpy, scipy"])
+            .args(["-c", &format!("import {imports}")])
             .status()
             .is_ok_and(|s| s.success())
     };
-    if !ok(&py) {
-        run_ok(Command::new("python3").args(["-m", "venv"]).arg(&venv));
-        run_ok(Command::new(&py).args(["-m", "pip", "install", "-q", "numpy", "scipy"]));
+    if let Some(p) = std::env::var_os("DP_PYTHON") {
+        let p = PathBuf::from(p);
+        if ok(&p) {
+            return p;
+        }
     }
-    assert!(ok(&py), "{} cannot import numpy and scipy", py.display());
+    let py = venv().join("bin").join("python");
+    if !ok(&py) {
+        if !py.exists() {
+            run_ok(Command::new("python3").args(["-m", "venv"]).arg(venv()));
+        }
+        run_ok(
+            Command::new(&py)
+                .args(["-m", "pip", "install", "-q"])
+                .args(modules.iter().map(|m| m.1)),
+        );
+    }
+    assert!(ok(&py), "{} cannot import {imports}", py.display());
     py
+}
+
+/// The tests' Python venv (`target/py-venv`).
+pub fn venv() -> PathBuf {
+    let exe = std::env::current_exe().unwrap();
+    exe.ancestors().nth(3).expect("target dir").join("py-venv")
 }
 
 /// A UDP port free on loopback right now.
