@@ -54,6 +54,29 @@ pub struct StoredLevel {
     pub checkpoint: bool,
 }
 
+/// Where a sub-view lies in its physical camera's frame.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SubviewOf {
+    pub camera: String,
+    pub x: u32,
+    pub y: u32,
+}
+
+impl StoredCamera {
+    /// A camera with nothing stored yet.
+    pub fn new(name: String, width: u32, height: u32) -> Self {
+        StoredCamera {
+            name,
+            width,
+            height,
+            pose: None,
+            subview: None,
+            flood: None,
+            levels: Vec::new(),
+        }
+    }
+}
+
 /// A level every camera has stored: where a resumed capture continues.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct LevelProgress {
@@ -97,6 +120,10 @@ pub struct StoredCamera {
     /// Where the camera stands, if the rig config (or the simulated world) says.
     #[serde(default)]
     pub pose: Option<crate::sim::CameraPose>,
+    /// For a sub-view (one mirror of a mirror array): the physical camera and
+    /// the rectangle's top-left corner in its frame.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub subview: Option<SubviewOf>,
     /// The merged floodlit image, `(height, width, 3)` float32, if stored.
     pub flood: Option<String>,
     pub levels: Vec<StoredLevel>,
@@ -138,7 +165,7 @@ impl Store {
     pub fn create(
         dir: &Path,
         projector: ProjectorSize,
-        cameras: &[(String, u32, u32, Option<crate::sim::CameraPose>)],
+        cameras: &[StoredCamera],
         rig_config: String,
     ) -> Result<Store, StoreError> {
         let backend = Backend::at(dir)?;
@@ -157,17 +184,7 @@ impl Store {
                 software: crate::VERSION.into(),
                 projector,
                 rig_config,
-                cameras: cameras
-                    .iter()
-                    .map(|(name, width, height, pose)| StoredCamera {
-                        name: name.clone(),
-                        width: *width,
-                        height: *height,
-                        pose: pose.clone(),
-                        flood: None,
-                        levels: Vec::new(),
-                    })
-                    .collect(),
+                cameras: cameras.to_vec(),
                 capture: CaptureInfo::default(),
                 progress: Vec::new(),
                 appended: Vec::new(),
@@ -362,7 +379,7 @@ impl Store {
     /// capture's: progress starts empty and `complete` is false until it ends.
     pub fn append_capture(
         &mut self,
-        cameras: &[(String, u32, u32, Option<crate::sim::CameraPose>)],
+        cameras: &[StoredCamera],
         rig_config: String,
     ) -> Result<usize, StoreError> {
         if !self.manifest.complete {
@@ -372,16 +389,7 @@ impl Store {
             ));
         }
         let first = self.manifest.cameras.len();
-        for (name, width, height, pose) in cameras {
-            self.manifest.cameras.push(StoredCamera {
-                name: name.clone(),
-                width: *width,
-                height: *height,
-                pose: pose.clone(),
-                flood: None,
-                levels: Vec::new(),
-            });
-        }
+        self.manifest.cameras.extend(cameras.iter().cloned());
         self.manifest.appended.push(AppendedCapture {
             first_camera: first,
             cameras: cameras.len(),
@@ -854,7 +862,13 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("store-test-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         let p = ProjectorSize::new(8, 6);
-        let mut s = Store::create(&dir, p, &[("cam0".into(), 4, 3, None)], String::new()).unwrap();
+        let mut s = Store::create(
+            &dir,
+            p,
+            &[StoredCamera::new("cam0".into(), 4, 3)],
+            String::new(),
+        )
+        .unwrap();
         let entries = vec![
             TransportEntry {
                 block: 5,

@@ -17,7 +17,7 @@ use common::config::{RigConfig, View};
 use common::geometry::BlockGrid;
 use common::net::{self, Liveness, RigPki};
 use common::pattern::Pattern;
-use common::store::{LevelProgress, Store};
+use common::store::{LevelProgress, Store, StoredCamera, SubviewOf};
 use common::transport::LevelMatrix;
 use common::wire::{
     AgentMessage, CameraLevel, ColumnContent, ColumnHeader, CoordinatorMessage, FrameKind,
@@ -142,11 +142,22 @@ pub fn open_store(
     mode: StoreMode,
 ) -> Result<(Store, usize)> {
     let poses = cfg.scene_params().cameras;
-    let cams: Vec<_> = cfg
+    let cams: Vec<StoredCamera> = cfg
         .views()
         .into_iter()
         .zip(poses)
-        .map(|(v, s)| (v.name, v.width, v.height, v.pose.or(Some(s.pose))))
+        .map(|(v, s)| {
+            let physical = &cfg.cameras[v.camera];
+            StoredCamera {
+                pose: v.pose.clone().or(Some(s.pose)),
+                subview: physical.subviews.map(|_| SubviewOf {
+                    camera: physical.name.clone(),
+                    x: v.x,
+                    y: v.y,
+                }),
+                ..StoredCamera::new(v.name, v.width, v.height)
+            }
+        })
         .collect();
     if mode == StoreMode::Create {
         let store = Store::create(dir, cfg.projector_size(), &cams, rig_toml.to_string())?;

@@ -183,6 +183,9 @@ fn a_mirror_array_camera_is_stored_as_sixteen_cameras_that_match_the_truth() {
         .cameras
         .iter()
         .all(|c| (c.width, c.height) == (24, 18)));
+    // cam0.r1c1: the second row and column of the sensor's 4x4 grid.
+    let sv = store.manifest.cameras[5].subview.clone().unwrap();
+    assert_eq!((sv.camera.as_str(), sv.x, sv.y), ("cam0", 24, 18));
     let errs: Vec<f64> = report["relight_rel_rmse_per_camera"]
         .as_array()
         .unwrap()
