@@ -388,6 +388,13 @@ fn capture_networked(cfg: &RigConfig, out: &Path) -> Result<Captured> {
     })
 }
 
+/// A networked capture of `cfg` (into `out`), for its network figures alone.
+pub fn capture_networked_figures(cfg: &RigConfig, out: &Path) -> Result<NetworkFigures> {
+    Ok(capture_networked(cfg, out)?
+        .network
+        .expect("a networked capture has network figures"))
+}
+
 /// Runs one capture and evaluates it; writes images when `write` is set.
 fn run_one(
     cfg: &RigConfig,

@@ -2,6 +2,7 @@
 //! patterns, admits the node agents over QUIC (mutual TLS), merges the cameras'
 //! transport into the store and relights it.
 
+mod bench;
 mod demo;
 mod relight_cmd;
 mod rig;
@@ -44,6 +45,14 @@ enum Command {
     /// Example:
     ///   coordinator export out/demo/store --camera 0 --format npz --out cam0.npz
     Export(relight_cmd::ExportArgs),
+    /// Measure the rig: frames per scheme, planner, agent per frame, column
+    /// codec, orchestration overhead, relighting; prints a table, writes bench.json.
+    ///
+    /// Examples:
+    ///   coordinator bench --out out/bench
+    ///   coordinator bench --only codec,planner
+    ///   coordinator bench --only frames --projector 1024x768 --camera 640x480
+    Bench(bench::BenchArgs),
     /// The rig's certificate authority.
     #[command(subcommand)]
     Rig(rig::RigCommand),
@@ -87,6 +96,7 @@ fn main() {
     }
     let result = match cli.command {
         Command::Demo(args) => demo::run(args),
+        Command::Bench(args) => bench::run(args),
         Command::Rig(cmd) => rig::run(cmd),
         Command::Relight(a) => relight_cmd::relight(a),
         Command::Export(a) => relight_cmd::export(a),

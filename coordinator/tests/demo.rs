@@ -147,3 +147,24 @@ fn bad_options_and_configs_get_clear_errors() {
     );
     let _ = std::fs::remove_file(&cfg);
 }
+
+#[test]
+fn bench_prints_the_codec_figures_and_writes_bench_json() {
+    let out = out_dir("bench");
+    let o = Command::new(env!("CARGO_BIN_EXE_coordinator"))
+        .args(["bench", "--only", "codec", "--out"])
+        .arg(&out)
+        .output()
+        .expect("run coordinator bench");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let table = String::from_utf8_lossy(&o.stdout);
+    assert!(table.contains("bytes per RGB entry"), "{table}");
+    let b: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("bench.json")).unwrap()).unwrap();
+    let c = &b["codec"];
+    // f16 values alone are 6 bytes per entry before zstd: the codec must compress.
+    let bpe = c["bytes_per_entry"].as_f64().unwrap();
+    assert!(bpe > 1.0 && bpe < 8.0, "{c}");
+    assert!(c["entries"].as_u64().unwrap() > 1000, "{c}");
+    let _ = std::fs::remove_dir_all(&out);
+}

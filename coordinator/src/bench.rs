@@ -1,0 +1,609 @@
+//! `coordinator bench`: the performance figures of the rig, each measured
+//! against a reference in the same run (these machines are noisy), printed as a
+//! table and written to `bench.json`. The latest results and the machine they
+//! ran on are in `docs/performance.md`.
+
+use crate::demo;
+use anyhow::{Context, Result};
+use common::acquisition::{LevelSummary, Scheme, TransportEntry};
+use common::capture::{capture_in_process, evaluate, CaptureSettings};
+use common::colouring::Colouring;
+use common::column::{self, DecodeLimits, EncodeOptions};
+use common::config::RigConfig;
+use common::geometry::{BlockGrid, ProjectorSize};
+use common::hdr::{merge, DarkReference, MergeParams, RawFrame};
+use common::relight::{self, Reconstruction};
+use common::sim::{SceneKind, SimCamera, SimScene};
+use rayon::prelude::*;
+use serde::Serialize;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Instant;
+
+#[derive(clap::Args, Debug)]
+pub struct BenchArgs {
+    /// Where to write bench.json (and the networked captures' scratch files).
+    #[arg(long, default_value = "out/bench")]
+    pub out: PathBuf,
+    /// Projector of the frame-count captures, WxH (the 1024x768 takes hours).
+    #[arg(long, value_parser = demo::parse_size, default_value = "128x96")]
+    pub projector: (u32, u32),
+    /// Cameras of the frame-count captures, WxH.
+    #[arg(long, value_parser = demo::parse_size, default_value = "80x60")]
+    pub camera: (u32, u32),
+    /// Agent counts of the orchestration figure.
+    #[arg(long, value_delimiter = ',', default_value = "1,4,8,16")]
+    pub agents: Vec<usize>,
+    /// Only these sections: frames, planner, agent, codec, orchestration, relight.
+    #[arg(long, value_delimiter = ',')]
+    pub only: Vec<String>,
+}
+
+#[derive(Serialize, Default)]
+struct Bench {
+    machine: String,
+    frames: Vec<FramesRow>,
+    planner: Option<PlannerRow>,
+    agent: Vec<AgentRow>,
+    codec: Option<CodecRow>,
+    orchestration: Vec<OrchestrationRow>,
+    relight: Option<RelightRow>,
+}
+
+#[derive(Serialize)]
+struct FramesRow {
+    scene: String,
+    cameras: usize,
+    scheme: String,
+    patterns: u64,
+    frames_per_camera: u64,
+    dual_rel_rmse: f64,
+    seconds: f64,
+}
+
+#[derive(Serialize)]
+struct PlannerRow {
+    candidate_blocks: usize,
+    conflict_sets: usize,
+    frames: usize,
+    seconds: f64,
+    peak_rss_mb: f64,
+}
+
+#[derive(Serialize)]
+struct AgentRow {
+    camera: String,
+    merge_ms: f64,
+    track_ms: f64,
+    total_ms: f64,
+    memory_pass_ms: f64,
+    over_memory_pass: f64,
+}
+
+#[derive(Serialize)]
+struct CodecRow {
+    entries: usize,
+    bytes_per_entry: f64,
+    encode_mb_per_s: f64,
+    decode_mb_per_s: f64,
+    memcpy_mb_per_s: f64,
+}
+
+#[derive(Serialize)]
+struct OrchestrationRow {
+    agents: usize,
+    wall_s: f64,
+    camera_bound_s: f64,
+    ratio: f64,
+    retakes: usize,
+}
+
+#[derive(Serialize)]
+struct RelightRow {
+    cameras: usize,
+    nnz: usize,
+    ms_per_image: f64,
+    bytes_read: u64,
+    gb_per_s: f64,
+    memory_gb_per_s: f64,
+    fraction_of_bandwidth: f64,
+}
+
+fn wanted(a: &BenchArgs, s: &str) -> bool {
+    a.only.is_empty() || a.only.iter().any(|x| x == s)
+}
+
+/// Peak resident memory since the last reset, MB (Linux).
+fn peak_rss_mb() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmHWM:"))
+                .and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
+        })
+        .map_or(0.0, |kb| kb / 1024.0)
+}
+
+fn reset_peak_rss() {
+    let _ = std::fs::write("/proc/self/clear_refs", "5");
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+pub fn run(a: BenchArgs) -> Result<()> {
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let mut b = Bench {
+        machine: format!(
+            "{} cores, {}",
+            std::thread::available_parallelism().map_or(1, |n| n.get()),
+            std::fs::read_to_string("/proc/cpuinfo")
+                .ok()
+                .and_then(
+                    |s| s.lines().find(|l| l.starts_with("model name")).map(|l| l
+                        .split(':')
+                        .nth(1)
+                        .unwrap_or("")
+                        .trim()
+                        .to_string())
+                )
+                .unwrap_or_default()
+        ),
+        ..Default::default()
+    };
+    eprintln!("bench on {}", b.machine);
+    if wanted(&a, "planner") {
+        b.planner = Some(planner());
+    }
+    if wanted(&a, "agent") {
+        for (w, h) in [(640, 480), (2048, 2048)] {
+            b.agent.push(agent(w, h));
+        }
+    }
+    if wanted(&a, "codec") {
+        b.codec = Some(codec());
+    }
+    if wanted(&a, "relight") {
+        b.relight = Some(relight_bench());
+    }
+    if wanted(&a, "frames") {
+        frames(&a, &mut b);
+    }
+    if wanted(&a, "orchestration") {
+        for &n in &a.agents {
+            b.orchestration.push(orchestration(&a, n)?);
+        }
+    }
+    print_table(&b);
+    let path = a.out.join("bench.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&b)?)?;
+    eprintln!("wrote {}", path.display());
+    Ok(())
+}
+
+/// Frames per scheme: the paper's adaptive algorithm as written (greedy
+/// colouring, one fixed bracket) against the project's hierarchical DSATUR.
+fn frames(a: &BenchArgs, b: &mut Bench) {
+    let schemes = [
+        (
+            "paper: adaptive, greedy",
+            Scheme::Adaptive {
+                colouring: Colouring::Greedy,
+            },
+        ),
+        ("adaptive, dsatur", Scheme::from_name("adaptive").unwrap()),
+        (
+            "hierarchical, dsatur",
+            Scheme::from_name("hierarchical").unwrap(),
+        ),
+        ("fixed-blocks", Scheme::from_name("fixed-blocks").unwrap()),
+    ];
+    for kind in [
+        SceneKind::Plane,
+        SceneKind::MirrorCaustic,
+        SceneKind::DiffuseBox,
+    ] {
+        for cameras in [1usize, 4] {
+            let mut cfg = RigConfig::demo();
+            cfg.scene.kind = kind.clone();
+            cfg.projector.width = a.projector.0;
+            cfg.projector.height = a.projector.1;
+            cfg.set_cameras(cameras, a.camera.0, a.camera.1);
+            let scene = Arc::new(SimScene::build(cfg.scene_params()).expect("built-in scene"));
+            for (name, scheme) in &schemes {
+                let t = Instant::now();
+                let mut cams: Vec<SimCamera> = (0..cameras)
+                    .map(|i| SimCamera::for_rig(scene.clone(), i, i, cfg.sensor.clone(), 1))
+                    .collect();
+                let settings = CaptureSettings {
+                    scheme: scheme.clone(),
+                    ..cfg.capture.clone()
+                };
+                let c = capture_in_process(&mut cams, &settings, &mut |_| {});
+                let e = evaluate(&scene, &c.transport, Reconstruction::Bicubic, 2, 1);
+                let row = FramesRow {
+                    scene: kind.name().into(),
+                    cameras,
+                    scheme: name.to_string(),
+                    patterns: c.stats.patterns,
+                    frames_per_camera: c.stats.frames,
+                    dual_rel_rmse: e.dual_rel_rmse,
+                    seconds: t.elapsed().as_secs_f64(),
+                };
+                eprintln!(
+                    "  frames: {} x{} {}: {} patterns, {} frames, dual {:.4}, {:.1} s",
+                    row.scene,
+                    cameras,
+                    row.scheme,
+                    row.patterns,
+                    row.frames_per_camera,
+                    row.dual_rel_rmse,
+                    row.seconds
+                );
+                b.frames.push(row);
+            }
+        }
+    }
+}
+
+/// Colouring one level of 1M candidate blocks with the candidate sets of four
+/// 640x480 cameras.
+fn planner() -> PlannerRow {
+    let p = ProjectorSize::new(1024, 1024);
+    let parent_level = 9u8; // 512 x 512 parents, 1M children
+    let n = 1u32 << parent_level;
+    let all: Vec<u32> = (0..n * n).collect();
+    // Each camera pixel sees a 2x2 neighbourhood of parent blocks, offset per camera.
+    let summaries: Vec<LevelSummary> = (0..4u32)
+        .map(|cam| {
+            let mut sets: Vec<Vec<u32>> = (0..640u32 * 480)
+                .map(|k| {
+                    let (x, y) = (k % 640, k / 640);
+                    let bx = ((x * (n - 1)) / 639 + cam) % (n - 1);
+                    let by = ((y * (n - 1)) / 479 + cam / 2) % (n - 1);
+                    vec![
+                        by * n + bx,
+                        by * n + bx + 1,
+                        (by + 1) * n + bx,
+                        (by + 1) * n + bx + 1,
+                    ]
+                })
+                .collect();
+            sets.sort_unstable();
+            sets.dedup();
+            LevelSummary {
+                grid: Some(BlockGrid::Quad {
+                    level: parent_level,
+                }),
+                subdivided: all.clone(),
+                conflict_sets: sets,
+            }
+        })
+        .collect();
+    let sets: usize = summaries.iter().map(|s| s.conflict_sets.len()).sum();
+    reset_peak_rss();
+    let base = peak_rss_mb();
+    let t = Instant::now();
+    let mut planner = common::acquisition::AdaptivePlanner::new(p, Colouring::Dsatur);
+    let frames = planner.plan_children(parent_level, &summaries);
+    let seconds = t.elapsed().as_secs_f64();
+    let peak = peak_rss_mb() - base;
+    eprintln!(
+        "  planner: {} blocks, {sets} conflict sets -> {} frames in {seconds:.2} s, +{peak:.0} MB",
+        all.len() * 4,
+        frames.len()
+    );
+    PlannerRow {
+        candidate_blocks: all.len() * 4,
+        conflict_sets: sets,
+        frames: frames.len(),
+        seconds,
+        peak_rss_mb: peak,
+    }
+}
+
+/// One frame on an agent: the HDR merge of a 4-exposure bracket and the
+/// hierarchical tracker, against one pass over the bracket's bytes.
+fn agent(w: u32, h: u32) -> AgentRow {
+    let pixels = (w * h) as usize;
+    let exposures = [1000u32, 4000, 16000, 64000];
+    let sensor = common::sim::SensorModel::default();
+    let response = sensor.response();
+    let mut rng = common::sim::Rng::new(7);
+    let raw: Vec<RawFrame> = exposures
+        .iter()
+        .map(|&e| RawFrame {
+            exposure_us: e,
+            gain: 1.0,
+            data: (0..pixels)
+                .map(|_| {
+                    let v = (64.0 + rng.uniform() * 3000.0) as u16;
+                    [v, v / 2 + 64, v / 3 + 64]
+                })
+                .collect(),
+        })
+        .collect();
+    let dark_frames: Vec<Vec<RawFrame>> = (0..2)
+        .map(|_| {
+            exposures
+                .iter()
+                .map(|&e| RawFrame {
+                    exposure_us: e,
+                    gain: 1.0,
+                    data: vec![[64, 64, 64]; pixels],
+                })
+                .collect()
+        })
+        .collect();
+    let dark = DarkReference::from_frames(&dark_frames, &response);
+    let params = MergeParams {
+        floor_dn: 5.0,
+        headroom_dn: 16.0,
+    };
+    // A hierarchical tracker at quad level 3 of a 1024x768 projector.
+    let p = ProjectorSize::new(1024, 768);
+    let scheme = Scheme::from_name("hierarchical").unwrap();
+    let mut tracker = scheme.tracker(p, pixels, 1e-4);
+    let flood = merge(&raw, &dark, &response, &params);
+    let out = tracker.calibrate(&flood);
+    let mut planner = scheme.planner(p);
+    let mut plan = planner.next_level(&[out.summary]).expect("a first level");
+    for _ in 0..2 {
+        tracker.begin_level(&plan);
+        for f in 0..plan.frames.len() {
+            tracker.observe(f, &flood);
+        }
+        let s = tracker.end_level().summary;
+        match planner.next_level(&[s]) {
+            Some(next) => plan = next,
+            None => break,
+        }
+    }
+    tracker.begin_level(&plan);
+    let (mut m, mut tr, mut mem) = (Vec::new(), Vec::new(), Vec::new());
+    for i in 0..5 {
+        let t = Instant::now();
+        let img = merge(&raw, &dark, &response, &params);
+        m.push(t.elapsed().as_secs_f64() * 1e3);
+        let t = Instant::now();
+        tracker.observe(i % plan.frames.len(), &img);
+        tr.push(t.elapsed().as_secs_f64() * 1e3);
+        // The reference: one pass over the bracket's bytes (all cores).
+        let t = Instant::now();
+        let s: u64 = raw
+            .iter()
+            .map(|f| {
+                f.data
+                    .par_iter()
+                    .map(|v| v[0] as u64 + v[1] as u64 + v[2] as u64)
+                    .sum::<u64>()
+            })
+            .sum();
+        std::hint::black_box(s);
+        mem.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    let (merge_ms, track_ms, memory_pass_ms) = (median(m), median(tr), median(mem));
+    let total = merge_ms + track_ms;
+    eprintln!(
+        "  agent {w}x{h}: merge {merge_ms:.1} ms + track {track_ms:.1} ms, memory pass {memory_pass_ms:.1} ms"
+    );
+    AgentRow {
+        camera: format!("{w}x{h}"),
+        merge_ms,
+        track_ms,
+        total_ms: total,
+        memory_pass_ms,
+        over_memory_pass: total / memory_pass_ms,
+    }
+}
+
+/// The column codec on a captured T (plane, one camera): bytes per entry and
+/// throughput over the entries' 16 bytes (pixel, RGB f32), against memcpy.
+fn codec() -> CodecRow {
+    let mut cfg = RigConfig::demo();
+    cfg.scene.kind = SceneKind::Plane;
+    cfg.set_cameras(1, 160, 120);
+    let scene = Arc::new(SimScene::build(cfg.scene_params()).unwrap());
+    let mut cams = vec![SimCamera::for_rig(scene, 0, 0, cfg.sensor.clone(), 1)];
+    let c = capture_in_process(&mut cams, &cfg.capture, &mut |_| {});
+    let levels: Vec<Vec<TransportEntry>> = c.transport.cameras[0]
+        .levels
+        .iter()
+        .map(|l| {
+            let mut v = Vec::new();
+            for i in 0..l.blocks.len() {
+                let (pix, vals) = l.column(i);
+                for (&pixel, &rgb) in pix.iter().zip(vals) {
+                    v.push(TransportEntry {
+                        block: l.blocks[i],
+                        pixel,
+                        rgb,
+                    });
+                }
+            }
+            v
+        })
+        .collect();
+    let entries: usize = levels.iter().map(|l| l.len()).sum();
+    let opts = EncodeOptions::default();
+    let (mut enc, mut dec, mut cpy) = (Vec::new(), Vec::new(), Vec::new());
+    let mut bytes = 0;
+    for _ in 0..5 {
+        let t = Instant::now();
+        let blobs: Vec<Vec<u8>> = levels.iter().map(|l| column::encode(l, &opts)).collect();
+        enc.push(t.elapsed().as_secs_f64());
+        bytes = blobs.iter().map(|b| b.len()).sum::<usize>();
+        let t = Instant::now();
+        for b in &blobs {
+            let d = column::decode(
+                b,
+                &DecodeLimits {
+                    blocks: u32::MAX,
+                    pixels: u32::MAX,
+                    max_entries: entries,
+                },
+            )
+            .unwrap();
+            std::hint::black_box(d);
+        }
+        dec.push(t.elapsed().as_secs_f64());
+        let t = Instant::now();
+        let copies: Vec<Vec<TransportEntry>> = levels.to_vec();
+        std::hint::black_box(copies);
+        cpy.push(t.elapsed().as_secs_f64());
+    }
+    let mb = entries as f64 * 16.0 / 1e6;
+    let row = CodecRow {
+        entries,
+        bytes_per_entry: bytes as f64 / entries as f64,
+        encode_mb_per_s: mb / median(enc),
+        decode_mb_per_s: mb / median(dec),
+        memcpy_mb_per_s: mb / median(cpy),
+    };
+    eprintln!(
+        "  codec: {} entries, {:.2} B/entry, encode {:.0} MB/s, decode {:.0} MB/s (memcpy {:.0} MB/s)",
+        row.entries, row.bytes_per_entry, row.encode_mb_per_s, row.decode_mb_per_s, row.memcpy_mb_per_s
+    );
+    row
+}
+
+/// Wall time over camera-bound time for `n` agents whose simulated cameras
+/// take real exposure time (tiny sensors, so that the camera, not the CPU of
+/// this shared machine, is what the agents wait for).
+fn orchestration(a: &BenchArgs, n: usize) -> Result<OrchestrationRow> {
+    let mut cfg = RigConfig::demo();
+    cfg.scene.kind = SceneKind::Plane;
+    cfg.projector.width = 64;
+    cfg.projector.height = 48;
+    cfg.set_cameras(n, 16, 12);
+    cfg.capture.bracket.exposures_us = vec![2500, 10000];
+    cfg.timing.simulate_exposure_time = true;
+    let out = a.out.join(format!("orchestration-{n}"));
+    std::fs::create_dir_all(&out)?;
+    let net = demo::capture_networked_figures(&cfg, &out)?;
+    eprintln!(
+        "  orchestration, {n} agents: wall {:.2} s / camera-bound {:.2} s = {:.3}, {} retakes",
+        net.session_wall_s, net.camera_bound_s, net.wall_over_camera_bound, net.retakes
+    );
+    Ok(OrchestrationRow {
+        agents: n,
+        wall_s: net.session_wall_s,
+        camera_bound_s: net.camera_bound_s,
+        ratio: net.wall_over_camera_bound,
+        retakes: net.retakes,
+    })
+}
+
+/// A dual image from a 16-camera T (a 4x4 mirror array), against a read of
+/// the same number of bytes.
+fn relight_bench() -> RelightRow {
+    let mut cfg = RigConfig::demo();
+    cfg.projector.width = 128;
+    cfg.projector.height = 96;
+    cfg.set_cameras(16, 80, 60);
+    let scene = Arc::new(SimScene::build(cfg.scene_params()).unwrap());
+    let mut cams: Vec<SimCamera> = (0..16)
+        .map(|i| SimCamera::for_rig(scene.clone(), i, i, cfg.sensor.clone(), 1))
+        .collect();
+    let t = capture_in_process(&mut cams, &cfg.capture, &mut |_| {}).transport;
+    let nnz = t.nnz();
+    let bytes_read: u64 = t
+        .cameras
+        .iter()
+        .flat_map(|c| &c.levels)
+        .map(|l| (l.pixels.len() * 16 + l.indptr.len() * 8 + l.blocks.len() * 4) as u64)
+        .sum();
+    let buf: Vec<f32> = vec![1.0; (bytes_read / 4) as usize];
+    let (mut tr, mut tm) = (Vec::new(), Vec::new());
+    for _ in 0..7 {
+        let s = Instant::now();
+        std::hint::black_box(relight::dual_of_ones(&t, Reconstruction::Bicubic));
+        tr.push(s.elapsed().as_secs_f64());
+        let s = Instant::now();
+        std::hint::black_box(buf.par_iter().sum::<f32>());
+        tm.push(s.elapsed().as_secs_f64());
+    }
+    let (tr, tm) = (median(tr), median(tm));
+    let row = RelightRow {
+        cameras: 16,
+        nnz,
+        ms_per_image: tr * 1e3,
+        bytes_read,
+        gb_per_s: bytes_read as f64 / tr / 1e9,
+        memory_gb_per_s: bytes_read as f64 / tm / 1e9,
+        fraction_of_bandwidth: tm / tr,
+    };
+    eprintln!(
+        "  relight: 16 cameras, {nnz} entries: {:.1} ms per dual image, {:.2} GB/s of {:.2} GB/s ({:.0}%)",
+        row.ms_per_image,
+        row.gb_per_s,
+        row.memory_gb_per_s,
+        100.0 * row.fraction_of_bandwidth
+    );
+    row
+}
+
+fn print_table(b: &Bench) {
+    println!("machine: {}", b.machine);
+    if !b.frames.is_empty() {
+        println!("\nframes (patterns, exposures per camera, dual error)");
+        println!("| scene | cameras | scheme | patterns | frames | dual_rel_rmse | s |");
+        println!("|---|---|---|---|---|---|---|");
+        for r in &b.frames {
+            println!(
+                "| {} | {} | {} | {} | {} | {:.4} | {:.1} |",
+                r.scene,
+                r.cameras,
+                r.scheme,
+                r.patterns,
+                r.frames_per_camera,
+                r.dual_rel_rmse,
+                r.seconds
+            );
+        }
+        for pair in b.frames.chunks(4) {
+            let (paper, best) = (&pair[0], &pair[2]);
+            println!(
+                "  {} x{}: hierarchical uses {:.0}% fewer frames than the paper's algorithm (target 25%), dual {:.4} vs {:.4}",
+                paper.scene,
+                paper.cameras,
+                100.0 * (1.0 - best.frames_per_camera as f64 / paper.frames_per_camera as f64),
+                best.dual_rel_rmse,
+                paper.dual_rel_rmse
+            );
+        }
+    }
+    if let Some(p) = &b.planner {
+        println!(
+            "\nplanner: {} candidate blocks, {} conflict sets: {} frames in {:.2} s, {:.0} MB (target < 1 s, < 1 GB)",
+            p.candidate_blocks, p.conflict_sets, p.frames, p.seconds, p.peak_rss_mb
+        );
+    }
+    for r in &b.agent {
+        println!(
+            "agent per frame {}: {:.1} ms (merge {:.1} + track {:.1}), {:.1}x one memory pass of {:.1} ms (targets < 33 ms, < 3x)",
+            r.camera, r.total_ms, r.merge_ms, r.track_ms, r.over_memory_pass, r.memory_pass_ms
+        );
+    }
+    if let Some(c) = &b.codec {
+        println!(
+            "codec: {:.2} bytes per RGB entry, encode {:.0} MB/s, decode {:.0} MB/s, memcpy {:.0} MB/s (targets <= 4.5 B, >= 500 MB/s)",
+            c.bytes_per_entry, c.encode_mb_per_s, c.decode_mb_per_s, c.memcpy_mb_per_s
+        );
+    }
+    for o in &b.orchestration {
+        println!(
+            "orchestration {} agents: wall {:.2} s / camera-bound {:.2} s = {:.3} ({} retakes; target <= 1.05 at 16)",
+            o.agents, o.wall_s, o.camera_bound_s, o.ratio, o.retakes
+        );
+    }
+    if let Some(r) = &b.relight {
+        println!(
+            "relight: dual image from {} cameras ({} entries) in {:.1} ms, {:.2} GB/s = {:.0}% of the {:.2} GB/s read bandwidth (target >= 50%)",
+            r.cameras, r.nnz, r.ms_per_image, r.gb_per_s, 100.0 * r.fraction_of_bandwidth, r.memory_gb_per_s
+        );
+    }
+}
