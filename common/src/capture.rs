@@ -96,6 +96,27 @@ pub struct LevelStats {
     pub wall_s: f64,
 }
 
+impl LevelStats {
+    /// The figures of a level shown as `plan`.
+    pub fn of(plan: &LevelPlan, nnz: usize, wall_s: f64) -> LevelStats {
+        LevelStats {
+            index: plan.index,
+            grid: plan.grid,
+            frames: plan.frames.len(),
+            blocks_lit: plan
+                .frames
+                .iter()
+                .map(|f| match f {
+                    Pattern::Blocks { ids, .. } => ids.len(),
+                    _ => 0,
+                })
+                .sum(),
+            nnz,
+            wall_s,
+        }
+    }
+}
+
 /// Figures of a whole capture.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct CaptureStats {
@@ -286,24 +307,7 @@ pub fn capture_in_process(
             }
             summaries.push(out.summary);
         }
-        let level_stats = LevelStats {
-            index: plan.index,
-            grid: plan.grid,
-            frames: plan.frames.len(),
-            blocks_lit: plan
-                .frames
-                .iter()
-                .map(|f| {
-                    if let Pattern::Blocks { ids, .. } = f {
-                        ids.len()
-                    } else {
-                        0
-                    }
-                })
-                .sum(),
-            nnz,
-            wall_s: level_start.elapsed().as_secs_f64(),
-        };
+        let level_stats = LevelStats::of(&plan, nnz, level_start.elapsed().as_secs_f64());
         observer(CaptureEvent::LevelDone {
             plan: &plan,
             summaries: &summaries,

@@ -258,6 +258,20 @@ impl View {
     }
 }
 
+/// Deserialises a TOML document; a syntax or type error names the file and line.
+fn parse_toml<T: serde::de::DeserializeOwned>(text: &str, name: &str) -> Result<T, ConfigError> {
+    toml::from_str(text).map_err(|e| {
+        let line = e
+            .span()
+            .map(|s| text[..s.start.min(text.len())].matches('\n').count() + 1);
+        ConfigError {
+            file: name.to_string(),
+            key: line.map_or_else(|| "(document)".into(), |l| format!("line {l}")),
+            problem: e.message().to_string(),
+        }
+    })
+}
+
 /// A config error: the file, the key and what is wrong.
 #[derive(Debug, thiserror::Error)]
 #[error("{file}: {key}: {problem}")]
@@ -271,17 +285,7 @@ impl RigConfig {
     /// Parses and checks a config; `file` names it in errors and anchors relative paths.
     pub fn parse(text: &str, file: &Path) -> Result<RigConfig, ConfigError> {
         let name = file.display().to_string();
-        let mut cfg: RigConfig = toml::from_str(text).map_err(|e| {
-            let span = e.span().map(|s| {
-                let line = text[..s.start.min(text.len())].matches('\n').count() + 1;
-                format!("line {line}")
-            });
-            ConfigError {
-                file: name.clone(),
-                key: span.unwrap_or_else(|| "(document)".into()),
-                problem: e.message().to_string(),
-            }
-        })?;
+        let mut cfg: RigConfig = parse_toml(text, &name)?;
         let base = file.parent().unwrap_or(Path::new("."));
         for f in cfg.scene.transport_files.iter_mut() {
             if f.is_relative() {
@@ -609,17 +613,7 @@ pub struct AgentCamera {
 impl AgentConfig {
     pub fn parse(text: &str, file: &Path) -> Result<AgentConfig, ConfigError> {
         let name = file.display().to_string();
-        let mut cfg: AgentConfig = toml::from_str(text).map_err(|e| ConfigError {
-            file: name.clone(),
-            key: e
-                .span()
-                .map(|s| {
-                    let line = text[..s.start.min(text.len())].matches('\n').count() + 1;
-                    format!("line {line}")
-                })
-                .unwrap_or_else(|| "(document)".into()),
-            problem: e.message().to_string(),
-        })?;
+        let mut cfg: AgentConfig = parse_toml(text, &name)?;
         let base = file.parent().unwrap_or(Path::new("."));
         for f in [&mut cfg.ca, &mut cfg.cert, &mut cfg.key] {
             if f.is_relative() {

@@ -1210,21 +1210,7 @@ impl Session {
             let cams = self.end_level(plan.index, plan.grid).await?;
             let nnz = cams.iter().map(|c| c.entries as usize).sum();
             summaries = cams.into_iter().map(|c| c.summary).collect();
-            let stats = LevelStats {
-                index: plan.index,
-                grid: plan.grid,
-                frames: plan.frames.len(),
-                blocks_lit: plan
-                    .frames
-                    .iter()
-                    .map(|f| match f {
-                        Pattern::Blocks { ids, .. } => ids.len(),
-                        _ => 0,
-                    })
-                    .sum(),
-                nnz,
-                wall_s: t.elapsed().as_secs_f64(),
-            };
+            let stats = LevelStats::of(&plan, nnz, t.elapsed().as_secs_f64());
             info!(
                 level = stats.index,
                 frames = stats.frames,

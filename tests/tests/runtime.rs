@@ -35,6 +35,26 @@ fn in_process(cfg: &RigConfig, scene: &Arc<SimScene>) -> Transport {
     capture_in_process(&mut cams, settings, &mut |_| {}).transport
 }
 
+/// The same entries at every level of every camera, values equal up to the f16
+/// encoding of the columns.
+fn assert_same_transport(t: &Transport, reference: &Transport) {
+    assert_eq!(t.cameras.len(), reference.cameras.len());
+    for (c, (a, b)) in t.cameras.iter().zip(&reference.cameras).enumerate() {
+        assert_eq!(a.levels.len(), b.levels.len(), "camera {c}");
+        for (la, lb) in a.levels.iter().zip(&b.levels) {
+            assert_eq!(la.grid, lb.grid);
+            assert_eq!(la.blocks, lb.blocks, "camera {c} {:?}", la.grid);
+            assert_eq!(la.pixels, lb.pixels, "camera {c} {:?}", la.grid);
+            for (va, vb) in la.values.iter().zip(&lb.values) {
+                for k in 0..3 {
+                    let tol = 1e-3 * vb[k].abs() + 1e-9;
+                    assert!((va[k] - vb[k]).abs() <= tol, "{va:?} vs {vb:?}");
+                }
+            }
+        }
+    }
+}
+
 #[test]
 fn four_agents_capture_the_truth_and_match_the_in_process_capture() {
     let rig = Rig::new("four", real_time_rig(4));
@@ -75,21 +95,7 @@ fn four_agents_capture_the_truth_and_match_the_in_process_capture() {
 
     // The same seed in one process: the same entries, values equal up to the
     // f16 encoding of the columns.
-    let reference = in_process(&rig.cfg, &scene);
-    for (c, (a, b)) in t.cameras.iter().zip(&reference.cameras).enumerate() {
-        assert_eq!(a.levels.len(), b.levels.len(), "camera {c}");
-        for (la, lb) in a.levels.iter().zip(&b.levels) {
-            assert_eq!(la.grid, lb.grid);
-            assert_eq!(la.blocks, lb.blocks, "camera {c} {:?}", la.grid);
-            assert_eq!(la.pixels, lb.pixels, "camera {c} {:?}", la.grid);
-            for (va, vb) in la.values.iter().zip(&lb.values) {
-                for k in 0..3 {
-                    let tol = 1e-3 * vb[k].abs() + 1e-9;
-                    assert!((va[k] - vb[k]).abs() <= tol, "{va:?} vs {vb:?}");
-                }
-            }
-        }
-    }
+    assert_same_transport(&t, &in_process(&rig.cfg, &scene));
 
     // Frame timing: every exposure inside its frame's display window, and the
     // cameras really took the bracket's time.
@@ -455,21 +461,7 @@ fn a_coordinator_killed_and_resumed_yields_the_uninterrupted_t() {
     assert!(store.manifest.complete);
     let t = store.read_transport().unwrap();
     let scene = Arc::new(SimScene::build(rig.cfg.scene_params()).unwrap());
-    let reference = in_process(&rig.cfg, &scene);
-    for (c, (a, b)) in t.cameras.iter().zip(&reference.cameras).enumerate() {
-        assert_eq!(a.levels.len(), b.levels.len(), "camera {c}");
-        for (la, lb) in a.levels.iter().zip(&b.levels) {
-            assert_eq!(
-                (la.grid, &la.blocks, &la.pixels),
-                (lb.grid, &lb.blocks, &lb.pixels)
-            );
-            for (va, vb) in la.values.iter().zip(&lb.values) {
-                for k in 0..3 {
-                    assert!((va[k] - vb[k]).abs() <= 1e-3 * vb[k].abs() + 1e-9);
-                }
-            }
-        }
-    }
+    assert_same_transport(&t, &in_process(&rig.cfg, &scene));
 }
 
 /// A camera moved to a new pose and captured again is appended to the store
