@@ -90,18 +90,27 @@ pub struct SimShutter {
 
 impl CameraDriver for SimShutter {
     fn expose(&mut self, cmd: &ExposeCommand, clock: &Clock) -> Result<Exposed, String> {
+        // The trigger: this thread wakes for the display window (late if the OS
+        // is slow to schedule it, as with a software trigger).
         clock.sleep_until(cmd.display_start_ns + cmd.settle_us * 1000);
         let start_ns = clock.now();
-        if self.real_time {
-            for &e in &cmd.exposures_us {
-                // The exposure, then the readout.
-                let t = start_ns.max(clock.now()) + (e as u64 + cmd.readout_us) * 1000;
-                clock.sleep_until(t);
-            }
-        }
+        // The sensor times the bracket itself (a hardware-timed sequence), so
+        // the exposures end when the bracket's time has passed since the
+        // trigger, however late this thread comes back for the frames.
+        let bracket_ns: u64 = cmd
+            .exposures_us
+            .iter()
+            .map(|&e| (e as u64 + cmd.readout_us) * 1000)
+            .sum();
+        let end_ns = if self.real_time {
+            start_ns + bracket_ns
+        } else {
+            start_ns
+        };
+        clock.sleep_until(end_ns);
         Ok(Exposed {
             start_ns,
-            end_ns: clock.now(),
+            end_ns,
             pixels: Pixels::Simulated,
         })
     }
