@@ -559,6 +559,21 @@ impl RigConfig {
             .collect();
     }
 
+    /// The cameras of an agent config that drives `names` of this rig with the
+    /// simulated driver (what the demo and the tests give their agents).
+    pub fn sim_agent_cameras(&self, names: &[String]) -> Vec<AgentCamera> {
+        names
+            .iter()
+            .filter_map(|n| self.cameras.iter().find(|c| &c.name == n))
+            .map(|c| AgentCamera {
+                name: c.name.clone(),
+                driver: "sim".into(),
+                width: c.width,
+                height: c.height,
+            })
+            .collect()
+    }
+
     /// The rig camera index of a camera name.
     pub fn camera_index(&self, name: &str) -> Option<usize> {
         self.cameras.iter().position(|c| c.name == name)

@@ -21,6 +21,7 @@
 //! - [`net`]: the rig CA, QUIC endpoints with mutual TLS, framed streams.
 //! - [`store`]: the reflectance field store on disk.
 //! - [`npz`]: export of one camera's full-resolution T for scipy.
+//! - [`logging`]: tracing set-up of both binaries.
 //! - [`lightfield`]: 4D light fields (one pattern per virtual projector) for relighting.
 
 // Pixel loops index several parallel arrays by the same index on purpose.
@@ -36,6 +37,7 @@ pub mod hamming;
 pub mod hdr;
 pub mod io;
 pub mod lightfield;
+pub mod logging;
 pub mod net;
 pub mod npz;
 pub mod pattern;

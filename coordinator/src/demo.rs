@@ -10,7 +10,7 @@ use crate::session;
 use anyhow::{bail, Context, Result};
 use common::acquisition::{Rgb, Scheme};
 use common::capture::{capture_in_process, evaluate, CaptureEvent, CaptureStats, Evaluation};
-use common::config::{AgentCamera, AgentConfig, RigConfig};
+use common::config::{AgentConfig, RigConfig};
 use common::io::{write_exr, write_npy_image, write_png, PngOptions, RgbImage};
 use common::net::{RigPki, COORDINATOR_NAME};
 use common::relight::{self, Reconstruction};
@@ -295,19 +295,7 @@ fn capture_networked(cfg: &RigConfig, out: &Path) -> Result<Captured> {
             ca: pki.ca_cert(),
             cert,
             key,
-            cameras: a
-                .cameras
-                .iter()
-                .map(|c| {
-                    let cc = &cfg.cameras[cfg.camera_index(c).expect("checked config")];
-                    AgentCamera {
-                        name: c.clone(),
-                        driver: "sim".into(),
-                        width: cc.width,
-                        height: cc.height,
-                    }
-                })
-                .collect(),
+            cameras: cfg.sim_agent_cameras(&a.cameras),
             max_backoff_s: 1.0,
         });
     }

@@ -43,16 +43,7 @@ enum Command {
 
 fn main() {
     let cli = Cli::parse();
-    let filter =
-        tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
-    let fmt = tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        .with_env_filter(filter);
-    if cli.log_json {
-        fmt.json().init();
-    } else {
-        fmt.init();
-    }
+    common::logging::init(cli.log_json);
     let result = match cli.command {
         Command::Run { config, once } => common::config::AgentConfig::load(&config)
             .map_err(anyhow::Error::from)

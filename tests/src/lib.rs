@@ -4,7 +4,7 @@
 //! The tests start the real `coordinator` and `node-agent` binaries, which
 //! `cargo test --workspace` builds before running any test.
 
-use common::config::{AgentCamera, AgentConfig, RigConfig};
+use common::config::{AgentConfig, RigConfig};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -207,18 +207,7 @@ impl Rig {
             ca: ca.to_path_buf(),
             cert: cert.to_path_buf(),
             key: key.to_path_buf(),
-            cameras: cameras
-                .iter()
-                .map(|c| {
-                    let cc = &self.cfg.cameras[self.cfg.camera_index(c).unwrap()];
-                    AgentCamera {
-                        name: c.clone(),
-                        driver: "sim".into(),
-                        width: cc.width,
-                        height: cc.height,
-                    }
-                })
-                .collect(),
+            cameras: self.cfg.sim_agent_cameras(&cameras),
             max_backoff_s: 0.5,
         };
         let path = self.dir.path().join(format!("{name}.toml"));

@@ -6,7 +6,7 @@ use common::io::read_npy_f32;
 use common::relight::rel_rmse;
 use common::sim::{SceneKind, SimScene};
 use common::store::Store;
-use e2e::{bin, free_port, python_with, run_ok, small_rig, venv, wait, Rig};
+use e2e::{bin, python_with, run_ok, small_rig, venv, wait, Rig};
 use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -26,7 +26,6 @@ fn a_capture_into_object_storage_is_relit_from_it() {
         let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
         l.local_addr().unwrap().port()
     };
-    let _ = free_port;
     let endpoint = format!("http://127.0.0.1:{port}");
     let mut moto = Command::new(venv().join("bin").join("moto_server"))
         .args(["-H", "127.0.0.1", "-p", &port.to_string()])

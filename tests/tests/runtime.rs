@@ -141,6 +141,14 @@ fn four_agents_capture_the_truth_and_match_the_in_process_capture() {
     );
 }
 
+/// Runs an agent that must be refused: it exits with failure; returns its log.
+fn refused(rig: &Rig, name: &str, config: &std::path::Path) -> String {
+    let mut a = rig.spawn_agent(name, config);
+    let s = wait(&mut a, Duration::from_secs(20)).expect("the refused agent hangs");
+    assert!(!s.success(), "{name} was not refused");
+    rig.log(name)
+}
+
 #[test]
 fn agents_from_another_ca_or_not_listed_are_refused_and_the_listed_one_captures() {
     let mut cfg = small_rig(1, (32, 24), (24, 18));
@@ -172,10 +180,7 @@ fn agents_from_another_ca_or_not_listed_are_refused_and_the_listed_one_captures(
         &theirs.agent_key("agent-0"),
         &ours.ca_cert(),
     );
-    let mut a = rig.spawn_agent("forged", &forged);
-    let s = wait(&mut a, Duration::from_secs(20)).expect("forged agent gave up");
-    assert!(!s.success());
-    let log = rig.log("forged");
+    let log = refused(&rig, "forged", &forged);
     assert!(log.contains("refused") && log.contains("TLS"), "{log}");
 
     // A certificate of the rig CA for a name the rig config does not list.
@@ -185,10 +190,7 @@ fn agents_from_another_ca_or_not_listed_are_refused_and_the_listed_one_captures(
         &ours.agent_key("intruder"),
         &ours.ca_cert(),
     );
-    let mut a = rig.spawn_agent("intruder", &unlisted);
-    let s = wait(&mut a, Duration::from_secs(20)).expect("unlisted agent gave up");
-    assert!(!s.success());
-    let log = rig.log("intruder");
+    let log = refused(&rig, "intruder", &unlisted);
     assert!(log.contains("'intruder' is not in the rig config"), "{log}");
 
     // An agent that trusts another CA does not accept this coordinator.
@@ -198,14 +200,8 @@ fn agents_from_another_ca_or_not_listed_are_refused_and_the_listed_one_captures(
         &ours.agent_key("agent-0"),
         &theirs.ca_cert(),
     );
-    let mut a = rig.spawn_agent("wrong-root", &wrong_root);
-    let s = wait(&mut a, Duration::from_secs(20)).expect("agent gave up");
-    assert!(!s.success());
-    assert!(
-        rig.log("wrong-root").contains("TLS"),
-        "{}",
-        rig.log("wrong-root")
-    );
+    let log = refused(&rig, "wrong-root", &wrong_root);
+    assert!(log.contains("TLS"), "{log}");
 
     // The listed agent with its own certificate captures.
     let mut a = rig.start_agent("agent-0");
