@@ -29,6 +29,76 @@ pub struct RigConfig {
     pub network: NetworkConfig,
     #[serde(default)]
     pub timing: TimingConfig,
+    /// How the projector shows patterns (not part of what a capture measured:
+    /// a capture may resume with another display driver).
+    #[serde(default)]
+    pub display: DisplayConfig,
+}
+
+/// The projector driver.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct DisplayConfig {
+    /// `virtual`: simulated cameras render the scheduled pattern themselves;
+    /// `network`: projector hosts (`display.watchers`, e.g. the simulated GigE
+    /// Vision camera host) receive the schedule and show it on their clock;
+    /// `window`: a full-screen window on an X11 output of this machine.
+    #[serde(default)]
+    pub driver: DisplayDriver,
+    /// For `network`: the projector hosts the capture waits for (certificate names).
+    #[serde(default)]
+    pub watchers: Vec<String>,
+    /// For `window`.
+    #[serde(default)]
+    pub window: WindowConfig,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum DisplayDriver {
+    #[default]
+    Virtual,
+    Network,
+    Window,
+}
+
+/// A projector driven as an X11 window covering one output.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct WindowConfig {
+    /// The X display (`$DISPLAY` when empty).
+    pub x_display: String,
+    /// Top-left corner of the projector's output in the X screen (see `xrandr`);
+    /// the window is the projector's size, borderless, above everything.
+    pub x: i32,
+    pub y: i32,
+    /// Linear intensity of a lit pixel and of a dark one, in [0, 1] (sent through `gamma`).
+    pub white: f32,
+    pub black: f32,
+    /// The projector's gamma: a linear intensity `i` is sent as `255 i^(1/gamma)`.
+    /// Binary patterns use only `white` and `black`.
+    pub gamma: f32,
+}
+
+impl Default for WindowConfig {
+    fn default() -> Self {
+        WindowConfig {
+            x_display: String::new(),
+            x: 0,
+            y: 0,
+            white: 1.0,
+            black: 0.0,
+            gamma: 2.2,
+        }
+    }
+}
+
+impl WindowConfig {
+    /// The 8-bit drive value of linear intensity `i` in [0, 1].
+    pub fn drive(&self, i: f32) -> u8 {
+        let i = i.clamp(0.0, 1.0);
+        (255.0 * i.powf(1.0 / self.gamma)).round() as u8
+    }
 }
 
 /// A node agent the rig expects.
@@ -156,11 +226,13 @@ impl Default for TimingConfig {
 impl TimingConfig {
     /// The display window of a frame exposed at `exposures_us`, with `slack_us`
     /// of spare time (at least [`Self::slack_us`]; the coordinator widens it when
-    /// agents miss windows).
-    pub fn window_ns(&self, exposures_us: &[u32], slack_us: u64) -> u64 {
+    /// agents miss windows). `real_cameras`: some camera takes its exposure
+    /// time for real (a device, not the simulated shutter), so the window
+    /// holds the whole bracket whatever `simulate_exposure_time` says.
+    pub fn window_ns(&self, exposures_us: &[u32], slack_us: u64, real_cameras: bool) -> u64 {
         let exposure: u64 = exposures_us.iter().map(|&e| e as u64).sum();
         let readout = self.readout_us * exposures_us.len() as u64;
-        let cameras = if self.simulate_exposure_time {
+        let cameras = if self.simulate_exposure_time || real_cameras {
             exposure + readout
         } else {
             0
@@ -259,7 +331,10 @@ impl View {
 }
 
 /// Deserialises a TOML document; a syntax or type error names the file and line.
-fn parse_toml<T: serde::de::DeserializeOwned>(text: &str, name: &str) -> Result<T, ConfigError> {
+pub fn parse_toml<T: serde::de::DeserializeOwned>(
+    text: &str,
+    name: &str,
+) -> Result<T, ConfigError> {
     toml::from_str(text).map_err(|e| {
         let line = e
             .span()
@@ -426,6 +501,50 @@ impl RigConfig {
         if self.timing.pipeline_depth == 0 {
             return e("timing.pipeline_depth", "must be at least 1".into());
         }
+        let d = &self.display;
+        for (i, w) in d.watchers.iter().enumerate() {
+            if let Err(m) = crate::net::check_agent_name(w) {
+                return e(&format!("display.watchers[{i}]"), m.to_string());
+            }
+            if self.agents.iter().any(|a| &a.name == w) || d.watchers[..i].contains(w) {
+                return e(
+                    &format!("display.watchers[{i}]"),
+                    format!("'{w}' is already an agent or a watcher"),
+                );
+            }
+        }
+        match d.driver {
+            DisplayDriver::Network if d.watchers.is_empty() => {
+                return e(
+                    "display.watchers",
+                    "the network display driver needs at least one projector host".into(),
+                )
+            }
+            DisplayDriver::Virtual | DisplayDriver::Window if !d.watchers.is_empty() => {
+                return e(
+                    "display.watchers",
+                    "projector hosts are only for display.driver = \"network\"".into(),
+                )
+            }
+            _ => {}
+        }
+        let w = &d.window;
+        if !(w.gamma > 0.1 && w.gamma < 10.0) {
+            return e(
+                "display.window.gamma",
+                format!("{} must be in (0.1, 10)", w.gamma),
+            );
+        }
+        if !(0.0..=1.0).contains(&w.white) || !(0.0..=1.0).contains(&w.black) || w.black >= w.white
+        {
+            return e(
+                "display.window",
+                format!(
+                    "black {} and white {} must be in [0, 1], black below white",
+                    w.black, w.white
+                ),
+            );
+        }
         for (i, c) in self.cameras.iter().enumerate() {
             if let Some(s) = c.subviews {
                 if s.cols == 0
@@ -565,12 +684,7 @@ impl RigConfig {
         names
             .iter()
             .filter_map(|n| self.cameras.iter().find(|c| &c.name == n))
-            .map(|c| AgentCamera {
-                name: c.name.clone(),
-                driver: "sim".into(),
-                width: c.width,
-                height: c.height,
-            })
+            .map(|c| AgentCamera::sim(&c.name, c.width, c.height))
             .collect()
     }
 
@@ -619,10 +733,67 @@ fn default_backoff() -> f64 {
 pub struct AgentCamera {
     /// The rig camera it is.
     pub name: String,
-    /// `sim`: renders the simulated scene of the rig config.
+    /// `sim`: renders the simulated scene of the rig config; `aravis`: a
+    /// GenICam camera (GigE Vision, USB3 Vision) through libaravis.
     pub driver: String,
+    /// The frame size (for `aravis`, the region of interest).
     pub width: u32,
     pub height: u32,
+    /// `aravis`: the camera's serial number, IP address or Aravis device id
+    /// (`node-agent list-cameras` shows them).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub device: Option<String>,
+    /// `aravis`: GenICam pixel format (Mono8, Mono12, Mono16, RGB8, BayerRG8, ...).
+    #[serde(default = "default_pixel_format")]
+    pub pixel_format: String,
+    /// `aravis`: region offset on the sensor.
+    #[serde(default)]
+    pub offset_x: u32,
+    #[serde(default)]
+    pub offset_y: u32,
+    /// `aravis`, GigE Vision: stream packet size in bytes (set explicitly: the
+    /// camera keeps the last client's); must fit the link MTU.
+    #[serde(default = "default_packet_size")]
+    pub packet_size: u32,
+    /// `aravis`, GigE Vision: the stream socket's receive buffer in bytes.
+    #[serde(default = "default_socket_buffer")]
+    pub socket_buffer_bytes: u32,
+    /// `aravis`: how long a frame may take after its trigger before it counts
+    /// as lost, ms.
+    #[serde(default = "default_frame_timeout")]
+    pub frame_timeout_ms: u64,
+}
+
+impl AgentCamera {
+    /// A simulated camera of this size.
+    pub fn sim(name: &str, width: u32, height: u32) -> AgentCamera {
+        AgentCamera {
+            name: name.into(),
+            driver: "sim".into(),
+            width,
+            height,
+            device: None,
+            pixel_format: default_pixel_format(),
+            offset_x: 0,
+            offset_y: 0,
+            packet_size: default_packet_size(),
+            socket_buffer_bytes: default_socket_buffer(),
+            frame_timeout_ms: default_frame_timeout(),
+        }
+    }
+}
+
+fn default_pixel_format() -> String {
+    "Mono12".into()
+}
+fn default_packet_size() -> u32 {
+    1400
+}
+fn default_socket_buffer() -> u32 {
+    4 << 20
+}
+fn default_frame_timeout() -> u64 {
+    1000
 }
 
 impl AgentConfig {
@@ -651,10 +822,31 @@ impl AgentConfig {
             return Err(bad("cameras", "at least one camera is needed".into()));
         }
         for (i, c) in cfg.cameras.iter().enumerate() {
-            if c.driver != "sim" {
+            if c.driver != "sim" && c.driver != "aravis" {
                 return Err(bad(
                     &format!("cameras[{i}].driver"),
-                    format!("'{}' is not a driver (known: sim)", c.driver),
+                    format!("'{}' is not a driver (known: sim, aravis)", c.driver),
+                ));
+            }
+            if c.driver == "aravis" && c.device.as_deref().is_none_or(str::is_empty) {
+                return Err(bad(
+                    &format!("cameras[{i}].device"),
+                    "an aravis camera needs its serial number, IP address or device id".into(),
+                ));
+            }
+            if !(576..=16000).contains(&c.packet_size) {
+                return Err(bad(
+                    &format!("cameras[{i}].packet_size"),
+                    format!(
+                        "{} bytes is not a GigE Vision packet size (576..=16000)",
+                        c.packet_size
+                    ),
+                ));
+            }
+            if c.frame_timeout_ms == 0 {
+                return Err(bad(
+                    &format!("cameras[{i}].frame_timeout_ms"),
+                    "must be positive".into(),
                 ));
             }
             if c.width == 0 || c.height == 0 {

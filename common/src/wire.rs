@@ -18,7 +18,7 @@ use crate::pattern::Pattern;
 use serde::{de::DeserializeOwned, Deserialize, Serialize};
 
 /// Bumped on every incompatible change; checked at join.
-pub const PROTOCOL_VERSION: u32 = 1;
+pub const PROTOCOL_VERSION: u32 = 2;
 
 /// Largest control-stream message (a level plan of a 4K projector at pixel level
 /// fits with room to spare).
@@ -102,6 +102,30 @@ pub struct FrameSchedule {
     pub window_ns: u64,
 }
 
+impl FrameSchedule {
+    /// The pattern this frame shows: its own, or frame `index` of its level's
+    /// plan (`plan`, the last `Level` message received).
+    pub fn pattern_in<'a>(&'a self, plan: Option<&'a LevelPlan>) -> Result<&'a Pattern, String> {
+        match self.kind {
+            FrameKind::Flood | FrameKind::Dark => self
+                .pattern
+                .as_ref()
+                .ok_or_else(|| "a calibration frame without its pattern".to_string()),
+            FrameKind::Level { level, index } => {
+                let plan = plan
+                    .filter(|p| p.index == level)
+                    .ok_or_else(|| format!("frame of level {level}, whose plan did not come"))?;
+                plan.frames.get(index as usize).ok_or_else(|| {
+                    format!(
+                        "frame {index} of level {level}, which has {} frames",
+                        plan.frames.len()
+                    )
+                })
+            }
+        }
+    }
+}
+
 /// Coordinator to agent, on the control stream.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub enum CoordinatorMessage {
@@ -149,6 +173,9 @@ pub struct CameraExposure {
     pub camera: u32,
     pub start_ns: u64,
     pub end_ns: u64,
+    /// The camera's own timestamp of each frame of the bracket (its clock;
+    /// empty for simulated cameras).
+    pub device_timestamps_ns: Vec<u64>,
     /// For floodlit frames: the shortest exposure saturates somewhere.
     pub saturated: bool,
 }
@@ -198,6 +225,24 @@ pub enum AgentMessage {
     /// The agent cannot go on (a camera lost, a bad schedule); it says why.
     Error {
         message: String,
+    },
+    /// Instead of a join, the first message of a projector host: a simulated
+    /// projector (`display.driver = "network"`) that shows what the
+    /// coordinator schedules. It receives the welcome (camera_indices empty),
+    /// then every `Level`, `Frame` (each showing, retakes included), `EndLevel`,
+    /// `Finish`/`Abort` the agents receive, and sends only `ClockPing`.
+    WatchProjector {
+        protocol_version: u32,
+        /// Must match its certificate and a name in `display.watchers`.
+        name: String,
+        software: String,
+    },
+    /// A camera was lost (and is being reopened) or is back. Frames it could
+    /// not expose are reported as missed and retaken.
+    CameraStatus {
+        camera: u32,
+        available: bool,
+        detail: String,
     },
 }
 

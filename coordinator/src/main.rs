@@ -4,6 +4,7 @@
 
 mod bench;
 mod demo;
+mod projector;
 mod relight_cmd;
 mod rig;
 mod session;
@@ -31,6 +32,26 @@ enum Command {
     ///   coordinator demo --scene diffuse-box --scheme all --projector 64x48 --camera 64x48
     ///   coordinator demo --transport cam0.npy --projector 32x24 --camera 16x12
     Demo(demo::DemoArgs),
+    /// Show patterns on the rig's projector window (`display.window`), one per
+    /// line read from stdin, to aim, focus and check the projector. A line is
+    /// `flood`, `dark`, or a pattern as JSON (docs/protocol.md), e.g.
+    /// `{"Blocks":{"grid":{"Quad":{"level":2}},"ids":[0,5]}}`. After each one it
+    /// prints `presented <unix ns>`.
+    ///
+    /// Examples:
+    ///   echo flood | coordinator project --config rig.toml --hold-s 30
+    ///   coordinator project --config rig.toml --x-display :1
+    Project {
+        /// The rig config (its projector size and display.window).
+        #[arg(long)]
+        config: std::path::PathBuf,
+        /// X display, overriding display.window.x_display.
+        #[arg(long)]
+        x_display: Option<String>,
+        /// Keep the last pattern on screen this long after stdin ends.
+        #[arg(long, default_value_t = 0.0)]
+        hold_s: f64,
+    },
     /// Relight a captured store: dual images (floodlight or a 4D light field),
     /// primal relighting of a camera's view.
     ///
@@ -87,6 +108,11 @@ fn main() {
     common::logging::init(cli.log_json);
     let result = match cli.command {
         Command::Demo(args) => demo::run(args),
+        Command::Project {
+            config,
+            x_display,
+            hold_s,
+        } => projector::project(&config, x_display, hold_s),
         Command::Bench(args) => bench::run(args),
         Command::Rig(cmd) => rig::run(cmd),
         Command::Relight(a) => relight_cmd::relight(a),

@@ -82,6 +82,19 @@ pub fn capture(
         outcome.stats.wall_s,
         store.display()
     );
+    let retakes = outcome.frames.iter().filter(|f| f.attempt > 0).count();
+    if retakes > 0 {
+        eprintln!("{retakes} frame showings were retakes (windows missed, frames lost)");
+    }
+    for e in &outcome.camera_events {
+        eprintln!(
+            "agent {} camera {}: {} ({})",
+            e.agent,
+            e.camera,
+            if e.available { "back" } else { "lost" },
+            e.detail
+        );
+    }
     if let Some(t) = timing {
         std::fs::write(t, serde_json::to_string(&outcome.frames)?)
             .with_context(|| format!("writing {}", t.display()))?;

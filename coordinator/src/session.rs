@@ -13,7 +13,7 @@ use anyhow::{anyhow, bail, Context, Result};
 use common::acquisition::{LevelEntries, LevelSummary, Rgb, TransportEntry};
 use common::capture::{CaptureStats, LevelStats};
 use common::column::{self, DecodeLimits, ValueFormat};
-use common::config::{RigConfig, View};
+use common::config::{DisplayDriver, RigConfig, View};
 use common::geometry::BlockGrid;
 use common::net::{self, Liveness, RigPki};
 use common::pattern::Pattern;
@@ -45,6 +45,8 @@ pub struct ExposureTiming {
     pub camera: u32,
     pub start_ns: u64,
     pub end_ns: u64,
+    /// The camera's own timestamp of each frame (devices only).
+    pub device_timestamps_ns: Vec<u64>,
 }
 
 /// One showing of one frame: its display window and the exposures in it.
@@ -62,6 +64,19 @@ pub struct FrameTiming {
     pub exposures: Vec<ExposureTiming>,
     /// Agents that exposed outside the window (the frame was retaken for them).
     pub missed_by: Vec<String>,
+    /// When the coordinator's own projector (`display.driver = "window"`) had
+    /// the pattern on screen (the X server done drawing it).
+    pub presented_ns: Option<u64>,
+}
+
+/// A camera an agent lost, or got back.
+#[derive(Clone, Debug, Serialize)]
+pub struct CameraEvent {
+    pub agent: String,
+    pub camera: u32,
+    pub available: bool,
+    pub detail: String,
+    pub at_ns: u64,
 }
 
 /// T columns received.
@@ -85,6 +100,7 @@ pub struct Outcome {
     pub camera_bound_s: f64,
     pub ingest: Ingest,
     pub agents: Vec<String>,
+    pub camera_events: Vec<CameraEvent>,
 }
 
 struct Shared {
@@ -96,12 +112,26 @@ struct Shared {
     joined: Mutex<HashSet<String>>,
 }
 
-/// A joined agent, as the session sees it.
+/// A joined agent (or projector host), as the session sees it.
 struct AgentLink {
     name: String,
     cameras: Vec<u32>,
+    /// A projector host (`display.watchers`), not an agent.
+    watcher: bool,
+    /// Some camera takes real exposure time (a device driver, not `sim`).
+    real_cameras: bool,
     tx: mpsc::UnboundedSender<CoordinatorMessage>,
     conn: quinn::Connection,
+}
+
+/// Who a connection is, once its first message is accepted.
+struct Admitted {
+    name: String,
+    cameras: Vec<u32>,
+    watcher: bool,
+    real_cameras: bool,
+    send: quinn::SendStream,
+    recv: quinn::RecvStream,
 }
 
 enum Event {
@@ -267,7 +297,7 @@ pub async fn capture(
     }
     // Let the last messages go out before the endpoint closes.
     let _ = tokio::time::timeout(Duration::from_secs(2), async {
-        for a in session.agents.values() {
+        for a in session.agents.values().chain(session.watchers.values()) {
             let _ = a.conn.closed().await;
         }
     })
@@ -302,7 +332,7 @@ async fn connection(
             return;
         }
     };
-    let (name, cameras, send, recv) = match join(&conn, &shared).await {
+    let mut a = match join(&conn, &shared).await {
         Ok(j) => j,
         Err(reason) => {
             warn!(%remote, "join refused: {reason}");
@@ -311,19 +341,21 @@ async fn connection(
         }
     };
     // Columns come per stored camera: the views of the agent's cameras.
-    let views: Vec<u32> = cameras
+    a.cameras = a
+        .cameras
         .iter()
         .flat_map(|&c| shared.cfg.views_of(c as usize))
         .collect();
-    info!(%remote, agent = %name, cameras = ?views, "agent joined");
-    serve(conn, shared, events, name, views, send, recv).await;
+    if a.watcher {
+        info!(%remote, host = %a.name, "projector host joined");
+    } else {
+        info!(%remote, agent = %a.name, cameras = ?a.cameras, "agent joined");
+    }
+    serve(conn, shared, events, a).await;
 }
 
 /// Reads and checks the join; answers with the welcome.
-async fn join(
-    conn: &quinn::Connection,
-    shared: &Shared,
-) -> Result<(String, Vec<u32>, quinn::SendStream, quinn::RecvStream), String> {
+async fn join(conn: &quinn::Connection, shared: &Shared) -> Result<Admitted, String> {
     let (mut send, mut recv) = tokio::time::timeout(JOIN_WAIT, conn.accept_bi())
         .await
         .map_err(|_| format!("no control stream within {JOIN_WAIT:?}"))?
@@ -337,6 +369,11 @@ async fn join(
     .map_err(|e| e.to_string())?;
     let join = match msg {
         Some(AgentMessage::Join(j)) => j,
+        Some(AgentMessage::WatchProjector {
+            protocol_version,
+            name,
+            ..
+        }) => return watch(conn, shared, protocol_version, name, send, recv).await,
         Some(other) => return Err(format!("expected a join message first, got {other:?}")),
         None => return Err("the control stream ended before the join message".into()),
     };
@@ -415,14 +452,74 @@ async fn join(
         shared.joined.lock().unwrap().remove(&join.agent);
         return Err(e.to_string());
     }
-    Ok((join.agent, indices, send, recv))
+    Ok(Admitted {
+        real_cameras: join.cameras.iter().any(|c| c.driver != "sim"),
+        name: join.agent,
+        cameras: indices,
+        watcher: false,
+        send,
+        recv,
+    })
+}
+
+/// Admits a projector host listed in `display.watchers`.
+async fn watch(
+    conn: &quinn::Connection,
+    shared: &Shared,
+    protocol_version: u32,
+    name: String,
+    mut send: quinn::SendStream,
+    recv: quinn::RecvStream,
+) -> Result<Admitted, String> {
+    if protocol_version != PROTOCOL_VERSION {
+        return reject(
+            &mut send,
+            format!(
+                "protocol version {protocol_version}, this coordinator speaks {PROTOCOL_VERSION}"
+            ),
+        )
+        .await;
+    }
+    let cfg = &shared.cfg;
+    if !cfg.display.watchers.contains(&name) {
+        return reject(
+            &mut send,
+            format!(
+                "projector host '{name}' is not in display.watchers (it lists {:?})",
+                cfg.display.watchers
+            ),
+        )
+        .await;
+    }
+    if let Err(e) = net::peer_is(conn, &name) {
+        return reject(&mut send, format!("projector host '{name}': {e}")).await;
+    }
+    if !shared.joined.lock().unwrap().insert(name.clone()) {
+        return reject(&mut send, format!("'{name}' is already connected")).await;
+    }
+    let welcome = CoordinatorMessage::Welcome(Welcome {
+        protocol_version: PROTOCOL_VERSION,
+        session_id: shared.session_id,
+        rig_config: shared.rig_toml.clone(),
+        camera_indices: Vec::new(),
+        values: ValueFormat::F16,
+    });
+    if let Err(e) = net::write_message(&mut send, &welcome).await {
+        shared.joined.lock().unwrap().remove(&name);
+        return Err(e.to_string());
+    }
+    Ok(Admitted {
+        name,
+        cameras: Vec::new(),
+        watcher: true,
+        real_cameras: false,
+        send,
+        recv,
+    })
 }
 
 /// Tells a refused agent why, then fails the join with the same reason.
-async fn reject(
-    send: &mut quinn::SendStream,
-    reason: String,
-) -> Result<(String, Vec<u32>, quinn::SendStream, quinn::RecvStream), String> {
+async fn reject(send: &mut quinn::SendStream, reason: String) -> Result<Admitted, String> {
     let _ = net::write_message(
         send,
         &CoordinatorMessage::Reject {
@@ -439,11 +536,16 @@ async fn serve(
     conn: quinn::Connection,
     shared: Arc<Shared>,
     events: mpsc::UnboundedSender<Event>,
-    name: String,
-    cameras: Vec<u32>,
-    mut send: quinn::SendStream,
-    mut recv: quinn::RecvStream,
+    a: Admitted,
 ) {
+    let Admitted {
+        name,
+        cameras,
+        watcher,
+        real_cameras,
+        mut send,
+        mut recv,
+    } = a;
     let (tx, mut rx) = mpsc::unbounded_channel::<CoordinatorMessage>();
     let writer = tokio::spawn(async move {
         while let Some(m) = rx.recv().await {
@@ -456,6 +558,8 @@ async fn serve(
     let _ = events.send(Event::Joined(AgentLink {
         name: name.clone(),
         cameras: cameras.clone(),
+        watcher,
+        real_cameras,
         tx: tx.clone(),
         conn: conn.clone(),
     }));
@@ -479,7 +583,12 @@ async fn serve(
                     coordinator_ns: net::now_ns(),
                 });
             }
-            Ok(Some(AgentMessage::Join(_))) => break "a second join on the same connection".into(),
+            Ok(Some(AgentMessage::Join(_) | AgentMessage::WatchProjector { .. })) => {
+                break "a second join on the same connection".into()
+            }
+            Ok(Some(msg)) if watcher => {
+                break format!("a projector host sent {msg:?}, which only agents send")
+            }
             Ok(Some(msg)) => {
                 let _ = events.send(Event::Message {
                     agent: name.clone(),
@@ -678,6 +787,12 @@ struct Session {
     shared: Arc<Shared>,
     events: mpsc::UnboundedReceiver<Event>,
     agents: BTreeMap<String, AgentLink>,
+    /// Projector hosts (`display.driver = "network"`).
+    watchers: BTreeMap<String, AgentLink>,
+    /// This machine's projector window (`display.driver = "window"`).
+    projector: Option<crate::projector::WindowProjector>,
+    /// Some agent drives a real camera: display windows hold the whole bracket.
+    real_cameras: bool,
     store: Store,
     stats: CaptureStats,
     frames: Vec<FrameTiming>,
@@ -694,6 +809,7 @@ struct Session {
     /// Store index of this capture's camera 0 (non-zero for an appended capture).
     first_camera: usize,
     clean_frames: u64,
+    camera_events: Vec<CameraEvent>,
 }
 
 impl Session {
@@ -708,6 +824,9 @@ impl Session {
             shared,
             events,
             agents: BTreeMap::new(),
+            watchers: BTreeMap::new(),
+            projector: None,
+            real_cameras: false,
             store,
             stats: CaptureStats::default(),
             frames: Vec::new(),
@@ -721,6 +840,7 @@ impl Session {
             slack_us,
             first_camera,
             clean_frames: 0,
+            camera_events: Vec::new(),
         }
     }
 
@@ -728,9 +848,13 @@ impl Session {
         &self.shared.cfg
     }
 
+    /// To every agent, projector host and the local projector.
     fn broadcast(&self, m: CoordinatorMessage) {
-        for a in self.agents.values() {
+        for a in self.agents.values().chain(self.watchers.values()) {
             let _ = a.tx.send(m.clone());
+        }
+        if let Some(p) = &self.projector {
+            p.send(m);
         }
     }
 
@@ -744,7 +868,15 @@ impl Session {
     }
 
     async fn run(&mut self) -> Result<Outcome> {
+        if self.cfg().display.driver == DisplayDriver::Window {
+            self.projector = Some(crate::projector::WindowProjector::open(
+                &self.cfg().display.window,
+                self.cfg().projector_size(),
+            )?);
+        }
         self.wait_for_agents().await?;
+        self.real_cameras = self.cfg().display.driver != DisplayDriver::Virtual
+            || self.agents.values().any(|a| a.real_cameras);
         let start = Instant::now();
         // A moment for the agents' clock estimates to settle.
         tokio::time::sleep(Duration::from_millis(200)).await;
@@ -769,35 +901,49 @@ impl Session {
             camera_bound_s = self.camera_bound_s,
             "capture complete"
         );
+        if let Some(p) = self.projector.take() {
+            let presented = p.close();
+            for f in &mut self.frames {
+                f.presented_ns = presented.get(&(f.frame_id, f.attempt)).copied();
+            }
+        }
         Ok(Outcome {
             stats: self.stats.clone(),
             frames: std::mem::take(&mut self.frames),
             camera_bound_s: self.camera_bound_s,
             ingest: self.ingest.clone(),
             agents: self.agents.keys().cloned().collect(),
+            camera_events: std::mem::take(&mut self.camera_events),
         })
     }
 
     async fn wait_for_agents(&mut self) -> Result<()> {
         let timeout = Duration::from_secs_f64(self.cfg().network.join_timeout_s);
         let deadline = Instant::now() + timeout;
-        let listed = agent_names(self.cfg());
-        while self.agents.len() < listed.len() {
+        let mut listed = agent_names(self.cfg());
+        listed.extend(self.cfg().display.watchers.iter().cloned());
+        while self.agents.len() + self.watchers.len() < listed.len() {
             let ev = tokio::time::timeout_at(deadline.into(), self.events.recv()).await;
             match ev {
+                Ok(Some(Event::Joined(a))) if a.watcher => {
+                    self.watchers.insert(a.name.clone(), a);
+                }
                 Ok(Some(Event::Joined(a))) => {
                     self.agents.insert(a.name.clone(), a);
                 }
                 Ok(Some(Event::Lost { agent, reason })) => {
                     warn!(%agent, "left before the capture started: {reason}");
                     self.agents.remove(&agent);
+                    self.watchers.remove(&agent);
                 }
                 Ok(Some(_)) => {}
                 Ok(None) => bail!("the server stopped"),
                 Err(_) => {
                     let missing: Vec<&String> = listed
                         .iter()
-                        .filter(|n| !self.agents.contains_key(*n))
+                        .filter(|n| {
+                            !self.agents.contains_key(*n) && !self.watchers.contains_key(*n)
+                        })
                         .collect();
                     bail!(
                         "agents {missing:?} did not join within {:.0} s ({} of {} joined: {:?})",
@@ -816,6 +962,9 @@ impl Session {
     /// Handles an event that is not the one being waited for.
     fn background(&mut self, ev: Event) -> Result<Option<(String, AgentMessage)>> {
         match ev {
+            Event::Lost { agent, reason } if self.watchers.contains_key(&agent) => {
+                bail!("projector host '{agent}' was lost: {reason}")
+            }
             Event::Lost { agent, reason } => {
                 bail!("agent '{agent}' was lost: {reason}")
             }
@@ -867,6 +1016,29 @@ impl Session {
                 agent,
                 msg: AgentMessage::Error { message },
             } => bail!("agent '{agent}' failed: {message}"),
+            Event::Message {
+                agent,
+                msg:
+                    AgentMessage::CameraStatus {
+                        camera,
+                        available,
+                        detail,
+                    },
+            } => {
+                if available {
+                    info!(%agent, camera, "camera back: {detail}");
+                } else {
+                    warn!(%agent, camera, "camera lost: {detail}");
+                }
+                self.camera_events.push(CameraEvent {
+                    agent,
+                    camera,
+                    available,
+                    detail,
+                    at_ns: net::now_ns(),
+                });
+                Ok(None)
+            }
             Event::Message { agent, msg } => Ok(Some((agent, msg))),
         }
     }
@@ -880,7 +1052,7 @@ impl Session {
         to: &[String],
     ) -> InFlight {
         let timing = &self.shared.cfg.timing;
-        let window_ns = timing.window_ns(exposures_us, self.slack_us);
+        let window_ns = timing.window_ns(exposures_us, self.slack_us, self.real_cameras);
         // A retake gets a longer lead: a late schedule is the usual cause of a miss.
         let attempt_lead = timing.schedule_lead_us << frame_id.map_or(0, |f| f.1.min(6));
         let lead = net::now_ns() + attempt_lead * 1000;
@@ -908,6 +1080,13 @@ impl Session {
                 .tx
                 .send(CoordinatorMessage::Frame(schedule.clone()));
         }
+        // The projector shows every showing, retakes too.
+        for w in self.watchers.values() {
+            let _ = w.tx.send(CoordinatorMessage::Frame(schedule.clone()));
+        }
+        if let Some(p) = &self.projector {
+            p.send(CoordinatorMessage::Frame(schedule.clone()));
+        }
         let (level, index) = match kind {
             FrameKind::Level { level, index } => (Some(level), Some(index)),
             _ => (None, None),
@@ -928,6 +1107,7 @@ impl Session {
             exposures_us: exposures_us.to_vec(),
             exposures: Vec::new(),
             missed_by: Vec::new(),
+            presented_ns: None,
         });
         InFlight {
             schedule,
@@ -1012,6 +1192,7 @@ impl Session {
                     camera: e.camera,
                     start_ns: e.start_ns,
                     end_ns: e.end_ns,
+                    device_timestamps_ns: e.device_timestamps_ns.clone(),
                 });
             }
             self.adapt_slack(d.missed);

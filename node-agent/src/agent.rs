@@ -3,7 +3,7 @@
 //! the camera stage (exposes every frame inside its display window), the
 //! processing stage (a thread, see [`crate::process`]) and the streams out.
 
-use crate::camera::{CameraThread, Clock, ExposeCommand, SimShutter};
+use crate::camera::{CameraThread, Clock, ExposeCommand};
 use crate::process::{Outgoing, Processor, Work};
 use anyhow::{anyhow, Context, Result};
 use common::config::{AgentConfig, RigConfig};
@@ -14,6 +14,7 @@ use common::wire::{
 };
 use std::net::SocketAddr;
 use std::path::Path;
+use std::sync::Arc;
 use std::time::Duration;
 use tokio::sync::mpsc;
 use tracing::{debug, info, warn};
@@ -29,8 +30,33 @@ enum SessionError {
     Lost(String),
 }
 
+/// A projector host's side of a capture: what it does with the schedule.
+pub trait ProjectorSink: Send + Sync + 'static {
+    /// A capture starts with this rig.
+    fn welcome(&self, rig: &RigConfig) -> Result<(), String>;
+    /// A `Level`, a `Frame` (every showing) or the end of the capture.
+    fn message(&self, m: &CoordinatorMessage);
+    /// The host's estimate of the coordinator's clock.
+    fn clock(&self) -> &Clock;
+}
+
+/// What this process is to the coordinator.
+#[derive(Clone)]
+pub enum Role {
+    /// A node agent driving the cameras of its config.
+    Agent,
+    /// A projector host (`display.watchers`): shows the schedule, sends nothing
+    /// but clock pings.
+    Projector(Arc<dyn ProjectorSink>),
+}
+
 /// Runs the agent: connects, serves captures; with `once`, exits after one.
 pub async fn run(cfg: AgentConfig, once: bool) -> Result<()> {
+    run_as(cfg, once, Role::Agent).await
+}
+
+/// [`run`] in a given role.
+pub async fn run_as(cfg: AgentConfig, once: bool, role: Role) -> Result<()> {
     let liveness = Liveness::default();
     let client = net::client_config(&cfg.ca, &cfg.cert, &cfg.key, liveness)?;
     let addr: SocketAddr = cfg.coordinator.parse()?;
@@ -45,7 +71,7 @@ pub async fn run(cfg: AgentConfig, once: bool) -> Result<()> {
     let mut backoff = first;
     let max = Duration::from_secs_f64(cfg.max_backoff_s);
     loop {
-        match session(&endpoint, addr, &cfg).await {
+        match session(&endpoint, addr, &cfg, &role).await {
             Ok(()) => {
                 info!("capture finished");
                 if once {
@@ -98,6 +124,7 @@ async fn session(
     endpoint: &quinn::Endpoint,
     addr: SocketAddr,
     cfg: &AgentConfig,
+    role: &Role,
 ) -> Result<(), SessionError> {
     let conn = endpoint
         .connect(addr, &cfg.server_name)
@@ -120,7 +147,15 @@ async fn session(
             })
             .collect(),
     };
-    net::write_message(&mut send, &AgentMessage::Join(join))
+    let first = match role {
+        Role::Agent => AgentMessage::Join(join),
+        Role::Projector(_) => AgentMessage::WatchProjector {
+            protocol_version: PROTOCOL_VERSION,
+            name: cfg.name.clone(),
+            software: common::VERSION.into(),
+        },
+    };
+    net::write_message(&mut send, &first)
         .await
         .map_err(|e| SessionError::Unreachable(e.to_string()))?;
     // The join is complete only when the coordinator answers: a refused client
@@ -155,6 +190,14 @@ async fn session(
         Path::new("(rig config from the coordinator)"),
     )
     .map_err(|e| SessionError::Refused(e.to_string()))?;
+    if let Role::Projector(sink) = role {
+        sink.welcome(&rig).map_err(SessionError::Refused)?;
+        info!(
+            session = welcome.session_id,
+            "watching the projector schedule"
+        );
+        return watch(conn, send, recv, sink.clone()).await;
+    }
     if welcome.camera_indices.len() != cfg.cameras.len() {
         return Err(SessionError::Refused(
             "welcome does not map every camera".into(),
@@ -166,6 +209,76 @@ async fn session(
         "joined the capture"
     );
     run_capture(conn, send, recv, cfg, rig, welcome).await
+}
+
+/// A projector host's capture: pings for the clock, the schedule to the sink.
+async fn watch(
+    conn: quinn::Connection,
+    mut send: quinn::SendStream,
+    mut recv: quinn::RecvStream,
+    sink: Arc<dyn ProjectorSink>,
+) -> Result<(), SessionError> {
+    let pinger = tokio::spawn(async move {
+        for seq in 0u64.. {
+            let m = AgentMessage::ClockPing {
+                seq,
+                agent_sent_ns: net::now_ns(),
+            };
+            if net::write_message(&mut send, &m).await.is_err() {
+                break;
+            }
+            let wait = if seq < 8 { 20 } else { 1000 };
+            tokio::time::sleep(Duration::from_millis(wait)).await;
+        }
+    });
+    let result = loop {
+        let msg = match net::read_message::<CoordinatorMessage>(
+            &mut recv,
+            "control message",
+            MAX_CONTROL_MESSAGE,
+        )
+        .await
+        {
+            Ok(Some(m)) => m,
+            Ok(None) => {
+                break Err(SessionError::Lost(
+                    "the coordinator closed the stream".into(),
+                ))
+            }
+            Err(e) => {
+                break Err(SessionError::Lost(match conn.close_reason() {
+                    Some(r) => r.to_string(),
+                    None => e.to_string(),
+                }))
+            }
+        };
+        match &msg {
+            CoordinatorMessage::ClockPong {
+                agent_sent_ns,
+                coordinator_ns,
+                ..
+            } => {
+                let back = net::now_ns();
+                sink.clock().offer(
+                    back.saturating_sub(*agent_sent_ns),
+                    *coordinator_ns as i64 - ((agent_sent_ns + back) / 2) as i64,
+                );
+                continue;
+            }
+            CoordinatorMessage::Finish => {
+                sink.message(&msg);
+                break Ok(());
+            }
+            CoordinatorMessage::Abort { reason } => {
+                sink.message(&msg);
+                break Err(SessionError::Lost(format!("the capture stopped: {reason}")));
+            }
+            _ => sink.message(&msg),
+        }
+    };
+    pinger.abort();
+    conn.close(0u32.into(), b"done");
+    result
 }
 
 enum Stage {
@@ -189,19 +302,12 @@ async fn run_capture(
         .zip(&cfg.cameras)
         .map(|(&i, c)| (i, c.driver == "sim"))
         .collect();
-    let threads: Vec<CameraThread> = cfg
-        .cameras
-        .iter()
-        .map(|c| {
-            CameraThread::spawn(
-                c.name.clone(),
-                Box::new(SimShutter {
-                    real_time: timing.simulate_exposure_time,
-                }),
-                clock.clone(),
-            )
-        })
-        .collect();
+    let mut threads: Vec<CameraThread> = Vec::new();
+    for c in &cfg.cameras {
+        let driver = crate::camera::driver_for(c, &rig, timing.simulate_exposure_time)
+            .map_err(|e| SessionError::Lost(format!("camera '{}': {e}", c.name)))?;
+        threads.push(CameraThread::spawn(c.name.clone(), driver, clock.clone()));
+    }
 
     // Control messages out, in order.
     let (ctl_tx, mut ctl_rx) = mpsc::unbounded_channel::<AgentMessage>();
@@ -303,10 +409,12 @@ async fn run_capture(
                 display_start_ns: schedule.display_start_ns,
                 settle_us: timing2.settle_us,
                 readout_us: timing2.readout_us,
+                gain: schedule.gain,
             };
             let pending: Vec<_> = threads.iter().map(|t| t.submit(cmd.clone())).collect();
             let mut exposures = Vec::new();
             let mut pixels = Vec::new();
+            let mut lost = Vec::new();
             for ((rx, &camera), views) in pending
                 .into_iter()
                 .zip(&welcome.camera_indices)
@@ -316,27 +424,47 @@ async fn run_capture(
                     .await
                     .unwrap_or_else(|_| Err("camera thread stopped".into()))
                     .map_err(|e| format!("camera {camera}: {e}"))?;
+                for (available, detail) in &e.status {
+                    let _ = ctl.send(AgentMessage::CameraStatus {
+                        camera,
+                        available: *available,
+                        detail: detail.clone(),
+                    });
+                }
+                if let Some(why) = &e.lost {
+                    lost.push(format!("camera {camera}: {why}"));
+                }
                 // Every view of a camera was exposed with it.
                 for &view in views {
                     exposures.push(CameraExposure {
                         camera: view,
                         start_ns: e.start_ns,
                         end_ns: e.end_ns,
+                        device_timestamps_ns: e.device_timestamps_ns.clone(),
                         saturated: false,
                     });
                 }
                 pixels.push(e.pixels);
             }
             let end = schedule.display_start_ns + schedule.window_ns;
-            let missed = exposures
+            let outside = exposures
                 .iter()
                 .any(|e| e.start_ns < schedule.display_start_ns || e.end_ns > end);
-            if missed {
-                warn!(
-                    frame = schedule.frame_id,
-                    attempt = schedule.attempt,
-                    "exposure outside the display window; the frame will be retaken"
-                );
+            if outside || !lost.is_empty() {
+                if lost.is_empty() {
+                    warn!(
+                        frame = schedule.frame_id,
+                        attempt = schedule.attempt,
+                        "exposure outside the display window; the frame will be retaken"
+                    );
+                } else {
+                    warn!(
+                        frame = schedule.frame_id,
+                        attempt = schedule.attempt,
+                        "frame not captured whole ({}); it will be retaken",
+                        lost.join("; ")
+                    );
+                }
                 let _ = ctl.send(AgentMessage::FrameDone(FrameDone {
                     frame_id: schedule.frame_id,
                     attempt: schedule.attempt,

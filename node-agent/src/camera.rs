@@ -17,6 +17,7 @@ pub struct ExposeCommand {
     pub display_start_ns: u64,
     pub settle_us: u64,
     pub readout_us: u64,
+    pub gain: f32,
 }
 
 /// What a camera captured.
@@ -25,6 +26,9 @@ pub enum Pixels {
     /// processing stage from the simulated scene (what the sensor integrated
     /// during the reported interval).
     Simulated,
+    /// A device's frames, one per bracket entry, in the rig sensor's digital
+    /// numbers (RGB; a mono camera repeats its value).
+    Raw(Vec<common::hdr::RawFrame>),
 }
 
 pub struct Exposed {
@@ -32,6 +36,26 @@ pub struct Exposed {
     pub start_ns: u64,
     pub end_ns: u64,
     pub pixels: Pixels,
+    /// The bracket could not be captured whole (a frame lost or incomplete,
+    /// the camera gone): nothing of it is used, the frame is taken again.
+    pub lost: Option<String>,
+    /// The camera's own timestamp of each frame (its clock), when it has one.
+    pub device_timestamps_ns: Vec<u64>,
+    /// The camera went away (false) or came back (true) during this command.
+    pub status: Vec<(bool, String)>,
+}
+
+impl Exposed {
+    pub fn new(start_ns: u64, end_ns: u64, pixels: Pixels) -> Exposed {
+        Exposed {
+            start_ns,
+            end_ns,
+            pixels,
+            lost: None,
+            device_timestamps_ns: Vec::new(),
+            status: Vec::new(),
+        }
+    }
 }
 
 /// A camera driver (runs on its own thread).
@@ -82,6 +106,30 @@ impl Clock {
     }
 }
 
+/// The driver of a camera of this agent's config.
+pub fn driver_for(
+    c: &common::config::AgentCamera,
+    rig: &common::config::RigConfig,
+    simulate_exposure_time: bool,
+) -> Result<Box<dyn CameraDriver>, String> {
+    match c.driver.as_str() {
+        "sim" => Ok(Box::new(SimShutter {
+            real_time: simulate_exposure_time,
+        })),
+        #[cfg(feature = "aravis")]
+        "aravis" => Ok(Box::new(crate::gige::AravisCamera::new(
+            c,
+            rig.sensor.bits,
+        )?)),
+        other => {
+            let _ = rig;
+            Err(format!(
+                "driver '{other}' is not built into this node-agent (build with --features aravis)"
+            ))
+        }
+    }
+}
+
 /// The simulated camera's shutter: waits for the display window and, when the
 /// rig says so, takes the exposure and readout time for real.
 pub struct SimShutter {
@@ -108,11 +156,7 @@ impl CameraDriver for SimShutter {
             start_ns
         };
         clock.sleep_until(end_ns);
-        Ok(Exposed {
-            start_ns,
-            end_ns,
-            pixels: Pixels::Simulated,
-        })
+        Ok(Exposed::new(start_ns, end_ns, Pixels::Simulated))
     }
 }
 

@@ -1,11 +1,7 @@
-//! The node agent of the dual photography rig: one per camera host. It joins
-//! the coordinator over QUIC (mutual TLS), exposes its cameras inside each
-//! projector frame's display window, merges HDR brackets, tracks every camera
-//! pixel's candidate blocks and returns compressed T columns.
+//! The `node-agent` binary: `run` serves captures; `list-cameras` and
+//! `test-camera` check the cameras this host sees (built with `--features aravis`).
 
-mod agent;
-mod camera;
-mod process;
+use node_agent::agent;
 
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
@@ -39,6 +35,37 @@ enum Command {
         #[arg(long)]
         once: bool,
     },
+    /// List the GenICam cameras Aravis finds (GigE Vision discovery on every
+    /// interface, USB3 Vision), with the ids a config's `device` takes.
+    ///
+    /// Examples:
+    ///   node-agent list-cameras
+    ///   node-agent list-cameras --address 192.168.10.21
+    ListCameras {
+        /// Also open the camera at this address (or serial, or id) and show its
+        /// features, for cameras discovery does not reach.
+        #[arg(long)]
+        address: Option<String>,
+    },
+    /// Open the agent config's camera, expose a bracket with the software
+    /// trigger and print what came back (size, status, mean level per exposure).
+    ///
+    /// Examples:
+    ///   node-agent test-camera --config agent.toml --camera cam0
+    ///   node-agent test-camera --config agent.toml --camera cam0 --exposure-us 1000,4000
+    TestCamera {
+        #[arg(long)]
+        config: PathBuf,
+        /// The camera's name in the agent config.
+        #[arg(long)]
+        camera: String,
+        /// The bracket, microseconds.
+        #[arg(long, value_delimiter = ',', default_value = "1000,4000,16000")]
+        exposure_us: Vec<u32>,
+        /// The rig sensor depth the frames are scaled to.
+        #[arg(long, default_value_t = 12)]
+        sensor_bits: u8,
+    },
 }
 
 fn main() {
@@ -48,9 +75,47 @@ fn main() {
         Command::Run { config, once } => common::config::AgentConfig::load(&config)
             .map_err(anyhow::Error::from)
             .and_then(|cfg| tokio::runtime::Runtime::new()?.block_on(agent::run(cfg, once))),
+        Command::ListCameras { address } => list_cameras(address),
+        Command::TestCamera {
+            config,
+            camera,
+            exposure_us,
+            sensor_bits,
+        } => test_camera(&config, &camera, &exposure_us, sensor_bits),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");
         std::process::exit(1);
     }
+}
+
+#[cfg(feature = "aravis")]
+fn list_cameras(address: Option<String>) -> anyhow::Result<()> {
+    node_agent::gige::list_cameras(address.as_deref())
+}
+
+#[cfg(feature = "aravis")]
+fn test_camera(
+    config: &std::path::Path,
+    camera: &str,
+    exposures: &[u32],
+    bits: u8,
+) -> anyhow::Result<()> {
+    let cfg = common::config::AgentConfig::load(config)?;
+    let cam = cfg
+        .cameras
+        .iter()
+        .find(|c| c.name == camera)
+        .ok_or_else(|| anyhow::anyhow!("{}: no camera '{camera}'", config.display()))?;
+    node_agent::gige::test_camera(cam, exposures, bits)
+}
+
+#[cfg(not(feature = "aravis"))]
+fn list_cameras(_: Option<String>) -> anyhow::Result<()> {
+    anyhow::bail!("this node-agent was built without camera drivers: build it with --features aravis (needs libaravis-dev)")
+}
+
+#[cfg(not(feature = "aravis"))]
+fn test_camera(_: &std::path::Path, _: &str, _: &[u32], _: u8) -> anyhow::Result<()> {
+    list_cameras(None)
 }

@@ -55,6 +55,12 @@ struct Camera {
     sim: Option<SimCamera>,
 }
 
+impl Camera {
+    fn pipeline_pixels(&self) -> usize {
+        (self.rect.2 * self.rect.3) as usize
+    }
+}
+
 pub struct Processor {
     session_id: u64,
     projector: ProjectorSize,
@@ -208,25 +214,7 @@ impl Processor {
         pixels: Vec<Pixels>,
         out: &UnboundedSender<Outgoing>,
     ) -> Result<(), String> {
-        let pattern: &Pattern = match schedule.kind {
-            FrameKind::Flood | FrameKind::Dark => schedule
-                .pattern
-                .as_ref()
-                .ok_or("a calibration frame without its pattern")?,
-            FrameKind::Level { level, index } => {
-                let plan = self
-                    .plan
-                    .as_ref()
-                    .filter(|p| p.index == level)
-                    .ok_or_else(|| format!("frame of level {level}, whose plan did not come"))?;
-                plan.frames.get(index as usize).ok_or_else(|| {
-                    format!(
-                        "frame {index} of level {level}, which has {} frames",
-                        plan.frames.len()
-                    )
-                })?
-            }
-        };
+        let pattern: &Pattern = schedule.pattern_in(self.plan.as_ref())?;
         // The light the projector emits, shared by every simulated camera.
         let emitted = match &self.scene {
             Some(scene) => {
@@ -277,63 +265,18 @@ impl Processor {
     ) -> Result<Vec<Vec<RawFrame>>, String> {
         let mut raws: Vec<Vec<RawFrame>> = vec![Vec::new(); self.cameras.len()];
         for (ph, px) in self.physical.iter().zip(pixels) {
-            let Pixels::Simulated = px;
-            let first = ph.views[0];
-            if self.cameras[first].sim.is_none() {
-                return Err(format!(
-                    "camera {}: a simulated frame from a real camera",
-                    ph.index
-                ));
-            }
+            let frames = match px {
+                Pixels::Raw(frames) => {
+                    check_frames(ph, &frames, &schedule.exposures_us, &self.cameras)?;
+                    frames
+                }
+                Pixels::Simulated => self.simulate(ph, schedule, emitted)?,
+            };
             if ph.whole {
-                let sim = self.cameras[first].sim.as_mut().unwrap();
-                let radiance = sim.render_emitted(emitted);
-                raws[first] = sim.expose_bracket(
-                    &radiance,
-                    &schedule.exposures_us,
-                    schedule.gain,
-                    schedule.frame_id,
-                );
+                raws[ph.views[0]] = frames;
                 continue;
             }
-            // A mirror array: every view renders its viewpoint into its
-            // rectangle of one sensor frame, the sensor exposes the frame once,
-            // and the frame is cut back into views, as for a real camera.
-            let height = ph
-                .views
-                .iter()
-                .map(|&v| self.cameras[v].rect.1 + self.cameras[v].rect.3)
-                .max()
-                .unwrap();
-            let mut full = vec![[0.0f32; 3]; (ph.width * height) as usize];
-            let sims: Vec<&SimCamera> = ph
-                .views
-                .iter()
-                .map(|&v| self.cameras[v].sim.as_ref().unwrap())
-                .collect();
-            let renders: Vec<Vec<common::acquisition::Rgb>> =
-                sims.par_iter().map(|s| s.render_emitted(emitted)).collect();
-            for (&v, r) in ph.views.iter().zip(&renders) {
-                let (x, y, w, _) = self.cameras[v].rect;
-                for (row, src) in r.chunks(w as usize).enumerate() {
-                    let at = ((y + row as u32) * ph.width + x) as usize;
-                    full[at..at + w as usize].copy_from_slice(src);
-                }
-            }
-            let sensor = &self.cameras[first].sim.as_ref().unwrap().sensor;
-            let frames: Vec<RawFrame> = schedule
-                .exposures_us
-                .iter()
-                .enumerate()
-                .map(|(k, &t)| {
-                    let rng = Rng::derive(
-                        self.seed,
-                        (1 << 32) | ph.index as u64,
-                        (schedule.frame_id << 8) | k as u64,
-                    );
-                    sensor.expose(&full, t, schedule.gain, rng)
-                })
-                .collect();
+            // A mirror array: the frame is cut back into its views.
             for &v in &ph.views {
                 let (x, y, w, h) = self.cameras[v].rect;
                 raws[v] = frames
@@ -352,6 +295,52 @@ impl Processor {
             }
         }
         Ok(raws)
+    }
+
+    /// A simulated camera's bracket: its view (or, for a mirror array, every
+    /// view rendered into its rectangle of one sensor frame) exposed through
+    /// the sensor model.
+    fn simulate(
+        &self,
+        ph: &Physical,
+        schedule: &FrameSchedule,
+        emitted: &[common::acquisition::Rgb],
+    ) -> Result<Vec<RawFrame>, String> {
+        let first = ph.views[0];
+        let Some(sim) = self.cameras[first].sim.as_ref() else {
+            return Err(format!(
+                "camera {}: a simulated frame from a real camera",
+                ph.index
+            ));
+        };
+        if ph.whole {
+            let radiance = sim.render_emitted(emitted);
+            return Ok(sim.expose_bracket(
+                &radiance,
+                &schedule.exposures_us,
+                schedule.gain,
+                schedule.frame_id,
+            ));
+        }
+        let sims: Vec<(&SimCamera, (u32, u32, u32, u32))> = ph
+            .views
+            .iter()
+            .map(|&v| (self.cameras[v].sim.as_ref().unwrap(), self.cameras[v].rect))
+            .collect();
+        let full = common::sim::compose_views(&sims, ph.width, emitted);
+        Ok(schedule
+            .exposures_us
+            .iter()
+            .enumerate()
+            .map(|(k, &t)| {
+                let rng = Rng::derive(
+                    self.seed,
+                    (1 << 32) | ph.index as u64,
+                    (schedule.frame_id << 8) | k as u64,
+                );
+                sim.sensor.expose(&full, t, schedule.gain, rng)
+            })
+            .collect())
     }
 
     fn end_level(&mut self, level: u32, out: &UnboundedSender<Outgoing>) -> Result<(), String> {
@@ -483,6 +472,45 @@ impl Processor {
         }
         parts
     }
+}
+
+/// A device's bracket must be whole and the camera's size before it is used.
+fn check_frames(
+    ph: &Physical,
+    frames: &[RawFrame],
+    exposures_us: &[u32],
+    cameras: &[Camera],
+) -> Result<(), String> {
+    let pixels: usize = if ph.whole {
+        cameras[ph.views[0]].pipeline_pixels()
+    } else {
+        let height = ph
+            .views
+            .iter()
+            .map(|&v| cameras[v].rect.1 + cameras[v].rect.3)
+            .max()
+            .unwrap_or(0);
+        (ph.width * height) as usize
+    };
+    if frames.len() != exposures_us.len() {
+        return Err(format!(
+            "camera {}: {} frames for a bracket of {}",
+            ph.index,
+            frames.len(),
+            exposures_us.len()
+        ));
+    }
+    for f in frames {
+        if f.data.len() < pixels {
+            return Err(format!(
+                "camera {}: a frame of {} pixels, {} expected",
+                ph.index,
+                f.data.len(),
+                pixels
+            ));
+        }
+    }
+    Ok(())
 }
 
 /// A plan from the network must fit the projector before a tracker sees it.

@@ -188,7 +188,7 @@ impl SimCamera {
     /// capture) and the exposure's place in the bracket, so a frame retaken or
     /// processed out of order sees the noise it would have seen in order.
     pub fn expose_bracket(
-        &mut self,
+        &self,
         radiance: &[Rgb],
         exposures_us: &[u32],
         gain: f32,
@@ -203,6 +203,30 @@ impl SimCamera {
             })
             .collect()
     }
+}
+
+/// One sensor frame of a mirror array (or any camera cut into views): every
+/// view renders its viewpoint of the light `emitted` into its rectangle
+/// `(x, y, width, height)` of a frame `width` pixels wide and as tall as the
+/// lowest rectangle reaches; the rest of the frame is dark.
+pub fn compose_views(
+    views: &[(&SimCamera, (u32, u32, u32, u32))],
+    width: u32,
+    emitted: &[Rgb],
+) -> Vec<Rgb> {
+    let height = views.iter().map(|(_, r)| r.1 + r.3).max().unwrap_or(0);
+    let mut full = vec![[0.0f32; 3]; (width * height) as usize];
+    let renders: Vec<Vec<Rgb>> = views
+        .par_iter()
+        .map(|(s, _)| s.render_emitted(emitted))
+        .collect();
+    for ((_, (x, y, w, _)), r) in views.iter().zip(&renders) {
+        for (row, src) in r.chunks(*w as usize).enumerate() {
+            let at = ((y + row as u32) * width + x) as usize;
+            full[at..at + *w as usize].copy_from_slice(src);
+        }
+    }
+    full
 }
 
 #[cfg(test)]

@@ -1,0 +1,215 @@
+//! The GenICam path end to end: a coordinator whose projector is the network
+//! display driver, the simulated GigE Vision camera host (Aravis fake cameras,
+//! real GVCP/GVSP over UDP on distinct loopback addresses) showing the
+//! schedule it receives, and node agents driving those cameras through
+//! Aravis. The stored T is held against the simulated scene's ground truth.
+#![cfg(feature = "aravis")]
+
+use common::capture::evaluate;
+use common::config::{AgentCamera, AgentConfig, DisplayDriver, RigConfig};
+use common::relight::Reconstruction;
+use common::sim::{SceneKind, SimScene};
+use common::store::Store;
+use e2e::{bin, run_ok, small_rig, wait, Rig};
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
+use std::time::Duration;
+
+const HOST: &str = "gige-host";
+
+/// Two cameras of 48x36 on a 64x48 projector; the projector is the network
+/// display driver, watched by the simulated camera host.
+fn gige_rig() -> RigConfig {
+    let mut cfg = small_rig(2, (64, 48), (48, 36));
+    cfg.scene.kind = SceneKind::Plane;
+    cfg.capture.bracket.exposures_us = vec![50, 200, 800, 3200];
+    cfg.sensor.sensitivity *= 20.0;
+    cfg.display.driver = DisplayDriver::Network;
+    cfg.display.watchers = vec![HOST.into()];
+    // Trigger latency of the fake cameras (up to a 2 ms polling period) and
+    // the GVSP transfer: the window has room for both.
+    cfg.timing.slack_us = 15_000;
+    cfg.timing.max_retakes = 12;
+    cfg
+}
+
+/// The host's certificate, its config and the agents' configs, camera `i` on
+/// `addresses[i]`.
+struct Gige {
+    rig: Rig,
+    host_config: PathBuf,
+    agent_configs: Vec<PathBuf>,
+}
+
+/// Gives loopback the camera addresses (Aravis binds a fake camera to the
+/// interface that holds its address).
+fn add_loopback_addresses(addresses: &[&str]) {
+    for a in addresses {
+        let out = Command::new("ip")
+            .args(["addr", "add", &format!("{a}/32"), "dev", "lo"])
+            .output()
+            .expect("ip addr add");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            out.status.success() || err.contains("File exists") || err.contains("already assigned"),
+            "ip addr add {a}: {err}"
+        );
+    }
+}
+
+fn setup(name: &str, addresses: &[&str], pixel_format: &str, lost: &[f64]) -> Gige {
+    add_loopback_addresses(addresses);
+    let rig = Rig::new(name, gige_rig());
+    run_ok(
+        Command::new(bin("coordinator"))
+            .args(["rig", "issue-agent", HOST, "--pki"])
+            .arg(&rig.pki),
+    );
+    let p = common::net::RigPki::new(&rig.pki);
+    let mut host = format!(
+        "name = \"{HOST}\"\ncoordinator = \"{}\"\nca = \"{}\"\ncert = \"{}\"\nkey = \"{}\"\n\
+         max_backoff_s = 0.5\ntrigger_frequency_hz = 500\n",
+        rig.addr,
+        p.ca_cert().display(),
+        p.agent_cert(HOST).display(),
+        p.agent_key(HOST).display()
+    );
+    let mut agent_configs = Vec::new();
+    for (i, c) in rig.cfg.cameras.iter().enumerate() {
+        host += &format!(
+            "[[cameras]]\nname = \"{}\"\naddress = \"{}\"\nserial = \"SIM-{}\"\nwidth = {}\nheight = {}\nlost_packet_ratio = {}\n",
+            c.name, addresses[i], c.name, c.width, c.height, lost[i]
+        );
+        let agent = format!("agent-{i}");
+        let mut cam = AgentCamera::sim(&c.name, c.width, c.height);
+        cam.driver = "aravis".into();
+        cam.device = Some(addresses[i].into());
+        cam.pixel_format = pixel_format.into();
+        cam.frame_timeout_ms = 300;
+        let a = AgentConfig {
+            name: agent.clone(),
+            coordinator: rig.addr.clone(),
+            server_name: common::net::COORDINATOR_NAME.into(),
+            ca: p.ca_cert(),
+            cert: p.agent_cert(&agent),
+            key: p.agent_key(&agent),
+            cameras: vec![cam],
+            max_backoff_s: 0.5,
+        };
+        let path = rig.dir.path().join(format!("{agent}.toml"));
+        std::fs::write(&path, a.to_toml()).unwrap();
+        agent_configs.push(path);
+    }
+    let host_config = rig.dir.path().join("host.toml");
+    std::fs::write(&host_config, host).unwrap();
+    Gige {
+        rig,
+        host_config,
+        agent_configs,
+    }
+}
+
+impl Gige {
+    fn start_host(&self) -> Child {
+        let log = std::fs::File::create(self.rig.dir.path().join("host.log")).unwrap();
+        Command::new(bin("sim-gige-host"))
+            .arg("--config")
+            .arg(&self.host_config)
+            .env("RUST_LOG", "info")
+            .stdout(Stdio::null())
+            .stderr(log)
+            .spawn()
+            .expect("start sim-gige-host")
+    }
+
+    /// Host, coordinator and agents; returns the stored T's figures.
+    fn capture(&self) -> (common::capture::Evaluation, serde_json::Value) {
+        let mut host = self.start_host();
+        let mut coordinator = self.rig.start_coordinator();
+        let mut agents: Vec<Child> = self
+            .agent_configs
+            .iter()
+            .enumerate()
+            .map(|(i, c)| self.rig.spawn_agent(&format!("agent-{i}"), c))
+            .collect();
+        let status = wait(&mut coordinator, Duration::from_secs(300));
+        let _ = host.kill();
+        let _ = host.wait();
+        let logs = || {
+            format!(
+                "coordinator: {}\nagent-0: {}\nhost: {}",
+                self.rig.log("coordinator"),
+                self.rig.log("agent-0"),
+                self.rig.log("host")
+            )
+        };
+        assert!(
+            status.is_some_and(|s| s.success()),
+            "capture failed: {}",
+            logs()
+        );
+        for a in &mut agents {
+            assert!(
+                wait(a, Duration::from_secs(10)).is_some_and(|s| s.success()),
+                "{}",
+                logs()
+            );
+        }
+        let store = Store::open(&self.rig.store()).unwrap();
+        assert!(store.manifest.complete);
+        let t = store.read_transport().unwrap();
+        let scene = Arc::new(SimScene::build(self.rig.cfg.scene_params()).unwrap());
+        let e = evaluate(&scene, &t, Reconstruction::Bicubic, 8, 9);
+        let timing =
+            serde_json::from_str(&std::fs::read_to_string(self.rig.timing()).unwrap()).unwrap();
+        (e, timing)
+    }
+}
+
+/// Every exposure of a used showing lies in its display window, and reports
+/// the camera's own timestamps.
+fn check_timing(timing: &serde_json::Value) -> (usize, usize) {
+    let frames = timing.as_array().unwrap();
+    let mut retakes = 0;
+    for f in frames {
+        retakes += (f["attempt"].as_u64().unwrap() > 0) as usize;
+        let start = f["display_start_ns"].as_u64().unwrap();
+        let end = start + f["window_ns"].as_u64().unwrap();
+        let missed = f["missed_by"].as_array().unwrap();
+        for x in f["exposures"].as_array().unwrap() {
+            if missed.iter().any(|m| m == &x["agent"]) {
+                continue;
+            }
+            let (s, e) = (
+                x["start_ns"].as_u64().unwrap(),
+                x["end_ns"].as_u64().unwrap(),
+            );
+            assert!(
+                s >= start && e <= end,
+                "exposure {s}..{e} outside {start}..{end}"
+            );
+            assert_eq!(
+                x["device_timestamps_ns"].as_array().unwrap().len(),
+                f["exposures_us"].as_array().unwrap().len()
+            );
+        }
+    }
+    (frames.len(), retakes)
+}
+
+#[test]
+fn two_agents_capture_through_fake_gige_cameras() {
+    let g = setup("gige-two", &["127.0.0.2", "127.0.0.3"], "RGB8", &[0.0, 0.0]);
+    let (e, timing) = g.capture();
+    let (showings, retakes) = check_timing(&timing);
+    println!(
+        "fake GigE, 2 agents: dual {:.4}, relight {:?}, energy {:.4}; {showings} showings, {retakes} retakes",
+        e.dual_rel_rmse, e.relight_rel_rmse_per_camera, e.energy_ratio
+    );
+    assert!(e.dual_rel_rmse < 0.025, "{e:?}");
+    for err in &e.relight_rel_rmse_per_camera {
+        assert!(*err < 0.03, "{e:?}");
+    }
+    assert!((e.energy_ratio - 1.0).abs() < 0.02, "{e:?}");
+}
