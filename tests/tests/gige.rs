@@ -59,8 +59,18 @@ fn add_loopback_addresses(addresses: &[&str]) {
 }
 
 fn setup(name: &str, addresses: &[&str], pixel_format: &str, lost: &[f64]) -> Gige {
+    setup_with(name, gige_rig(), addresses, pixel_format, lost)
+}
+
+fn setup_with(
+    name: &str,
+    cfg: RigConfig,
+    addresses: &[&str],
+    pixel_format: &str,
+    lost: &[f64],
+) -> Gige {
     add_loopback_addresses(addresses);
-    let rig = Rig::new(name, gige_rig());
+    let rig = Rig::new(name, cfg);
     run_ok(
         Command::new(bin("coordinator"))
             .args(["rig", "issue-agent", HOST, "--pki"])
@@ -212,4 +222,141 @@ fn two_agents_capture_through_fake_gige_cameras() {
         assert!(*err < 0.03, "{e:?}");
     }
     assert!((e.energy_ratio - 1.0).abs() < 0.02, "{e:?}");
+}
+
+#[test]
+fn incomplete_frames_are_captured_again() {
+    // Camera 0 drops 2% of its GVSP packets (a 48x36 RGB8 frame is 4
+    // packets): some brackets come back incomplete (a frame Timeout or
+    // MissingPackets) and are taken again.
+    let g = setup(
+        "gige-loss",
+        &["127.0.0.4", "127.0.0.5"],
+        "RGB8",
+        &[0.02, 0.0],
+    );
+    let (e, timing) = g.capture();
+    let (showings, retakes) = check_timing(&timing);
+    let log = g.rig.log("agent-0");
+    let lost = log.matches("not captured whole").count();
+    println!(
+        "fake GigE, 2% packet loss on camera 0: dual {:.4}, relight {:?}; {showings} showings, {retakes} retakes, {lost} incomplete brackets",
+        e.dual_rel_rmse, e.relight_rel_rmse_per_camera
+    );
+    assert!(lost > 0, "no frame was lost: {log}");
+    assert!(
+        retakes >= lost,
+        "{retakes} retakes for {lost} lost brackets"
+    );
+    // Agent 1 lost nothing.
+    assert_eq!(
+        g.rig.log("agent-1").matches("not captured whole").count(),
+        0
+    );
+    // Nothing of a lost bracket was used: the result is as good as without loss.
+    assert!(e.dual_rel_rmse < 0.025, "{e:?}");
+    for err in &e.relight_rel_rmse_per_camera {
+        assert!(*err < 0.03, "{e:?}");
+    }
+}
+
+#[test]
+fn arv_tool_lists_and_reads_the_simulated_cameras() {
+    let g = setup(
+        "gige-arv-tool",
+        &["127.0.0.6", "127.0.0.7"],
+        "RGB8",
+        &[0.0, 0.0],
+    );
+    // No coordinator: the host's cameras are up while it waits for one.
+    let mut host = g.start_host();
+    let t = std::time::Instant::now();
+    let list = loop {
+        let out = Command::new("arv-tool-0.8").output().expect("arv-tool-0.8");
+        let s = String::from_utf8_lossy(&out.stdout).into_owned();
+        if s.contains("127.0.0.7") || t.elapsed() > Duration::from_secs(10) {
+            break s;
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    };
+    assert!(list.contains("Aravis-Fake-SIM-cam0 (127.0.0.6)"), "{list}");
+    assert!(list.contains("Aravis-Fake-SIM-cam1 (127.0.0.7)"), "{list}");
+    let out = Command::new("arv-tool-0.8")
+        .args([
+            "-a",
+            "127.0.0.6",
+            "control",
+            "SensorWidth",
+            "SensorHeight",
+            "Width",
+            "Height",
+        ])
+        .output()
+        .unwrap();
+    let values = String::from_utf8_lossy(&out.stdout).into_owned();
+    let (w, h) = (g.rig.cfg.cameras[0].width, g.rig.cfg.cameras[0].height);
+    for (f, v) in [
+        ("SensorWidth", w),
+        ("SensorHeight", h),
+        ("Width", w),
+        ("Height", h),
+    ] {
+        assert!(values.contains(&format!("{f} = {v}")), "{f}: {values}");
+    }
+    let features = Command::new("arv-tool-0.8")
+        .args(["-a", "127.0.0.7", "features"])
+        .output()
+        .unwrap();
+    let features = String::from_utf8_lossy(&features.stdout).into_owned();
+    for f in [
+        "'PixelFormat'",
+        "'ExposureTimeAbs'",
+        "'TriggerSoftware'",
+        "'RGB8'",
+        "'Mono16'",
+    ] {
+        assert!(features.contains(f), "{f} missing: {features}");
+    }
+    // And the agent's own listing sees them.
+    let out = Command::new(bin("node-agent"))
+        .args(["list-cameras", "--address", "127.0.0.6"])
+        .output()
+        .unwrap();
+    let own = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        own.contains("127.0.0.7") && own.contains("serial SIM-cam0"),
+        "{own}"
+    );
+    assert!(own.contains(&format!("sensor {w}x{h}")), "{own}");
+    let _ = host.kill();
+    let _ = host.wait();
+}
+
+#[test]
+fn a_mirror_array_on_one_gige_camera_gives_sixteen_stored_cameras() {
+    add_loopback_addresses(&["127.0.0.8"]);
+    let mut cfg = gige_rig();
+    // One sensor of 96x72 behind a 4x4 mirror array: 16 views of 24x18.
+    cfg.set_cameras(1, 96, 72);
+    cfg.cameras[0].subviews = Some(common::config::Subviews { cols: 4, rows: 4 });
+    cfg.agents.clear();
+    let g = setup_with("gige-mirror", cfg, &["127.0.0.8"], "RGB8", &[0.0]);
+    let (e, timing) = g.capture();
+    check_timing(&timing);
+    let store = Store::open(&g.rig.store()).unwrap();
+    assert_eq!(store.manifest.cameras.len(), 16);
+    println!(
+        "fake GigE mirror array: dual {:.4}, relight per view {:?}",
+        e.dual_rel_rmse, e.relight_rel_rmse_per_camera
+    );
+    assert_eq!(e.relight_rel_rmse_per_camera.len(), 16);
+    assert!(e.dual_rel_rmse < 0.05, "{e:?}");
+    for err in &e.relight_rel_rmse_per_camera {
+        assert!(*err < 0.03, "{e:?}");
+    }
 }
