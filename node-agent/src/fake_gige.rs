@@ -154,7 +154,7 @@ struct World {
     rig: RigConfig,
     scene: Arc<SimScene>,
     /// Per fake camera (host config order): its views and their rectangles.
-    cameras: Vec<Vec<(SimCamera, (u32, u32, u32, u32))>>,
+    cameras: Vec<Vec<(SimCamera, common::sim::Rect)>>,
 }
 
 /// What the fake cameras' threads and the network share.
@@ -272,12 +272,15 @@ impl ProjectorSink for Host {
     }
 }
 
+/// A showing (frame id, attempt) and the sensor's radiance under it.
+type Render = ((u64, u32), Arc<Vec<Rgb>>);
+
 /// One fake camera's state, owned by its fill callback.
 struct Fill {
     host: Arc<Host>,
     camera: usize,
     /// The last render: (showing, radiance of the whole sensor).
-    cache: Mutex<Option<((u64, u32), Arc<Vec<Rgb>>)>>,
+    cache: Mutex<Option<Render>>,
     frames: std::sync::atomic::AtomicU64,
 }
 
@@ -297,7 +300,7 @@ impl Fill {
                     pattern.rasterize(p, &mut raster);
                     let emitted = world.scene.emitted(&raster);
                     let views = &world.cameras[self.camera];
-                    let refs: Vec<(&SimCamera, (u32, u32, u32, u32))> =
+                    let refs: Vec<(&SimCamera, common::sim::Rect)> =
                         views.iter().map(|(s, r)| (s, *r)).collect();
                     let width = self.host.cfg.cameras[self.camera].width;
                     let r = Arc::new(compose_views(&refs, width, &emitted));
@@ -352,7 +355,7 @@ unsafe extern "C" fn fill(
         // received size, still 0 while the frame is being made.
         let need = w * h * layout.bytes_per_pixel();
         let mut size = 0usize;
-        let data = aravis_sys::arv_buffer_get_data(buffer, &mut size) as *mut u8;
+        let data = aravis_sys::arv_buffer_get_data(buffer, &mut size);
         if data.is_null() || (size != 0 && size < need) {
             return;
         }

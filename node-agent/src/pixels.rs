@@ -265,10 +265,8 @@ fn demosaic(raw: &[u16], w: usize, h: usize, cfa: [[u8; 2]; 2]) -> Vec<[u16; 3]>
             for c in 0..3 {
                 out[y * w + x][c] = if c == own {
                     raw[y * w + x]
-                } else if count[c] > 0 {
-                    ((sum[c] + count[c] / 2) / count[c]) as u16
                 } else {
-                    0
+                    (sum[c] + count[c] / 2).checked_div(count[c]).unwrap_or(0) as u16
                 };
             }
         }

@@ -322,7 +322,7 @@ impl Processor {
                 schedule.frame_id,
             ));
         }
-        let sims: Vec<(&SimCamera, (u32, u32, u32, u32))> = ph
+        let sims: Vec<(&SimCamera, common::sim::Rect)> = ph
             .views
             .iter()
             .map(|&v| (self.cameras[v].sim.as_ref().unwrap(), self.cameras[v].rect))

@@ -10,4 +10,4 @@ pub mod sensor;
 
 pub use rng::Rng;
 pub use scene::{CameraPose, CameraTruth, Region, SceneKind, SceneParams, SimCameraSpec, SimScene};
-pub use sensor::{compose_views, SensorModel, SimCamera};
+pub use sensor::{compose_views, Rect, SensorModel, SimCamera};
