@@ -892,6 +892,9 @@ mod tests {
                     AgentConfig::load(&path).unwrap();
                 } else if name.starts_with("light") {
                     crate::lightfield::LightField::load(&path).unwrap();
+                } else if name.starts_with("host") {
+                    // Camera host configs: node-agent's (tested there).
+                    continue;
                 } else {
                     RigConfig::load(&path).unwrap();
                 }

@@ -467,3 +467,35 @@ fn start_camera(
         _fill: fill_state,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_shipped_host_config_parses_and_bad_values_are_named() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+        let cfg = HostConfig::load(&dir.join("host-sim-gige.toml")).unwrap();
+        assert_eq!(cfg.cameras.len(), 2);
+        let rig = RigConfig::load(&dir.join("rig-gige.toml")).unwrap();
+        assert_eq!(rig.display.watchers, vec![cfg.name.clone()]);
+        for c in &cfg.cameras {
+            let i = rig.camera_index(&c.name).unwrap();
+            assert_eq!(
+                (rig.cameras[i].width, rig.cameras[i].height),
+                (c.width, c.height)
+            );
+        }
+        let tmp = std::env::temp_dir().join(format!("host-{}.toml", std::process::id()));
+        let text = std::fs::read_to_string(dir.join("host-sim-gige.toml"))
+            .unwrap()
+            .replace("\"127.0.0.3\"", "\"camera-b\"");
+        std::fs::write(&tmp, text).unwrap();
+        let e = HostConfig::load(&tmp).unwrap_err().to_string();
+        assert!(
+            e.contains("cameras[1].address") && e.contains("'camera-b'"),
+            "{e}"
+        );
+        let _ = std::fs::remove_file(tmp);
+    }
+}

@@ -7,7 +7,7 @@ use common::pattern::Pattern;
 use e2e::{bin, small_rig, TempDir};
 use std::io::{BufRead, BufReader, Write};
 use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 struct Xvfb(Child);
 impl Drop for Xvfb {
@@ -17,38 +17,36 @@ impl Drop for Xvfb {
     }
 }
 
-/// An X server on a free display number, screen `w` x `h`.
+/// An X server on a display number it picks itself (`-displayfd`: free of
+/// races with other tests), screen `w` x `h`.
 fn xvfb(w: u32, h: u32) -> (Xvfb, String) {
-    for n in 90..130 {
-        if std::path::Path::new(&format!("/tmp/.X11-unix/X{n}")).exists() {
-            continue;
+    let mut child = Command::new("Xvfb")
+        .args([
+            "-displayfd",
+            "1",
+            "-screen",
+            "0",
+            &format!("{w}x{h}x24"),
+            "-nolisten",
+            "tcp",
+        ])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("Xvfb (Debian package xvfb)");
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    let n: u32 = match line.trim().parse() {
+        Ok(n) => n,
+        Err(_) => {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("Xvfb did not say its display: {line:?}");
         }
-        let display = format!(":{n}");
-        let mut child = Command::new("Xvfb")
-            .args([
-                &display,
-                "-screen",
-                "0",
-                &format!("{w}x{h}x24"),
-                "-nolisten",
-                "tcp",
-            ])
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .expect("Xvfb (Debian package xvfb)");
-        let t = Instant::now();
-        while t.elapsed() < Duration::from_secs(10) {
-            if std::path::Path::new(&format!("/tmp/.X11-unix/X{n}")).exists() {
-                return (Xvfb(child), display);
-            }
-            std::thread::sleep(Duration::from_millis(50));
-        }
-        let _ = child.kill();
-        let _ = child.wait();
-        panic!("Xvfb {display} did not start");
-    }
-    panic!("no free X display number");
+    };
+    (Xvfb(child), format!(":{n}"))
 }
 
 /// The root window as (width, height, RGB pixels), from `xwd -root`.
@@ -163,4 +161,45 @@ fn the_projector_window_shows_binary_patterns_pixel_for_pixel() {
     }
     drop(stdin);
     assert!(child.wait().unwrap().success());
+}
+
+#[test]
+fn a_capture_drives_the_projector_window_in_its_display_windows() {
+    let (_x, display) = xvfb(64, 48);
+    let mut cfg = small_rig(1, (32, 24), (16, 12));
+    cfg.display.driver = common::config::DisplayDriver::Window;
+    cfg.display.window.x_display = display;
+    // Drawing takes time on this machine: the settle time covers it.
+    cfg.timing.settle_us = 5_000;
+    let rig = e2e::Rig::new("projector-capture", cfg);
+    let mut coordinator = rig.start_coordinator();
+    let mut agent = rig.start_agent("agent-0");
+    let status = e2e::wait(&mut coordinator, Duration::from_secs(120));
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "{}",
+        rig.log("coordinator")
+    );
+    assert!(e2e::wait(&mut agent, Duration::from_secs(10)).is_some());
+    let timing: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(rig.timing()).unwrap()).unwrap();
+    let frames = timing.as_array().unwrap();
+    assert!(frames.len() > 10);
+    let mut late = Vec::new();
+    for f in frames {
+        let start = f["display_start_ns"].as_u64().unwrap();
+        let presented = f["presented_ns"]
+            .as_u64()
+            .unwrap_or_else(|| panic!("showing {f} was not presented"));
+        // Presented after its display start was due (the window waits for it)...
+        assert!(presented >= start, "{f}");
+        late.push((presented - start) / 1000);
+    }
+    late.sort();
+    println!(
+        "projector window: {} showings, presentation after display start: median {} us, max {} us",
+        late.len(),
+        late[late.len() / 2],
+        late[late.len() - 1]
+    );
 }
