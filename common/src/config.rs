@@ -800,24 +800,12 @@ impl AgentConfig {
     pub fn parse(text: &str, file: &Path) -> Result<AgentConfig, ConfigError> {
         let name = file.display().to_string();
         let mut cfg: AgentConfig = parse_toml(text, &name)?;
-        let base = file.parent().unwrap_or(Path::new("."));
-        for f in [&mut cfg.ca, &mut cfg.cert, &mut cfg.key] {
-            if f.is_relative() {
-                *f = base.join(&*f);
-            }
-        }
+        cfg.check_link(file)?;
         let bad = |key: &str, problem: String| ConfigError {
             file: name.clone(),
             key: key.into(),
             problem,
         };
-        crate::net::check_agent_name(&cfg.name).map_err(|m| bad("name", m.to_string()))?;
-        if let Err(m) = cfg.coordinator.parse::<std::net::SocketAddr>() {
-            return Err(bad(
-                "coordinator",
-                format!("'{}': {m} (want IP:port)", cfg.coordinator),
-            ));
-        }
         if cfg.cameras.is_empty() {
             return Err(bad("cameras", "at least one camera is needed".into()));
         }
@@ -856,10 +844,35 @@ impl AgentConfig {
                 ));
             }
         }
-        if cfg.max_backoff_s.is_nan() || cfg.max_backoff_s <= 0.0 {
+        Ok(cfg)
+    }
+
+    /// The keys of the link to the coordinator, which every peer's config has
+    /// (an agent's, a projector host's): resolves the certificate paths against
+    /// the folder of `file` and checks the name, the address and the backoff.
+    pub fn check_link(&mut self, file: &Path) -> Result<(), ConfigError> {
+        let base = file.parent().unwrap_or(Path::new("."));
+        for f in [&mut self.ca, &mut self.cert, &mut self.key] {
+            if f.is_relative() {
+                *f = base.join(&*f);
+            }
+        }
+        let bad = |key: &str, problem: String| ConfigError {
+            file: file.display().to_string(),
+            key: key.into(),
+            problem,
+        };
+        crate::net::check_agent_name(&self.name).map_err(|m| bad("name", m.to_string()))?;
+        if let Err(m) = self.coordinator.parse::<std::net::SocketAddr>() {
+            return Err(bad(
+                "coordinator",
+                format!("'{}': {m} (want IP:port)", self.coordinator),
+            ));
+        }
+        if self.max_backoff_s.is_nan() || self.max_backoff_s <= 0.0 {
             return Err(bad("max_backoff_s", "must be positive".into()));
         }
-        Ok(cfg)
+        Ok(())
     }
 
     pub fn load(path: &Path) -> Result<AgentConfig, ConfigError> {

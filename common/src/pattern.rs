@@ -78,6 +78,33 @@ pub enum Pattern {
 }
 
 impl Pattern {
+    /// Whether the pattern can be shown on projector `p`: the blocks it lights
+    /// exist (a pattern from the network or a user is checked before it is
+    /// rasterised).
+    pub fn check(&self, p: ProjectorSize) -> Result<(), String> {
+        match self {
+            Pattern::Blocks { grid, ids } => {
+                if let BlockGrid::Quad { level } = grid {
+                    if *level > p.finest_level() {
+                        return Err(format!(
+                            "quad level {level}; the projector's finest is {}",
+                            p.finest_level()
+                        ));
+                    }
+                }
+                let n = grid.id_count(p);
+                match ids.iter().find(|&&b| b as u64 >= n) {
+                    Some(b) => Err(format!("block {b} of a grid of {n} blocks")),
+                    None => Ok(()),
+                }
+            }
+            Pattern::LabelBit { bit, .. } if *bit >= 32 => {
+                Err(format!("label bit {bit} of 32-bit code words"))
+            }
+            _ => Ok(()),
+        }
+    }
+
     /// Writes the pattern into `out` (row-major, `p.pixels()` long): 1 lit, 0 dark.
     pub fn rasterize(&self, p: ProjectorSize, out: &mut [u8]) {
         assert_eq!(out.len(), p.pixels());

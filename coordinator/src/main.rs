@@ -35,7 +35,7 @@ enum Command {
     /// Show patterns on the rig's projector window (`display.window`), one per
     /// line read from stdin, to aim, focus and check the projector. A line is
     /// `flood`, `dark`, or a pattern as JSON (docs/protocol.md), e.g.
-    /// `{"Blocks":{"grid":{"Quad":{"level":2}},"ids":[0,5]}}`. After each one it
+    /// `{"blocks":{"grid":{"quad":{"level":2}},"ids":[0,5]}}`. After each one it
     /// prints `presented <unix ns>`.
     ///
     /// Examples:

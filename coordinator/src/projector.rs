@@ -9,7 +9,7 @@
 //! processed the image (a round trip after the last strip). The rig's
 //! `timing.settle_us` covers the rest of the way to light on the scene: the
 //! display's scan-out and the projector's response (a DLP colour wheel, an
-//! LCD's rise time). A presentation later than the settle time is logged.
+//! LCD's rise time). A presentation later than the settle time is warned of.
 //!
 //! Drive levels: patterns are binary, so a lit pixel is sent as
 //! `drive(white)` and a dark one as `drive(black)`, through the projector's
@@ -178,7 +178,13 @@ pub struct WindowProjector {
 }
 
 impl WindowProjector {
-    pub fn open(cfg: &WindowConfig, size: ProjectorSize) -> Result<WindowProjector> {
+    /// `settle_us`: the rig's settle time; a presentation later than that
+    /// after its display start is warned of (cameras may see the old pattern).
+    pub fn open(
+        cfg: &WindowConfig,
+        size: ProjectorSize,
+        settle_us: u64,
+    ) -> Result<WindowProjector> {
         let mut window = Window::open(cfg, size)?;
         window.present(&Pattern::Dark)?;
         let (tx, rx) = mpsc::channel::<CoordinatorMessage>();
@@ -191,7 +197,7 @@ impl WindowProjector {
                     match m {
                         CoordinatorMessage::Level(p) => plan = Some(p),
                         CoordinatorMessage::Frame(f) => {
-                            match show(&mut window, &f, plan.as_ref()) {
+                            match show(&mut window, &f, plan.as_ref(), settle_us) {
                                 Ok(t) => {
                                     presented.insert((f.frame_id, f.attempt), t);
                                 }
@@ -224,6 +230,7 @@ fn show(
     window: &mut Window,
     f: &FrameSchedule,
     plan: Option<&common::acquisition::LevelPlan>,
+    settle_us: u64,
 ) -> Result<u64> {
     let pattern = f.pattern_in(plan).map_err(|e| anyhow!(e))?.clone();
     let now = now_ns();
@@ -232,7 +239,17 @@ fn show(
     }
     let t = window.present(&pattern)?;
     let late_us = t.saturating_sub(f.display_start_ns) / 1000;
-    debug!(frame = f.frame_id, late_us, "presented");
+    if late_us > settle_us {
+        warn!(
+            frame = f.frame_id,
+            attempt = f.attempt,
+            late_us,
+            settle_us,
+            "pattern on screen later than the settle time allows"
+        );
+    } else {
+        debug!(frame = f.frame_id, late_us, "presented");
+    }
     Ok(t)
 }
 
@@ -257,6 +274,9 @@ pub fn project(config: &std::path::Path, x_display: Option<String>, hold_s: f64)
             json => serde_json::from_str::<Pattern>(json)
                 .with_context(|| format!("stdin line {}: not flood, dark or a pattern", n + 1))?,
         };
+        pattern
+            .check(cfg.projector_size())
+            .map_err(|e| anyhow!("stdin line {}: {e}", n + 1))?;
         let t = window.present(&pattern)?;
         println!("presented {t}");
         use std::io::Write;

@@ -848,10 +848,18 @@ impl Session {
         &self.shared.cfg
     }
 
-    /// To every agent, projector host and the local projector.
+    /// To every agent and every projector.
     fn broadcast(&self, m: CoordinatorMessage) {
-        for a in self.agents.values().chain(self.watchers.values()) {
+        for a in self.agents.values() {
             let _ = a.tx.send(m.clone());
+        }
+        self.to_projectors(m);
+    }
+
+    /// To the projector hosts and the local projector window.
+    fn to_projectors(&self, m: CoordinatorMessage) {
+        for w in self.watchers.values() {
+            let _ = w.tx.send(m.clone());
         }
         if let Some(p) = &self.projector {
             p.send(m);
@@ -872,6 +880,7 @@ impl Session {
             self.projector = Some(crate::projector::WindowProjector::open(
                 &self.cfg().display.window,
                 self.cfg().projector_size(),
+                self.cfg().timing.settle_us,
             )?);
         }
         self.wait_for_agents().await?;
@@ -1081,12 +1090,7 @@ impl Session {
                 .send(CoordinatorMessage::Frame(schedule.clone()));
         }
         // The projector shows every showing, retakes too.
-        for w in self.watchers.values() {
-            let _ = w.tx.send(CoordinatorMessage::Frame(schedule.clone()));
-        }
-        if let Some(p) = &self.projector {
-            p.send(CoordinatorMessage::Frame(schedule.clone()));
-        }
+        self.to_projectors(CoordinatorMessage::Frame(schedule.clone()));
         let (level, index) = match kind {
             FrameKind::Level { level, index } => (Some(level), Some(index)),
             _ => (None, None),

@@ -218,53 +218,26 @@ async fn watch(
     mut recv: quinn::RecvStream,
     sink: Arc<dyn ProjectorSink>,
 ) -> Result<(), SessionError> {
-    let pinger = tokio::spawn(async move {
-        for seq in 0u64.. {
-            let m = AgentMessage::ClockPing {
-                seq,
-                agent_sent_ns: net::now_ns(),
-            };
+    let (ctl_tx, mut ctl_rx) = mpsc::unbounded_channel::<AgentMessage>();
+    let writer = tokio::spawn(async move {
+        while let Some(m) = ctl_rx.recv().await {
             if net::write_message(&mut send, &m).await.is_err() {
                 break;
             }
-            let wait = if seq < 8 { 20 } else { 1000 };
-            tokio::time::sleep(Duration::from_millis(wait)).await;
         }
     });
+    let pinger = spawn_pinger(ctl_tx);
     let result = loop {
-        let msg = match net::read_message::<CoordinatorMessage>(
-            &mut recv,
-            "control message",
-            MAX_CONTROL_MESSAGE,
-        )
-        .await
-        {
-            Ok(Some(m)) => m,
-            Ok(None) => {
-                break Err(SessionError::Lost(
-                    "the coordinator closed the stream".into(),
-                ))
-            }
-            Err(e) => {
-                break Err(SessionError::Lost(match conn.close_reason() {
-                    Some(r) => r.to_string(),
-                    None => e.to_string(),
-                }))
-            }
+        let msg = match read_control(&mut recv, &conn).await {
+            Ok(m) => m,
+            Err(e) => break Err(e),
         };
         match &msg {
             CoordinatorMessage::ClockPong {
                 agent_sent_ns,
                 coordinator_ns,
                 ..
-            } => {
-                let back = net::now_ns();
-                sink.clock().offer(
-                    back.saturating_sub(*agent_sent_ns),
-                    *coordinator_ns as i64 - ((agent_sent_ns + back) / 2) as i64,
-                );
-                continue;
-            }
+            } => sink.clock().pong(*agent_sent_ns, *coordinator_ns),
             CoordinatorMessage::Finish => {
                 sink.message(&msg);
                 break Ok(());
@@ -277,8 +250,46 @@ async fn watch(
         }
     };
     pinger.abort();
+    writer.abort();
     conn.close(0u32.into(), b"done");
     result
+}
+
+/// Clock pings: a burst of 8, 20 ms apart, then one a second, until the
+/// control channel closes; the lowest-delay sample wins ([`Clock::offer`]).
+fn spawn_pinger(ctl: mpsc::UnboundedSender<AgentMessage>) -> tokio::task::JoinHandle<()> {
+    tokio::spawn(async move {
+        for seq in 0u64.. {
+            let m = AgentMessage::ClockPing {
+                seq,
+                agent_sent_ns: net::now_ns(),
+            };
+            if ctl.send(m).is_err() {
+                break;
+            }
+            let wait = if seq < 8 { 20 } else { 1000 };
+            tokio::time::sleep(Duration::from_millis(wait)).await;
+        }
+    })
+}
+
+/// The next message on the control stream; its end or failure as a lost session.
+async fn read_control(
+    recv: &mut quinn::RecvStream,
+    conn: &quinn::Connection,
+) -> Result<CoordinatorMessage, SessionError> {
+    match net::read_message::<CoordinatorMessage>(recv, "control message", MAX_CONTROL_MESSAGE)
+        .await
+    {
+        Ok(Some(m)) => Ok(m),
+        Ok(None) => Err(SessionError::Lost(
+            "the coordinator closed the control stream".into(),
+        )),
+        Err(e) => Err(SessionError::Lost(match conn.close_reason() {
+            Some(r) => r.to_string(),
+            None => e.to_string(),
+        })),
+    }
 }
 
 enum Stage {
@@ -304,7 +315,7 @@ async fn run_capture(
         .collect();
     let mut threads: Vec<CameraThread> = Vec::new();
     for c in &cfg.cameras {
-        let driver = crate::camera::driver_for(c, &rig, timing.simulate_exposure_time)
+        let driver = crate::camera::driver_for(c, rig.sensor.bits, timing.simulate_exposure_time)
             .map_err(|e| SessionError::Lost(format!("camera '{}': {e}", c.name)))?;
         threads.push(CameraThread::spawn(c.name.clone(), driver, clock.clone()));
     }
@@ -368,21 +379,7 @@ async fn run_capture(
         Ok::<(), String>(())
     });
 
-    // Clock: a burst of pings, then one a second; the lowest-delay sample wins.
-    let ctl = ctl_tx.clone();
-    let pinger = tokio::spawn(async move {
-        for seq in 0u64.. {
-            let m = AgentMessage::ClockPing {
-                seq,
-                agent_sent_ns: net::now_ns(),
-            };
-            if ctl.send(m).is_err() {
-                break;
-            }
-            let wait = if seq < 8 { 20 } else { 1000 };
-            tokio::time::sleep(Duration::from_millis(wait)).await;
-        }
-    });
+    let pinger = spawn_pinger(ctl_tx.clone());
 
     // Camera stage: frames in order, each camera on its thread, in parallel.
     let (stage_tx, mut stage_rx) = mpsc::unbounded_channel::<Stage>();
@@ -490,7 +487,7 @@ async fn run_capture(
     // Control stream in.
     let result = loop {
         let msg = tokio::select! {
-            m = net::read_message::<CoordinatorMessage>(&mut recv, "control message", MAX_CONTROL_MESSAGE) => m,
+            m = read_control(&mut recv, &conn) => m,
             r = &mut outgoing => {
                 break Err(SessionError::Lost(match r {
                     Ok(Err(e)) => format!("this agent failed: {e}"),
@@ -499,32 +496,15 @@ async fn run_capture(
             }
         };
         let msg = match msg {
-            Ok(Some(m)) => m,
-            Ok(None) => {
-                break Err(SessionError::Lost(
-                    "the coordinator closed the control stream".into(),
-                ))
-            }
-            Err(e) => {
-                break Err(SessionError::Lost(match conn.close_reason() {
-                    Some(r) => r.to_string(),
-                    None => e.to_string(),
-                }))
-            }
+            Ok(m) => m,
+            Err(e) => break Err(e),
         };
         match msg {
             CoordinatorMessage::ClockPong {
                 agent_sent_ns,
                 coordinator_ns,
                 ..
-            } => {
-                let back = net::now_ns();
-                let rtt = back.saturating_sub(agent_sent_ns);
-                clock.offer(
-                    rtt,
-                    coordinator_ns as i64 - ((agent_sent_ns + back) / 2) as i64,
-                );
-            }
+            } => clock.pong(agent_sent_ns, coordinator_ns),
             CoordinatorMessage::Level(plan) => {
                 debug!(level = plan.index, frames = plan.frames.len(), "level");
                 let _ = stage_tx.send(Stage::Pass(Work::Level(plan)));

@@ -97,6 +97,17 @@ impl Clock {
             );
         }
     }
+    /// The coordinator's answer to a ping sent at `agent_sent_ns` (this
+    /// host's clock), stamped `coordinator_ns`: offers the sample, taking the
+    /// coordinator's stamp as the middle of the round trip.
+    pub fn pong(&self, agent_sent_ns: u64, coordinator_ns: u64) {
+        let back = now_ns();
+        self.offer(
+            back.saturating_sub(agent_sent_ns),
+            coordinator_ns as i64 - ((agent_sent_ns + back) / 2) as i64,
+        );
+    }
+
     /// Sleeps until coordinator time `t_ns`.
     pub fn sleep_until(&self, t_ns: u64) {
         let now = self.now();
@@ -107,9 +118,11 @@ impl Clock {
 }
 
 /// The driver of a camera of this agent's config.
+/// `sensor_bits`: the rig sensor's depth, which device frames are scaled to.
+#[cfg_attr(not(feature = "aravis"), allow(unused_variables))]
 pub fn driver_for(
     c: &common::config::AgentCamera,
-    rig: &common::config::RigConfig,
+    sensor_bits: u8,
     simulate_exposure_time: bool,
 ) -> Result<Box<dyn CameraDriver>, String> {
     match c.driver.as_str() {
@@ -117,16 +130,10 @@ pub fn driver_for(
             real_time: simulate_exposure_time,
         })),
         #[cfg(feature = "aravis")]
-        "aravis" => Ok(Box::new(crate::gige::AravisCamera::new(
-            c,
-            rig.sensor.bits,
-        )?)),
-        other => {
-            let _ = rig;
-            Err(format!(
-                "driver '{other}' is not built into this node-agent (build with --features aravis)"
-            ))
-        }
+        "aravis" => Ok(Box::new(crate::gige::AravisCamera::new(c, sensor_bits)?)),
+        other => Err(format!(
+            "driver '{other}' is not built into this node-agent (build with --features aravis)"
+        )),
     }
 }
 

@@ -87,12 +87,9 @@ impl HostConfig {
         let name = path.display().to_string();
         let text = std::fs::read_to_string(path).with_context(|| format!("reading {name}"))?;
         let mut cfg: HostConfig = common::config::parse_toml(&text, &name)?;
-        let base = path.parent().unwrap_or(Path::new("."));
-        for f in [&mut cfg.ca, &mut cfg.cert, &mut cfg.key] {
-            if f.is_relative() {
-                *f = base.join(&*f);
-            }
-        }
+        let mut link = cfg.link();
+        link.check_link(path)?;
+        (cfg.ca, cfg.cert, cfg.key) = (link.ca, link.cert, link.key);
         if cfg.cameras.is_empty() {
             bail!("{name}: cameras: at least one camera is needed");
         }
@@ -245,13 +242,14 @@ impl ProjectorSink for Host {
                 match f.pattern_in(plan.as_ref()) {
                     Ok(p) => {
                         let mut s = self.showings.lock().unwrap();
+                        // Showings come in display order (each starts after
+                        // the one before ends), retakes included.
                         s.push_back(Showing {
                             start_ns: f.display_start_ns,
                             frame_id: f.frame_id,
                             attempt: f.attempt,
                             pattern: Arc::new(p.clone()),
                         });
-                        s.make_contiguous().sort_by_key(|s| s.start_ns);
                         while s.len() > KEEP_SHOWINGS {
                             s.pop_front();
                         }
@@ -302,8 +300,8 @@ impl Fill {
                     let views = &world.cameras[self.camera];
                     let refs: Vec<(&SimCamera, common::sim::Rect)> =
                         views.iter().map(|(s, r)| (s, *r)).collect();
-                    let width = self.host.cfg.cameras[self.camera].width;
-                    let r = Arc::new(compose_views(&refs, width, &emitted));
+                    let c = &self.host.cfg.cameras[self.camera];
+                    let r = Arc::new(compose_views(&refs, c.width, c.height, &emitted));
                     *cache = Some((id, r.clone()));
                     r
                 }
@@ -364,8 +362,8 @@ unsafe extern "C" fn fill(
             out.fill(0);
             return;
         };
-        let sensor_w = state.host.cfg.cameras[state.camera].width as usize;
-        let sensor_h = frame.len() / sensor_w.max(1);
+        let c = &state.host.cfg.cameras[state.camera];
+        let (sensor_w, sensor_h) = (c.width as usize, c.height as usize);
         if x + w > sensor_w || y + h > sensor_h {
             tracing::debug!(
                 x,

@@ -55,12 +55,6 @@ struct Camera {
     sim: Option<SimCamera>,
 }
 
-impl Camera {
-    fn pipeline_pixels(&self) -> usize {
-        (self.rect.2 * self.rect.3) as usize
-    }
-}
-
 pub struct Processor {
     session_id: u64,
     projector: ProjectorSize,
@@ -79,6 +73,7 @@ struct Physical {
     /// Rig camera index.
     index: u32,
     width: u32,
+    height: u32,
     /// Indices into `Processor::cameras`.
     views: Vec<usize>,
     /// One view covering the whole frame.
@@ -146,6 +141,7 @@ impl Processor {
             physical.push(Physical {
                 index,
                 width: c.width,
+                height: c.height,
                 views: (first..views.len()).collect(),
                 whole: c.subviews.is_none(),
             });
@@ -267,7 +263,7 @@ impl Processor {
         for (ph, px) in self.physical.iter().zip(pixels) {
             let frames = match px {
                 Pixels::Raw(frames) => {
-                    check_frames(ph, &frames, &schedule.exposures_us, &self.cameras)?;
+                    check_frames(ph, &frames, &schedule.exposures_us)?;
                     frames
                 }
                 Pixels::Simulated => self.simulate(ph, schedule, emitted)?,
@@ -327,7 +323,7 @@ impl Processor {
             .iter()
             .map(|&v| (self.cameras[v].sim.as_ref().unwrap(), self.cameras[v].rect))
             .collect();
-        let full = common::sim::compose_views(&sims, ph.width, emitted);
+        let full = common::sim::compose_views(&sims, ph.width, ph.height, emitted);
         Ok(schedule
             .exposures_us
             .iter()
@@ -475,23 +471,8 @@ impl Processor {
 }
 
 /// A device's bracket must be whole and the camera's size before it is used.
-fn check_frames(
-    ph: &Physical,
-    frames: &[RawFrame],
-    exposures_us: &[u32],
-    cameras: &[Camera],
-) -> Result<(), String> {
-    let pixels: usize = if ph.whole {
-        cameras[ph.views[0]].pipeline_pixels()
-    } else {
-        let height = ph
-            .views
-            .iter()
-            .map(|&v| cameras[v].rect.1 + cameras[v].rect.3)
-            .max()
-            .unwrap_or(0);
-        (ph.width * height) as usize
-    };
+fn check_frames(ph: &Physical, frames: &[RawFrame], exposures_us: &[u32]) -> Result<(), String> {
+    let pixels = (ph.width * ph.height) as usize;
     if frames.len() != exposures_us.len() {
         return Err(format!(
             "camera {}: {} frames for a bracket of {}",
@@ -515,7 +496,6 @@ fn check_frames(
 
 /// A plan from the network must fit the projector before a tracker sees it.
 fn check_plan(plan: &LevelPlan, p: ProjectorSize) -> Result<(), String> {
-    let ids = plan.grid.id_count(p);
     if let BlockGrid::Quad { level } = plan.grid {
         if level > p.finest_level() {
             return Err(format!(
@@ -528,12 +508,11 @@ fn check_plan(plan: &LevelPlan, p: ProjectorSize) -> Result<(), String> {
         return Err(format!("level plan of {} frames", plan.frames.len()));
     }
     for (i, f) in plan.frames.iter().enumerate() {
-        if let Pattern::Blocks { grid, ids: blocks } = f {
-            if *grid != plan.grid || blocks.iter().any(|&b| b as u64 >= ids) {
-                return Err(format!(
-                    "frame {i} of the level plan lights blocks outside its grid"
-                ));
-            }
+        let other_grid = matches!(f, Pattern::Blocks { grid, .. } if *grid != plan.grid);
+        if other_grid || f.check(p).is_err() {
+            return Err(format!(
+                "frame {i} of the level plan lights blocks outside its grid"
+            ));
         }
     }
     Ok(())

@@ -107,6 +107,70 @@ pub fn run_ok(cmd: &mut Command) -> String {
     String::from_utf8_lossy(&out.stderr).into_owned()
 }
 
+/// `coordinator rig issue-agent NAME --pki PKI`: a certificate of the rig CA.
+pub fn issue_cert(pki: &Path, name: &str) {
+    run_ok(
+        Command::new(bin("coordinator"))
+            .args(["rig", "issue-agent", name, "--pki"])
+            .arg(pki),
+    );
+}
+
+/// One frame showing of `timing.json` (docs/report.md).
+pub struct Showing {
+    pub attempt: u64,
+    /// The display window, coordinator clock.
+    pub start_ns: u64,
+    pub end_ns: u64,
+    pub exposures_us: Vec<u64>,
+    /// The exposures that were used: those of agents that did not miss it.
+    pub used: Vec<UsedExposure>,
+}
+
+pub struct UsedExposure {
+    pub start_ns: u64,
+    pub end_ns: u64,
+    /// How many device timestamps came with it.
+    pub device_timestamps: usize,
+}
+
+/// The showings of a `timing.json`.
+pub fn read_timing(path: &Path) -> Vec<Showing> {
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    let u = |v: &serde_json::Value| v.as_u64().unwrap();
+    v.as_array()
+        .unwrap()
+        .iter()
+        .map(|f| {
+            let missed = f["missed_by"].as_array().unwrap();
+            let start_ns = u(&f["display_start_ns"]);
+            Showing {
+                attempt: u(&f["attempt"]),
+                start_ns,
+                end_ns: start_ns + u(&f["window_ns"]),
+                exposures_us: f["exposures_us"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .map(u)
+                    .collect(),
+                used: f["exposures"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .filter(|x| !missed.contains(&x["agent"]))
+                    .map(|x| UsedExposure {
+                        start_ns: u(&x["start_ns"]),
+                        end_ns: u(&x["end_ns"]),
+                        device_timestamps: x["device_timestamps_ns"].as_array().unwrap().len(),
+                    })
+                    .collect(),
+            }
+        })
+        .collect()
+}
+
 /// A throwaway rig on loopback: its PKI, config and agent configs.
 pub struct Rig {
     pub dir: TempDir,
@@ -130,11 +194,7 @@ impl Rig {
             cfg.one_agent_per_camera();
         }
         for a in &cfg.agents {
-            run_ok(
-                Command::new(bin("coordinator"))
-                    .args(["rig", "issue-agent", &a.name, "--pki"])
-                    .arg(&pki),
-            );
+            issue_cert(&pki, &a.name);
         }
         let addr = format!("127.0.0.1:{}", free_port());
         cfg.network.listen = addr.clone();

@@ -10,7 +10,7 @@ use common::config::{AgentCamera, AgentConfig, DisplayDriver, RigConfig};
 use common::relight::Reconstruction;
 use common::sim::{SceneKind, SimScene};
 use common::store::Store;
-use e2e::{bin, run_ok, small_rig, wait, Rig};
+use e2e::{bin, small_rig, wait, Rig};
 use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::sync::Arc;
@@ -71,11 +71,7 @@ fn setup_with(
 ) -> Gige {
     add_loopback_addresses(addresses);
     let rig = Rig::new(name, cfg);
-    run_ok(
-        Command::new(bin("coordinator"))
-            .args(["rig", "issue-agent", HOST, "--pki"])
-            .arg(&rig.pki),
-    );
+    e2e::issue_cert(&rig.pki, HOST);
     let p = common::net::RigPki::new(&rig.pki);
     let mut host = format!(
         "name = \"{HOST}\"\ncoordinator = \"{}\"\nca = \"{}\"\ncert = \"{}\"\nkey = \"{}\"\n\
@@ -134,7 +130,7 @@ impl Gige {
     }
 
     /// Host, coordinator and agents; returns the stored T's figures.
-    fn capture(&self) -> (common::capture::Evaluation, serde_json::Value) {
+    fn capture(&self) -> (common::capture::Evaluation, Vec<e2e::Showing>) {
         let mut host = self.start_host();
         let mut coordinator = self.rig.start_coordinator();
         let mut agents: Vec<Child> = self
@@ -171,40 +167,26 @@ impl Gige {
         let t = store.read_transport().unwrap();
         let scene = Arc::new(SimScene::build(self.rig.cfg.scene_params()).unwrap());
         let e = evaluate(&scene, &t, Reconstruction::Bicubic, 8, 9);
-        let timing =
-            serde_json::from_str(&std::fs::read_to_string(self.rig.timing()).unwrap()).unwrap();
-        (e, timing)
+        (e, e2e::read_timing(&self.rig.timing()))
     }
 }
 
-/// Every exposure of a used showing lies in its display window, and reports
-/// the camera's own timestamps.
-fn check_timing(timing: &serde_json::Value) -> (usize, usize) {
-    let frames = timing.as_array().unwrap();
-    let mut retakes = 0;
+/// Every exposure of a used showing lies in its display window and came
+/// with the camera's timestamp of each frame; returns (showings, retakes).
+fn check_timing(frames: &[e2e::Showing]) -> (usize, usize) {
     for f in frames {
-        retakes += (f["attempt"].as_u64().unwrap() > 0) as usize;
-        let start = f["display_start_ns"].as_u64().unwrap();
-        let end = start + f["window_ns"].as_u64().unwrap();
-        let missed = f["missed_by"].as_array().unwrap();
-        for x in f["exposures"].as_array().unwrap() {
-            if missed.iter().any(|m| m == &x["agent"]) {
-                continue;
-            }
-            let (s, e) = (
-                x["start_ns"].as_u64().unwrap(),
-                x["end_ns"].as_u64().unwrap(),
-            );
+        for x in &f.used {
+            let (s, e) = (x.start_ns, x.end_ns);
             assert!(
-                s >= start && e <= end,
-                "exposure {s}..{e} outside {start}..{end}"
+                s >= f.start_ns && e <= f.end_ns,
+                "exposure {s}..{e} outside {}..{}",
+                f.start_ns,
+                f.end_ns
             );
-            assert_eq!(
-                x["device_timestamps_ns"].as_array().unwrap().len(),
-                f["exposures_us"].as_array().unwrap().len()
-            );
+            assert_eq!(x.device_timestamps, f.exposures_us.len());
         }
     }
+    let retakes = frames.iter().filter(|f| f.attempt > 0).count();
     (frames.len(), retakes)
 }
 

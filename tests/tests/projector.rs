@@ -203,3 +203,36 @@ fn a_capture_drives_the_projector_window_in_its_display_windows() {
         late[late.len() - 1]
     );
 }
+
+#[test]
+fn a_pattern_that_does_not_fit_the_projector_is_refused_by_line() {
+    let (_x, display) = xvfb(64, 48);
+    let dir = TempDir::new("projector-bad-input");
+    let rig = dir.path().join("rig.toml");
+    std::fs::write(&rig, small_rig(1, (32, 24), (16, 12)).to_toml()).unwrap();
+    let mut child = Command::new(bin("coordinator"))
+        .args(["project", "--config"])
+        .arg(&rig)
+        .args(["--x-display", &display])
+        .stdin(Stdio::piped())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut stdin = child.stdin.take().unwrap();
+    // A 32x24 projector's quad level 2 has 16 blocks.
+    writeln!(stdin, "flood").unwrap();
+    writeln!(
+        stdin,
+        r#"{{"blocks":{{"grid":{{"quad":{{"level":2}}}},"ids":[3,99]}}}}"#
+    )
+    .unwrap();
+    drop(stdin);
+    let out = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        err.contains("stdin line 2: block 99 of a grid of 16 blocks"),
+        "{err}"
+    );
+}

@@ -99,42 +99,23 @@ fn four_agents_capture_the_truth_and_match_the_in_process_capture() {
 
     // Frame timing: every exposure inside its frame's display window, and the
     // cameras really took the bracket's time.
-    let timing: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(rig.timing()).unwrap()).unwrap();
-    let frames = timing.as_array().unwrap();
+    let frames = e2e::read_timing(&rig.timing());
     let mut exposures = 0;
-    for f in frames {
-        let bracket_ns: u64 = f["exposures_us"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|e| e.as_u64().unwrap() * 1000)
-            .sum();
-        let start = f["display_start_ns"].as_u64().unwrap();
-        let end = start + f["window_ns"].as_u64().unwrap();
-        let missed: Vec<&str> = f["missed_by"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|m| m.as_str().unwrap())
-            .collect();
-        for x in f["exposures"].as_array().unwrap() {
-            if missed.contains(&x["agent"].as_str().unwrap()) {
-                continue;
-            }
-            let (s, e) = (
-                x["start_ns"].as_u64().unwrap(),
-                x["end_ns"].as_u64().unwrap(),
-            );
+    for f in &frames {
+        let bracket_ns: u64 = f.exposures_us.iter().map(|e| e * 1000).sum();
+        for x in &f.used {
+            let (s, e) = (x.start_ns, x.end_ns);
             assert!(
-                s >= start && e <= end,
-                "exposure {s}..{e} outside {start}..{end}: {f}"
+                s >= f.start_ns && e <= f.end_ns,
+                "exposure {s}..{e} outside {}..{}",
+                f.start_ns,
+                f.end_ns
             );
             assert!(e - s >= bracket_ns, "exposure of {} ns", e - s);
             exposures += 1;
         }
     }
-    let showings = frames.iter().filter(|f| f["attempt"] == 0).count();
+    let showings = frames.iter().filter(|f| f.attempt == 0).count();
     assert!(
         exposures >= 4 * showings,
         "{exposures} exposures for {showings} frames"
@@ -160,16 +141,8 @@ fn agents_from_another_ca_or_not_listed_are_refused_and_the_listed_one_captures(
             .args(["rig", "init"])
             .arg(&other),
     );
-    run_ok(
-        Command::new(bin("coordinator"))
-            .args(["rig", "issue-agent", "agent-0", "--pki"])
-            .arg(&other),
-    );
-    run_ok(
-        Command::new(bin("coordinator"))
-            .args(["rig", "issue-agent", "intruder", "--pki"])
-            .arg(&rig.pki),
-    );
+    e2e::issue_cert(&other, "agent-0");
+    e2e::issue_cert(&rig.pki, "intruder");
     let (ours, theirs) = (RigPki::new(&rig.pki), RigPki::new(&other));
     let mut coordinator = rig.start_coordinator();
 

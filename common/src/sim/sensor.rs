@@ -210,10 +210,14 @@ pub type Rect = (u32, u32, u32, u32);
 
 /// One sensor frame of a mirror array (or any camera cut into views): every
 /// view renders its viewpoint of the light `emitted` into its rectangle
-/// `(x, y, width, height)` of a frame `width` pixels wide and as tall as the
-/// lowest rectangle reaches; the rest of the frame is dark.
-pub fn compose_views(views: &[(&SimCamera, Rect)], width: u32, emitted: &[Rgb]) -> Vec<Rgb> {
-    let height = views.iter().map(|(_, r)| r.1 + r.3).max().unwrap_or(0);
+/// `(x, y, width, height)` of a frame of `width` x `height` pixels; the rest of
+/// the frame is dark.
+pub fn compose_views(
+    views: &[(&SimCamera, Rect)],
+    width: u32,
+    height: u32,
+    emitted: &[Rgb],
+) -> Vec<Rgb> {
     let mut full = vec![[0.0f32; 3]; (width * height) as usize];
     let renders: Vec<Vec<Rgb>> = views
         .par_iter()
