@@ -48,6 +48,10 @@ pub struct AravisCamera {
     backoff: Duration,
     /// The last availability reported (None before the first attempt).
     reported: Option<bool>,
+    /// A reopening in progress on a thread of its own (talking to a camera
+    /// that is not there blocks for seconds; frames go on being reported lost
+    /// meanwhile instead of stalling the agent).
+    reopening: Option<std::sync::mpsc::Receiver<Result<Open, String>>>,
 }
 
 impl AravisCamera {
@@ -61,6 +65,7 @@ impl AravisCamera {
             retry_at: Instant::now(),
             backoff: MIN_BACKOFF,
             reported: None,
+            reopening: None,
         })
     }
 
@@ -68,12 +73,38 @@ impl AravisCamera {
         self.spec.device.as_deref().unwrap_or("")
     }
 
-    /// Opens the camera if it is closed and its backoff has passed.
+    /// Opens the camera if it is closed and its backoff has passed: the
+    /// first time here (nothing else is going on yet), after a loss in the
+    /// background.
     fn ensure_open(&mut self, status: &mut Vec<(bool, String)>) {
-        if self.open.is_some() || Instant::now() < self.retry_at {
+        if self.open.is_some() {
             return;
         }
-        match open(&self.spec) {
+        let result = match &self.reopening {
+            Some(rx) => match rx.try_recv() {
+                Ok(r) => {
+                    self.reopening = None;
+                    r
+                }
+                Err(std::sync::mpsc::TryRecvError::Empty) => return,
+                Err(std::sync::mpsc::TryRecvError::Disconnected) => {
+                    self.reopening = None;
+                    Err(format!("camera '{}': reopening stopped", self.device()))
+                }
+            },
+            None if Instant::now() < self.retry_at => return,
+            None if self.reported.is_none() => open(&self.spec),
+            None => {
+                let (tx, rx) = std::sync::mpsc::channel();
+                let spec = self.spec.clone();
+                std::thread::spawn(move || {
+                    let _ = tx.send(open(&spec));
+                });
+                self.reopening = Some(rx);
+                return;
+            }
+        };
+        match result {
             Ok(o) => {
                 info!(camera = %self.spec.name, device = self.device(), payload = o.payload, "camera open");
                 self.open = Some(o);
@@ -95,10 +126,12 @@ impl AravisCamera {
         }
     }
 
-    /// The camera stopped answering: close it, say so, reopen later.
+    /// The camera stopped answering: close it, say so, reopen later. Closing
+    /// talks to the camera (and waits out its timeouts), so it happens on a
+    /// thread of its own.
     fn lose(&mut self, why: &str, status: &mut Vec<(bool, String)>) {
         if let Some(o) = self.open.take() {
-            let _ = o.camera.stop_acquisition();
+            std::thread::spawn(move || drop(o));
         }
         warn!(camera = %self.spec.name, "camera lost: {why}");
         self.retry_at = Instant::now() + self.backoff;
@@ -197,8 +230,10 @@ fn check_and_decode(
             spec.width, spec.height
         ));
     }
+    // A packet larger than the link's MTU arrives cut short with the status
+    // still Success: the received size must be the whole payload.
     let (ptr, len) = buf.data();
-    if ptr.is_null() || len < payload.min(layout.bytes_per_pixel() * (w * h) as usize) {
+    if ptr.is_null() || len < payload {
         return Err(format!("a frame of {len} bytes, the payload is {payload}"));
     }
     // Safety: the buffer owns `len` bytes at `ptr` until it is pushed back,
@@ -418,4 +453,103 @@ pub fn test_camera(spec: &AgentCamera, exposures: &[u32], sensor_bits: u8) -> an
         (e.end_ns - e.start_ns) as f64 * 1e-6
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A fake GigE Vision camera (Aravis's own fill pattern) on `address`,
+    /// which the test puts on loopback.
+    fn fake_camera(address: &str) -> aravis::GvFakeCamera {
+        let out = std::process::Command::new("ip")
+            .args(["addr", "add", &format!("{address}/32"), "dev", "lo"])
+            .output()
+            .expect("ip");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            out.status.success() || err.contains("already assigned") || err.contains("File exists"),
+            "{err}"
+        );
+        let gv = aravis::GvFakeCamera::new_full(Some(address), Some("VANISHING"), None);
+        let t = Instant::now();
+        while !gv.is_running() {
+            assert!(
+                t.elapsed() < Duration::from_secs(2),
+                "fake camera did not start"
+            );
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        let fc = gv.fake_camera().unwrap();
+        fc.write_register(0x11c, 32);
+        fc.write_register(0x118, 24);
+        fc.set_trigger_frequency(1000.0);
+        gv
+    }
+
+    #[test]
+    fn a_vanished_camera_is_reported_and_reopened_when_it_returns() {
+        let address = "127.0.0.20";
+        let mut spec = AgentCamera::sim("cam0", 32, 24);
+        spec.driver = "aravis".into();
+        spec.device = Some(address.into());
+        spec.pixel_format = "Mono16".into();
+        spec.frame_timeout_ms = 200;
+        let mut cam = AravisCamera::new(&spec, 12).unwrap();
+        let clock = Clock::default();
+        let bracket = |clock: &Clock| ExposeCommand {
+            exposures_us: vec![100, 400],
+            display_start_ns: clock.now(),
+            settle_us: 0,
+            readout_us: 0,
+            gain: 1.0,
+        };
+        let whole = |e: &Exposed| match &e.pixels {
+            Pixels::Raw(f) => {
+                e.lost.is_none()
+                    && f.len() == 2
+                    && f.iter().all(|f| f.data.len() == 32 * 24)
+                    && e.device_timestamps_ns.len() == 2
+            }
+            Pixels::Simulated => false,
+        };
+
+        let gv = fake_camera(address);
+        let e = cam.expose(&bracket(&clock), &clock).unwrap();
+        assert!(whole(&e), "lost: {:?}", e.lost);
+        assert!(matches!(e.status.as_slice(), [(true, _)]), "{:?}", e.status);
+
+        // The camera goes away: the bracket is lost and the loss reported, once.
+        drop(gv);
+        let t = Instant::now();
+        let e = cam.expose(&bracket(&clock), &clock).unwrap();
+        let noticed = t.elapsed();
+        assert!(e.lost.is_some());
+        assert!(
+            matches!(e.status.as_slice(), [(false, _)]),
+            "{:?}",
+            e.status
+        );
+        let e = cam.expose(&bracket(&clock), &clock).unwrap();
+        assert!(e.lost.is_some() && e.status.is_empty(), "{:?}", e.status);
+
+        // It comes back: reopened after the backoff, reported, frames whole again.
+        let _gv = fake_camera(address);
+        let t = Instant::now();
+        let mut back = Vec::new();
+        let e = loop {
+            let e = cam.expose(&bracket(&clock), &clock).unwrap();
+            back.extend(e.status.iter().filter(|s| s.0).cloned());
+            if e.lost.is_none() || t.elapsed() > Duration::from_secs(20) {
+                break e;
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        };
+        assert!(whole(&e), "not reopened within 20 s: {:?}", e.lost);
+        assert_eq!(back.len(), 1, "{back:?}");
+        println!(
+            "camera loss noticed in {noticed:?}, reopened {:?} after it came back",
+            t.elapsed()
+        );
+    }
 }
