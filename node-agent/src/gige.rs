@@ -175,18 +175,31 @@ impl AravisCamera {
             o.stream.push_buffer(b);
         }
         let triggered = clock.now();
+        let triggered_here = common::net::now_ns();
         o.camera
             .software_trigger()
             .map_err(|e| (true, format!("software trigger: {e}")))?;
         let timeout = Duration::from_millis(self.spec.frame_timeout_ms)
             + Duration::from_micros(exposure_us as u64);
-        let Some(buf) = o.stream.timeout_pop_buffer(timeout.as_micros() as u64) else {
-            // No frame: is the camera still there?
-            let alive = o.camera.integer("Width").is_ok();
-            return Err((
-                !alive,
-                format!("no frame within {timeout:?} of the trigger"),
-            ));
+        let deadline = Instant::now() + timeout;
+        let buf = loop {
+            let left = deadline.saturating_duration_since(Instant::now());
+            let Some(buf) = o.stream.timeout_pop_buffer(left.as_micros() as u64) else {
+                // No frame: is the camera still there?
+                let alive = o.camera.integer("Width").is_ok();
+                return Err((
+                    !alive,
+                    format!("no frame within {timeout:?} of the trigger"),
+                ));
+            };
+            // A frame that began arriving before this trigger is a late one
+            // of an earlier, abandoned exposure: never this exposure's.
+            if is_stale(buf.system_timestamp(), triggered_here) {
+                debug!(camera = %self.spec.name, "a late frame of an earlier trigger dropped");
+                o.stream.push_buffer(buf);
+                continue;
+            }
+            break buf;
         };
         let arrived = clock.now();
         let result = check_and_decode(&buf, o.payload, &self.spec, self.layout, self.sensor_bits);
@@ -209,6 +222,15 @@ impl AravisCamera {
             },
         ))
     }
+}
+
+/// Whether a frame whose reception began at `received_ns` (Aravis's system
+/// timestamp, host wall clock) predates the trigger at `triggered_ns`. A
+/// timestamp not on the wall clock (0, or a monotonic clock on some builds)
+/// cannot tell, and the frame is taken.
+fn is_stale(received_ns: u64, triggered_ns: u64) -> bool {
+    const DAY_NS: u64 = 86_400 * 1_000_000_000;
+    received_ns.abs_diff(triggered_ns) < DAY_NS && received_ns < triggered_ns
 }
 
 /// A frame is used only whole: status Success, the size asked for, every byte.
@@ -485,6 +507,16 @@ mod tests {
         fc.write_register(0x118, 24);
         fc.set_trigger_frequency(1000.0);
         gv
+    }
+
+    #[test]
+    fn frames_received_before_their_trigger_are_stale() {
+        let t = 1_800_000_000_000_000_000u64;
+        assert!(is_stale(t - 1_000_000, t));
+        assert!(!is_stale(t + 1_000_000, t));
+        // Not a wall-clock stamp: no verdict, the frame is taken.
+        assert!(!is_stale(0, t));
+        assert!(!is_stale(5_000_000_000, t));
     }
 
     #[test]
