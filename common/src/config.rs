@@ -688,6 +688,44 @@ impl RigConfig {
             .collect()
     }
 
+    /// The simulated world of rig cameras `cameras`: one scene holding all
+    /// their views, and per camera each of its views (rig view index) as a
+    /// simulated camera, seeded as every process seeds it
+    /// ([`SimCamera::for_rig`]).
+    pub fn simulated_views(
+        &self,
+        cameras: &[usize],
+    ) -> Result<Vec<Vec<(u32, crate::sim::SimCamera)>>, String> {
+        let views: Vec<Vec<u32>> = cameras.iter().map(|&c| self.views_of(c)).collect();
+        let all: Vec<usize> = views.iter().flatten().map(|&v| v as usize).collect();
+        if all.is_empty() {
+            return Ok(Vec::new());
+        }
+        let scene = std::sync::Arc::new(
+            crate::sim::SimScene::build(self.scene_params().subset(&all))
+                .map_err(|e| format!("building the simulated scene: {e}"))?,
+        );
+        let mut local = 0;
+        Ok(views
+            .iter()
+            .map(|vs| {
+                vs.iter()
+                    .map(|&v| {
+                        local += 1;
+                        let c = crate::sim::SimCamera::for_rig(
+                            scene.clone(),
+                            local - 1,
+                            v as usize,
+                            self.sensor.clone(),
+                            self.scene.seed,
+                        );
+                        (v, c)
+                    })
+                    .collect()
+            })
+            .collect())
+    }
+
     /// The rig camera index of a camera name.
     pub fn camera_index(&self, name: &str) -> Option<usize> {
         self.cameras.iter().position(|c| c.name == name)

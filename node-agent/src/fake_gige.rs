@@ -179,7 +179,7 @@ impl Host {
 
 impl ProjectorSink for Host {
     fn welcome(&self, rig: &RigConfig) -> Result<(), String> {
-        let mut views = Vec::new();
+        let mut indices = Vec::new();
         for c in &self.cfg.cameras {
             let i = rig
                 .camera_index(&c.name)
@@ -191,36 +191,22 @@ impl ProjectorSink for Host {
                     c.name, c.width, c.height, rc.width, rc.height
                 ));
             }
-            views.push(rig.views_of(i));
+            indices.push(i);
         }
-        let all: Vec<usize> = views.iter().flatten().map(|&v| v as usize).collect();
-        let scene = Arc::new(
-            SimScene::build(rig.scene_params().subset(&all))
-                .map_err(|e| format!("building the simulated scene: {e}"))?,
-        );
         let rig_views = rig.views();
-        let mut local = 0;
-        let cameras = views
-            .iter()
+        let cameras: Vec<Vec<(SimCamera, common::sim::Rect)>> = rig
+            .simulated_views(&indices)?
+            .into_iter()
             .map(|vs| {
-                vs.iter()
-                    .map(|&v| {
-                        let view = &rig_views[v as usize];
-                        local += 1;
-                        (
-                            SimCamera::for_rig(
-                                scene.clone(),
-                                local - 1,
-                                v as usize,
-                                rig.sensor.clone(),
-                                rig.scene.seed,
-                            ),
-                            (view.x, view.y, view.width, view.height),
-                        )
+                vs.into_iter()
+                    .map(|(v, s)| {
+                        let r = &rig_views[v as usize];
+                        (s, (r.x, r.y, r.width, r.height))
                     })
                     .collect()
             })
             .collect();
+        let scene = cameras[0][0].0.scene.clone();
         *self.world.write().unwrap() = Some(Arc::new(World {
             rig: rig.clone(),
             scene,

@@ -95,37 +95,27 @@ impl Processor {
         let simulated: Vec<usize> = cameras
             .iter()
             .filter(|c| c.1)
-            .flat_map(|c| rig.views_of(c.0 as usize))
-            .map(|v| v as usize)
+            .map(|c| c.0 as usize)
             .collect();
-        let scene = if simulated.is_empty() {
-            None
-        } else {
-            let params = rig.scene_params().subset(&simulated);
-            Some(Arc::new(
-                SimScene::build(params)
-                    .map_err(|e| format!("building the simulated scene: {e}"))?,
-            ))
-        };
-        let mut local = 0;
+        let sims = rig.simulated_views(&simulated)?;
+        let scene = sims.first().map(|c| c[0].1.scene.clone());
+        let mut sims = sims.into_iter();
         let mut views = Vec::new();
         let mut physical = Vec::new();
         for &(index, sim) in cameras {
             let c = &rig.cameras[index as usize];
-            let mine = rig.views_of(index as usize);
+            let mine: Vec<(u32, Option<SimCamera>)> = if sim {
+                let s = sims.next().expect("a simulated world per simulated camera");
+                s.into_iter().map(|(v, s)| (v, Some(s))).collect()
+            } else {
+                rig.views_of(index as usize)
+                    .into_iter()
+                    .map(|v| (v, None))
+                    .collect()
+            };
             let first = views.len();
-            for &v in &mine {
+            for (v, sim) in mine {
                 let view = &all_views[v as usize];
-                let sim = sim.then(|| {
-                    local += 1;
-                    SimCamera::for_rig(
-                        scene.clone().unwrap(),
-                        local - 1,
-                        v as usize,
-                        rig.sensor.clone(),
-                        rig.scene.seed,
-                    )
-                });
                 views.push(Camera {
                     rig_index: v,
                     rect: (view.x, view.y, view.width, view.height),
