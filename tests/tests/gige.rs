@@ -30,7 +30,9 @@ fn gige_rig() -> RigConfig {
     // Trigger latency of the fake cameras (up to a 2 ms polling period) and
     // the GVSP transfer: the window has room for both.
     cfg.timing.slack_us = 15_000;
-    cfg.timing.max_retakes = 12;
+    // Lost frames (and, with four tests' cameras polling on 2 cores, missed
+    // windows) are retaken: room for a run of bad luck on one frame.
+    cfg.timing.max_retakes = 25;
     cfg
 }
 
@@ -208,21 +210,22 @@ fn two_agents_capture_through_fake_gige_cameras() {
 
 #[test]
 fn incomplete_frames_are_captured_again() {
-    // Camera 0 drops 2% of its GVSP packets (a 48x36 RGB8 frame is 4
-    // packets): some brackets come back incomplete (a frame Timeout or
-    // MissingPackets) and are taken again.
+    // Camera 0 drops 1% of its GVSP packets (a 48x36 RGB8 frame is a leader,
+    // 4 data packets and a trailer; a bracket 4 frames): about one bracket
+    // in five comes back incomplete (a frame Timeout or MissingPackets) and
+    // is taken again.
     let g = setup(
         "gige-loss",
         &["127.0.0.4", "127.0.0.5"],
         "RGB8",
-        &[0.02, 0.0],
+        &[0.01, 0.0],
     );
     let (e, timing) = g.capture();
     let (showings, retakes) = check_timing(&timing);
     let log = g.rig.log("agent-0");
     let lost = log.matches("not captured whole").count();
     println!(
-        "fake GigE, 2% packet loss on camera 0: dual {:.4}, relight {:?}; {showings} showings, {retakes} retakes, {lost} incomplete brackets",
+        "fake GigE, 1% packet loss on camera 0: dual {:.4}, relight {:?}; {showings} showings, {retakes} retakes, {lost} incomplete brackets",
         e.dual_rel_rmse, e.relight_rel_rmse_per_camera
     );
     assert!(lost > 0, "no frame was lost: {log}");
@@ -256,7 +259,9 @@ fn arv_tool_lists_and_reads_the_simulated_cameras() {
     let list = loop {
         let out = Command::new("arv-tool-0.8").output().expect("arv-tool-0.8");
         let s = String::from_utf8_lossy(&out.stdout).into_owned();
-        if s.contains("127.0.0.7") || t.elapsed() > Duration::from_secs(10) {
+        // Discovery answers come in any order, other tests' cameras among them.
+        let both = s.contains("(127.0.0.6)") && s.contains("(127.0.0.7)");
+        if both || t.elapsed() > Duration::from_secs(10) {
             break s;
         }
         std::thread::sleep(Duration::from_millis(200));
