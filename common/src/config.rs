@@ -132,6 +132,10 @@ pub struct NetworkConfig {
     /// How long the coordinator waits for a level's columns after its last frame.
     #[serde(default = "default_level_timeout")]
     pub level_timeout_s: f64,
+    /// How long the capture waits, paused, for a lost agent to come back
+    /// before it stops with an error naming it.
+    #[serde(default = "default_rejoin_timeout")]
+    pub rejoin_timeout_s: f64,
 }
 
 fn default_listen() -> String {
@@ -152,6 +156,9 @@ fn default_idle_timeout() -> u64 {
 fn default_level_timeout() -> f64 {
     120.0
 }
+fn default_rejoin_timeout() -> f64 {
+    60.0
+}
 
 impl Default for NetworkConfig {
     fn default() -> Self {
@@ -162,6 +169,7 @@ impl Default for NetworkConfig {
             keep_alive_ms: default_keep_alive(),
             idle_timeout_ms: default_idle_timeout(),
             level_timeout_s: default_level_timeout(),
+            rejoin_timeout_s: default_rejoin_timeout(),
         }
     }
 }
@@ -483,11 +491,14 @@ impl RigConfig {
             );
         }
         let n = &self.network;
-        if !(n.join_timeout_s > 0.0 && n.level_timeout_s > 0.0) {
-            return e(
-                "network",
-                "join_timeout_s and level_timeout_s must be positive".into(),
-            );
+        for (key, v) in [
+            ("network.join_timeout_s", n.join_timeout_s),
+            ("network.level_timeout_s", n.level_timeout_s),
+            ("network.rejoin_timeout_s", n.rejoin_timeout_s),
+        ] {
+            if !(v > 0.0 && v.is_finite()) {
+                return e(key, format!("{v}: must be a positive number of seconds"));
+            }
         }
         if n.keep_alive_ms == 0 || n.idle_timeout_ms <= n.keep_alive_ms {
             return e(

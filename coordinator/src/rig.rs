@@ -84,7 +84,15 @@ pub fn capture(
     );
     let retakes = outcome.frames.iter().filter(|f| f.attempt > 0).count();
     if retakes > 0 {
-        eprintln!("{retakes} frame showings were retakes (windows missed, frames lost)");
+        eprintln!(
+            "{retakes} frame showings were repeats (windows missed, frames lost, agents rejoining)"
+        );
+    }
+    for r in &outcome.rejoins {
+        eprintln!(
+            "agent {} was lost during {} ({}) and rejoined after {:.1} s; {} showings repeated for it",
+            r.agent, r.during, r.reason, r.away_s, r.replayed
+        );
     }
     for e in &outcome.camera_events {
         eprintln!(

@@ -5,12 +5,15 @@
 //! streams and turns them into [`Event`]s; the session task alone owns the
 //! planner, the schedule and the store, so there are no locks on the capture
 //! state. A bad message closes only the connection it came on, with the reason
-//! as the close reason; once the capture runs, losing an agent stops the
-//! capture with an error naming it (everything acknowledged is already
-//! durable in the store).
+//! as the close reason. An agent lost during the capture pauses the schedule:
+//! when it rejoins (a new connection with its certificate), it gets its
+//! cameras' stored state, the current level's plan and every frame of the
+//! level again, shown for it alone; if it does not come back within
+//! `network.rejoin_timeout_s`, the capture stops with an error naming it
+//! (everything acknowledged is already durable in the store).
 
 use anyhow::{anyhow, bail, Context, Result};
-use common::acquisition::{LevelEntries, LevelSummary, Rgb, TransportEntry};
+use common::acquisition::{LevelEntries, LevelPlan, LevelSummary, Rgb, TransportEntry};
 use common::capture::{CaptureStats, LevelStats};
 use common::column::{self, DecodeLimits, ValueFormat};
 use common::config::{DisplayDriver, RigConfig, View};
@@ -28,6 +31,7 @@ use serde::Serialize;
 use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
 use std::net::SocketAddr;
 use std::path::Path;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use tokio::sync::{mpsc, oneshot};
@@ -91,6 +95,20 @@ pub struct Ingest {
     pub store_s: f64,
 }
 
+/// An agent lost during the capture that came back.
+#[derive(Clone, Debug, Serialize)]
+pub struct Rejoin {
+    pub agent: String,
+    /// Why its connection ended.
+    pub reason: String,
+    /// Where the capture was ("level 3", "calibration").
+    pub during: String,
+    /// From the loss being noticed to its new connection being admitted.
+    pub away_s: f64,
+    /// Frame showings repeated for it (the current level's, so far).
+    pub replayed: usize,
+}
+
 /// What a session did.
 #[derive(Debug)]
 pub struct Outcome {
@@ -101,6 +119,7 @@ pub struct Outcome {
     pub ingest: Ingest,
     pub agents: Vec<String>,
     pub camera_events: Vec<CameraEvent>,
+    pub rejoins: Vec<Rejoin>,
 }
 
 struct Shared {
@@ -109,7 +128,12 @@ struct Shared {
     views: Vec<View>,
     rig_toml: String,
     session_id: u64,
-    joined: Mutex<HashSet<String>>,
+    /// Who is connected: name -> (link id, connection). A new connection of a
+    /// connected agent supersedes the old one.
+    joined: Mutex<HashMap<String, (u64, quinn::Connection)>>,
+    /// Link ids, one per admitted connection: events of a superseded
+    /// connection are told apart from the current one's.
+    links: AtomicU64,
 }
 
 /// A joined agent (or projector host), as the session sees it.
@@ -122,6 +146,7 @@ struct AgentLink {
     real_cameras: bool,
     tx: mpsc::UnboundedSender<CoordinatorMessage>,
     conn: quinn::Connection,
+    link: u64,
 }
 
 /// Who a connection is, once its first message is accepted.
@@ -130,6 +155,7 @@ struct Admitted {
     cameras: Vec<u32>,
     watcher: bool,
     real_cameras: bool,
+    link: u64,
     send: quinn::SendStream,
     recv: quinn::RecvStream,
 }
@@ -138,10 +164,12 @@ enum Event {
     Joined(AgentLink),
     Message {
         agent: String,
+        link: u64,
         msg: AgentMessage,
     },
     Columns {
         agent: String,
+        link: u64,
         header: ColumnHeader,
         payload: Payload,
         bytes: usize,
@@ -149,6 +177,7 @@ enum Event {
     },
     Lost {
         agent: String,
+        link: u64,
         reason: String,
     },
 }
@@ -274,7 +303,8 @@ pub async fn capture(
         views: cfg.views(),
         rig_toml,
         session_id: net::now_ns(),
-        joined: Mutex::new(HashSet::new()),
+        joined: Mutex::new(HashMap::new()),
+        links: AtomicU64::new(1),
         cfg,
     });
     let (ev_tx, ev_rx) = mpsc::unbounded_channel();
@@ -434,12 +464,17 @@ async fn join(conn: &quinn::Connection, shared: &Shared) -> Result<Admitted, Str
         }
         indices.push(i as u32);
     }
-    if !shared.joined.lock().unwrap().insert(join.agent.clone()) {
-        return reject(
-            &mut send,
-            format!("agent '{}' is already connected", join.agent),
-        )
-        .await;
+    let link = shared.links.fetch_add(1, Ordering::Relaxed);
+    let old = shared
+        .joined
+        .lock()
+        .unwrap()
+        .insert(join.agent.clone(), (link, conn.clone()));
+    if let Some((_, old)) = old {
+        // The same certificate again: a restarted agent whose old connection
+        // has not timed out yet. The new one wins.
+        info!(agent = %join.agent, "connected again: closing its previous connection");
+        old.close(5u32.into(), b"superseded by a new connection of this agent");
     }
     let welcome = CoordinatorMessage::Welcome(Welcome {
         protocol_version: PROTOCOL_VERSION,
@@ -449,7 +484,7 @@ async fn join(conn: &quinn::Connection, shared: &Shared) -> Result<Admitted, Str
         values: ValueFormat::F16,
     });
     if let Err(e) = net::write_message(&mut send, &welcome).await {
-        shared.joined.lock().unwrap().remove(&join.agent);
+        forget(shared, &join.agent, link);
         return Err(e.to_string());
     }
     Ok(Admitted {
@@ -457,6 +492,7 @@ async fn join(conn: &quinn::Connection, shared: &Shared) -> Result<Admitted, Str
         name: join.agent,
         cameras: indices,
         watcher: false,
+        link,
         send,
         recv,
     })
@@ -494,7 +530,16 @@ async fn watch(
     if let Err(e) = net::peer_is(conn, &name) {
         return reject(&mut send, format!("projector host '{name}': {e}")).await;
     }
-    if !shared.joined.lock().unwrap().insert(name.clone()) {
+    let link = shared.links.fetch_add(1, Ordering::Relaxed);
+    let taken = {
+        let mut joined = shared.joined.lock().unwrap();
+        let taken = joined.contains_key(&name);
+        if !taken {
+            joined.insert(name.clone(), (link, conn.clone()));
+        }
+        taken
+    };
+    if taken {
         return reject(&mut send, format!("'{name}' is already connected")).await;
     }
     let welcome = CoordinatorMessage::Welcome(Welcome {
@@ -505,7 +550,7 @@ async fn watch(
         values: ValueFormat::F16,
     });
     if let Err(e) = net::write_message(&mut send, &welcome).await {
-        shared.joined.lock().unwrap().remove(&name);
+        forget(shared, &name, link);
         return Err(e.to_string());
     }
     Ok(Admitted {
@@ -513,9 +558,18 @@ async fn watch(
         cameras: Vec::new(),
         watcher: true,
         real_cameras: false,
+        link,
         send,
         recv,
     })
+}
+
+/// Forgets a connection, unless a newer one of the same peer replaced it.
+fn forget(shared: &Shared, name: &str, link: u64) {
+    let mut joined = shared.joined.lock().unwrap();
+    if joined.get(name).is_some_and(|(l, _)| *l == link) {
+        joined.remove(name);
+    }
 }
 
 /// Tells a refused agent why, then fails the join with the same reason.
@@ -543,6 +597,7 @@ async fn serve(
         cameras,
         watcher,
         real_cameras,
+        link,
         mut send,
         mut recv,
     } = a;
@@ -562,12 +617,13 @@ async fn serve(
         real_cameras,
         tx: tx.clone(),
         conn: conn.clone(),
+        link,
     }));
     let columns = tokio::spawn(column_streams(
         conn.clone(),
         shared.clone(),
         events.clone(),
-        name.clone(),
+        (name.clone(), link),
         cameras,
     ));
     let reason = loop {
@@ -592,6 +648,7 @@ async fn serve(
             Ok(Some(msg)) => {
                 let _ = events.send(Event::Message {
                     agent: name.clone(),
+                    link,
                     msg,
                 });
             }
@@ -611,9 +668,10 @@ async fn serve(
     conn.close(2u32.into(), reason.as_bytes());
     columns.abort();
     writer.abort();
-    shared.joined.lock().unwrap().remove(&name);
+    forget(&shared, &name, link);
     let _ = events.send(Event::Lost {
         agent: name,
+        link,
         reason,
     });
 }
@@ -622,7 +680,7 @@ async fn column_streams(
     conn: quinn::Connection,
     shared: Arc<Shared>,
     events: mpsc::UnboundedSender<Event>,
-    name: String,
+    (name, link): (String, u64),
     cameras: Vec<u32>,
 ) {
     while let Ok(mut recv) = conn.accept_uni().await {
@@ -638,6 +696,7 @@ async fn column_streams(
                 Ok((header, payload, bytes, decode_s)) => {
                     let _ = events.send(Event::Columns {
                         agent: name,
+                        link,
                         header,
                         payload,
                         bytes,
@@ -762,6 +821,23 @@ struct InFlight {
     timing: usize,
 }
 
+/// A frame shown in the current level (or calibration): what a rejoining
+/// agent is shown again.
+#[derive(Clone)]
+struct Logged {
+    frame_id: u64,
+    kind: FrameKind,
+    pattern: Option<Pattern>,
+    exposures_us: Vec<u32>,
+}
+
+/// A lost agent the capture waits for.
+struct Away {
+    since: Instant,
+    reason: String,
+    during: String,
+}
+
 /// Columns of one camera and level being received.
 #[derive(Default)]
 struct Incoming {
@@ -810,6 +886,18 @@ struct Session {
     first_camera: usize,
     clean_frames: u64,
     camera_events: Vec<CameraEvent>,
+    /// Lost agents the capture is paused for.
+    away: BTreeMap<String, Away>,
+    /// Lost agents that connected again, admitted at the next safe point.
+    rejoined: Vec<AgentLink>,
+    rejoins: Vec<Rejoin>,
+    /// The current level's plan, and its frames shown so far.
+    plan: Option<LevelPlan>,
+    level_log: Vec<Logged>,
+    /// Agents the current level's end was sent to.
+    end_sent: HashSet<String>,
+    /// Showings of each frame so far (retakes and replays count up).
+    attempts: HashMap<u64, u32>,
 }
 
 impl Session {
@@ -841,6 +929,13 @@ impl Session {
             first_camera,
             clean_frames: 0,
             camera_events: Vec::new(),
+            away: BTreeMap::new(),
+            rejoined: Vec::new(),
+            rejoins: Vec::new(),
+            plan: None,
+            level_log: Vec::new(),
+            end_sent: HashSet::new(),
+            attempts: HashMap::new(),
         }
     }
 
@@ -923,6 +1018,7 @@ impl Session {
             ingest: self.ingest.clone(),
             agents: self.agents.keys().cloned().collect(),
             camera_events: std::mem::take(&mut self.camera_events),
+            rejoins: std::mem::take(&mut self.rejoins),
         })
     }
 
@@ -937,13 +1033,22 @@ impl Session {
                 Ok(Some(Event::Joined(a))) if a.watcher => {
                     self.watchers.insert(a.name.clone(), a);
                 }
+                // A newer connection replaces an older one.
                 Ok(Some(Event::Joined(a))) => {
                     self.agents.insert(a.name.clone(), a);
                 }
-                Ok(Some(Event::Lost { agent, reason })) => {
-                    warn!(%agent, "left before the capture started: {reason}");
-                    self.agents.remove(&agent);
-                    self.watchers.remove(&agent);
+                Ok(Some(Event::Lost {
+                    agent,
+                    link,
+                    reason,
+                })) => {
+                    if self.agents.get(&agent).is_some_and(|a| a.link == link)
+                        || self.watchers.get(&agent).is_some_and(|a| a.link == link)
+                    {
+                        warn!(%agent, "left before the capture started: {reason}");
+                        self.agents.remove(&agent);
+                        self.watchers.remove(&agent);
+                    }
                 }
                 Ok(Some(_)) => {}
                 Ok(None) => bail!("the server stopped"),
@@ -968,24 +1073,147 @@ impl Session {
         Ok(())
     }
 
+    /// Whether `link` is the current connection of agent `agent`.
+    fn is_current(&self, agent: &str, link: u64) -> bool {
+        self.agents.get(agent).is_some_and(|a| a.link == link)
+    }
+
+    /// Where the capture is, for reports.
+    fn during(&self) -> String {
+        match &self.plan {
+            Some(p) => format!("level {}", p.index),
+            None if self.store.manifest.progress.is_empty() => "calibration".into(),
+            None => "between levels".into(),
+        }
+    }
+
+    /// An agent's connection ended: the schedule pauses for it, and whatever
+    /// it sent of the current level is dropped (it is shown the level again).
+    fn depart(&mut self, agent: &str, reason: String) {
+        let Some(a) = self.agents.remove(agent) else {
+            return;
+        };
+        let wait = self.cfg().network.rejoin_timeout_s;
+        warn!(
+            %agent,
+            "lost during {}: {reason}; the schedule pauses for it (up to {wait} s)",
+            self.during()
+        );
+        self.level_done.remove(agent);
+        self.end_sent.remove(agent);
+        self.incoming
+            .retain(|(camera, _, _), _| !a.cameras.contains(camera));
+        self.away.insert(
+            agent.to_string(),
+            Away {
+                since: Instant::now(),
+                reason,
+                during: self.during(),
+            },
+        );
+    }
+
+    /// Admits the agents that came back: each gets its cameras' last stored
+    /// state and the current level's plan. Returns their names; the caller
+    /// shows them the level's frames again.
+    fn readmit(&mut self) -> Result<Vec<String>> {
+        let mut names = Vec::new();
+        for a in std::mem::take(&mut self.rejoined) {
+            let Some(away) = self.away.remove(&a.name) else {
+                continue;
+            };
+            self.restore_agent(&a)?;
+            if let Some(plan) = &self.plan {
+                let _ = a.tx.send(CoordinatorMessage::Level(plan.clone()));
+            }
+            let away_s = away.since.elapsed().as_secs_f64();
+            info!(
+                agent = %a.name,
+                away_s = format!("{away_s:.2}"),
+                replay = self.level_log.len(),
+                "rejoined: showing it the {} again",
+                away.during
+            );
+            self.rejoins.push(Rejoin {
+                agent: a.name.clone(),
+                reason: away.reason,
+                during: away.during,
+                away_s,
+                replayed: self.level_log.len(),
+            });
+            names.push(a.name.clone());
+            self.agents.insert(a.name.clone(), a);
+        }
+        Ok(names)
+    }
+
+    /// When the wait for the lost agents ends, and the error if it does.
+    fn rejoin_deadline(&self) -> Option<(Instant, String)> {
+        let wait = Duration::from_secs_f64(self.cfg().network.rejoin_timeout_s);
+        let (name, a) = self.away.iter().min_by_key(|(_, a)| a.since)?;
+        Some((
+            a.since + wait,
+            format!(
+                "agent '{name}' was lost during {} ({}) and did not rejoin within {:.0} s",
+                a.during,
+                a.reason,
+                wait.as_secs_f64()
+            ),
+        ))
+    }
+
     /// Handles an event that is not the one being waited for.
     fn background(&mut self, ev: Event) -> Result<Option<(String, AgentMessage)>> {
         match ev {
-            Event::Lost { agent, reason } if self.watchers.contains_key(&agent) => {
-                bail!("projector host '{agent}' was lost: {reason}")
+            Event::Lost {
+                agent,
+                link,
+                reason,
+            } => {
+                if self.watchers.get(&agent).is_some_and(|w| w.link == link) {
+                    bail!("projector host '{agent}' was lost: {reason}")
+                }
+                if let Some(i) = self
+                    .rejoined
+                    .iter()
+                    .position(|a| a.name == agent && a.link == link)
+                {
+                    warn!(%agent, "lost again before it was readmitted: {reason}");
+                    self.rejoined.remove(i);
+                } else if self.is_current(&agent, link) {
+                    self.depart(&agent, reason);
+                }
+                Ok(None)
             }
-            Event::Lost { agent, reason } => {
-                bail!("agent '{agent}' was lost: {reason}")
+            Event::Joined(a) if a.watcher => {
+                warn!(host = %a.name, "projector host joined during the capture: refused");
+                a.conn.close(4u32.into(), b"the capture is already running");
+                Ok(None)
             }
             Event::Joined(a) => {
-                warn!(agent = %a.name, "joined during the capture; rejoining is not supported yet");
-                a.conn.close(4u32.into(), b"the capture is already running");
+                if self.agents.contains_key(&a.name) {
+                    // Restarted before its old connection timed out.
+                    self.depart(&a.name.clone(), "it connected again".into());
+                }
+                if self.away.contains_key(&a.name) {
+                    self.rejoined.retain(|r| r.name != a.name);
+                    self.rejoined.push(a);
+                } else {
+                    a.conn.close(4u32.into(), b"not an agent of this capture");
+                }
+                Ok(None)
+            }
+            Event::Columns { agent, link, .. } | Event::Message { agent, link, .. }
+                if !self.is_current(&agent, link) =>
+            {
+                debug!(%agent, "dropping a message of a closed connection");
                 Ok(None)
             }
             Event::Columns {
                 agent,
                 header,
                 payload,
+                link: _,
                 bytes,
                 decode_s,
             } => {
@@ -1024,6 +1252,7 @@ impl Session {
             Event::Message {
                 agent,
                 msg: AgentMessage::Error { message },
+                ..
             } => bail!("agent '{agent}' failed: {message}"),
             Event::Message {
                 agent,
@@ -1033,6 +1262,7 @@ impl Session {
                         available,
                         detail,
                     },
+                ..
             } => {
                 if available {
                     info!(%agent, camera, "camera back: {detail}");
@@ -1048,7 +1278,7 @@ impl Session {
                 });
                 Ok(None)
             }
-            Event::Message { agent, msg } => Ok(Some((agent, msg))),
+            Event::Message { agent, msg, .. } => Ok(Some((agent, msg))),
         }
     }
 
@@ -1058,12 +1288,13 @@ impl Session {
         pattern: Option<Pattern>,
         exposures_us: &[u32],
         frame_id: Option<(u64, u32)>,
+        lead_shift: u32,
         to: &[String],
     ) -> InFlight {
         let timing = &self.shared.cfg.timing;
         let window_ns = timing.window_ns(exposures_us, self.slack_us, self.real_cameras);
         // A retake gets a longer lead: a late schedule is the usual cause of a miss.
-        let attempt_lead = timing.schedule_lead_us << frame_id.map_or(0, |f| f.1.min(6));
+        let attempt_lead = timing.schedule_lead_us << lead_shift.min(6);
         let lead = net::now_ns() + attempt_lead * 1000;
         let display_start_ns = lead.max(self.last_end_ns);
         self.last_end_ns = display_start_ns + window_ns;
@@ -1143,6 +1374,11 @@ impl Session {
     /// Shows `frames` in order, at most `pipeline_depth` ahead of the slowest
     /// agent, retaking a frame for an agent that missed its window. Returns
     /// per frame whether some camera saturated.
+    ///
+    /// While an agent is lost no new frame is scheduled (the others would
+    /// capture it for nothing); one that rejoins is shown every frame of the
+    /// current level again, for it alone, before the schedule goes on. With
+    /// no frames, this only waits for the lost agents and replays.
     async fn show(
         &mut self,
         frames: Vec<(FrameKind, Option<Pattern>, Vec<u32>)>,
@@ -1150,91 +1386,152 @@ impl Session {
     ) -> Result<Vec<bool>> {
         let depth = self.cfg().timing.pipeline_depth as usize;
         let max_retakes = self.cfg().timing.max_retakes;
-        let everyone: Vec<String> = self.agents.keys().cloned().collect();
         let mut flight: VecDeque<InFlight> = VecDeque::new();
+        let mut replay: VecDeque<(usize, String)> = VecDeque::new();
         let mut done = vec![false; frames.len()];
         let mut saturated = vec![false; frames.len()];
         let first_id = self.next_frame_id;
+        // This call's frame ids are first_id.., replays of them included.
+        let ours = |id: u64| {
+            id.checked_sub(first_id)
+                .map(|k| k as usize)
+                .filter(|&k| k < frames.len())
+        };
         let mut next = 0;
         let mut finished = 0;
         // A frame's deadline: generous, the level timeout.
         let patience = Duration::from_secs_f64(self.cfg().network.level_timeout_s);
-        while finished < frames.len() {
-            while next < frames.len() && flight.len() < depth {
-                let (kind, pattern, exposures) = frames[next].clone();
-                let f = self.schedule(kind, pattern, &exposures, None, &everyone);
-                self.stats.frames += exposures.len() as u64;
-                self.stats.patterns += new_patterns as u64;
-                flight.push_back(f);
-                next += 1;
+        loop {
+            for name in self.readmit()? {
+                replay.extend((0..self.level_log.len()).map(|i| (i, name.clone())));
             }
-            let ev = self
-                .next_event(Instant::now() + patience, "frame reports")
-                .await?;
-            let Some((agent, msg)) = self.background(ev)? else {
-                continue;
-            };
-            let AgentMessage::FrameDone(d) = msg else {
-                bail!("agent '{agent}' sent {msg:?} while frames were being shown");
-            };
-            // Several agents may retake one frame: each retake is its own showing.
-            let Some(pos) = flight.iter().position(|f| {
-                f.schedule.frame_id == d.frame_id
-                    && f.schedule.attempt == d.attempt
-                    && f.waiting.contains(&agent)
-            }) else {
-                bail!(
-                    "agent '{agent}' reported frame {} attempt {}, which is not being shown",
-                    d.frame_id,
-                    d.attempt
-                );
-            };
-            let timing = flight[pos].timing;
-            for e in &d.cameras {
-                self.frames[timing].exposures.push(ExposureTiming {
-                    agent: agent.clone(),
-                    camera: e.camera,
-                    start_ns: e.start_ns,
-                    end_ns: e.end_ns,
-                    device_timestamps_ns: e.device_timestamps_ns.clone(),
-                });
-            }
-            self.adapt_slack(d.missed);
-            if d.missed {
-                self.frames[timing].missed_by.push(agent.clone());
-                let n = self.retakes.entry((d.frame_id, agent.clone())).or_default();
-                *n += 1;
-                if *n > max_retakes {
-                    bail!(
-                        "agent '{agent}' missed the display window of frame {} {} times",
-                        d.frame_id,
-                        n
+            while flight.len() < depth {
+                if let Some((i, agent)) = replay.pop_front() {
+                    let l = self.level_log[i].clone();
+                    let attempt = self.next_attempt(l.frame_id);
+                    let f = self.schedule(
+                        l.kind,
+                        l.pattern,
+                        &l.exposures_us,
+                        Some((l.frame_id, attempt)),
+                        0,
+                        &[agent],
                     );
+                    self.stats.frames += l.exposures_us.len() as u64;
+                    flight.push_back(f);
+                } else if next < frames.len() && self.away.is_empty() && self.rejoined.is_empty() {
+                    let (kind, pattern, exposures) = frames[next].clone();
+                    let everyone: Vec<String> = self.agents.keys().cloned().collect();
+                    let f = self.schedule(kind, pattern.clone(), &exposures, None, 0, &everyone);
+                    self.level_log.push(Logged {
+                        frame_id: f.schedule.frame_id,
+                        kind,
+                        pattern,
+                        exposures_us: exposures.clone(),
+                    });
+                    self.stats.frames += exposures.len() as u64;
+                    self.stats.patterns += new_patterns as u64;
+                    flight.push_back(f);
+                    next += 1;
+                } else {
+                    break;
                 }
-                let attempt = *n;
-                warn!(%agent, frame = d.frame_id, attempt, "missed its display window: retaking");
-                flight[pos].waiting.remove(&agent);
-                let s = flight[pos].schedule.clone();
-                let retake = self.schedule(
-                    s.kind,
-                    s.pattern.clone(),
-                    &s.exposures_us,
-                    Some((s.frame_id, attempt)),
-                    std::slice::from_ref(&agent),
-                );
-                // The retake stands in for this agent's share of the frame.
-                flight.push_back(retake);
-            } else {
-                flight[pos].waiting.remove(&agent);
-                saturated[(d.frame_id - first_id) as usize] |=
-                    d.cameras.iter().any(|c| c.saturated);
             }
-            // A frame is complete once no agent owes a report for any attempt.
-            if flight[pos].waiting.is_empty() {
+            if finished == frames.len()
+                && flight.is_empty()
+                && replay.is_empty()
+                && self.away.is_empty()
+                && self.rejoined.is_empty()
+            {
+                break;
+            }
+            let ev = match self.rejoin_deadline() {
+                // Paused: the next event may be the lost agent coming back.
+                Some((deadline, error)) if flight.is_empty() => {
+                    match tokio::time::timeout_at(deadline.into(), self.events.recv()).await {
+                        Ok(Some(e)) => e,
+                        Ok(None) => bail!("the server stopped"),
+                        Err(_) => bail!("{error}"),
+                    }
+                }
+                _ => {
+                    self.next_event(Instant::now() + patience, "frame reports")
+                        .await?
+                }
+            };
+            if let Some((agent, msg)) = self.background(ev)? {
+                match msg {
+                    AgentMessage::FrameDone(d) => {
+                        let Some(pos) = flight.iter().position(|f| {
+                            f.schedule.frame_id == d.frame_id
+                                && f.schedule.attempt == d.attempt
+                                && f.waiting.contains(&agent)
+                        }) else {
+                            bail!(
+                                "agent '{agent}' reported frame {} attempt {}, which is not being shown",
+                                d.frame_id,
+                                d.attempt
+                            );
+                        };
+                        let timing = flight[pos].timing;
+                        for e in &d.cameras {
+                            self.frames[timing].exposures.push(ExposureTiming {
+                                agent: agent.clone(),
+                                camera: e.camera,
+                                start_ns: e.start_ns,
+                                end_ns: e.end_ns,
+                                device_timestamps_ns: e.device_timestamps_ns.clone(),
+                            });
+                        }
+                        self.adapt_slack(d.missed);
+                        flight[pos].waiting.remove(&agent);
+                        if d.missed {
+                            self.frames[timing].missed_by.push(agent.clone());
+                            let n = self.retakes.entry((d.frame_id, agent.clone())).or_default();
+                            *n += 1;
+                            let n = *n;
+                            if n > max_retakes {
+                                bail!(
+                                    "agent '{agent}' missed the display window of frame {} {} times",
+                                    d.frame_id,
+                                    n
+                                );
+                            }
+                            let attempt = self.next_attempt(d.frame_id);
+                            warn!(%agent, frame = d.frame_id, attempt, "missed its display window: retaking");
+                            let s = flight[pos].schedule.clone();
+                            let retake = self.schedule(
+                                s.kind,
+                                s.pattern.clone(),
+                                &s.exposures_us,
+                                Some((s.frame_id, attempt)),
+                                n,
+                                std::slice::from_ref(&agent),
+                            );
+                            // The retake stands in for this agent's share of the frame.
+                            flight.push_back(retake);
+                        } else if let Some(k) = ours(d.frame_id) {
+                            saturated[k] |= d.cameras.iter().any(|c| c.saturated);
+                        }
+                    }
+                    AgentMessage::LevelDone { level, cameras } => {
+                        // The others' results, while a rejoined agent catches up.
+                        self.note_level_done(agent, level, cameras)?;
+                    }
+                    other => {
+                        bail!("agent '{agent}' sent {other:?} while frames were being shown")
+                    }
+                }
+            }
+            // A lost agent owes nothing; a frame is complete once no agent
+            // owes a report for any of its showings.
+            for f in flight.iter_mut() {
+                f.waiting.retain(|a| self.agents.contains_key(a));
+            }
+            while let Some(pos) = flight.iter().position(|f| f.waiting.is_empty()) {
                 let id = flight.remove(pos).unwrap().schedule.frame_id;
-                if !flight.iter().any(|f| f.schedule.frame_id == id) {
-                    let k = (id - first_id) as usize;
-                    if !done[k] {
+                if let Some(k) = ours(id) {
+                    if !done[k] && !flight.iter().any(|f| f.schedule.frame_id == id) {
                         done[k] = true;
                         finished += 1;
                     }
@@ -1242,6 +1539,32 @@ impl Session {
             }
         }
         Ok(saturated)
+    }
+
+    /// The next showing's attempt number of frame `id`.
+    fn next_attempt(&mut self, id: u64) -> u32 {
+        let n = self.attempts.entry(id).or_default();
+        *n += 1;
+        *n
+    }
+
+    /// An agent's end-of-level report, checked against the cameras it drives.
+    fn note_level_done(
+        &mut self,
+        agent: String,
+        level: u32,
+        cameras: Vec<CameraLevel>,
+    ) -> Result<()> {
+        let own = &self.agents[&agent].cameras;
+        let mut got: Vec<u32> = cameras.iter().map(|c| c.camera).collect();
+        got.sort_unstable();
+        let mut want = own.clone();
+        want.sort_unstable();
+        if got != want {
+            bail!("agent '{agent}' reported cameras {got:?} for level {level}, it drives {want:?}");
+        }
+        self.level_done.insert(agent, (level, cameras));
+        Ok(())
     }
 
     /// Floodlit bracket (extended downwards until nothing saturates) and dark
@@ -1331,18 +1654,8 @@ impl Session {
             }
             history.push(summaries);
         }
-        for (name, a) in &self.agents {
-            for &c in &a.cameras {
-                let (_, state) = self
-                    .store
-                    .read_checkpoint(self.first_camera + c as usize, last.level)?;
-                debug!(agent = %name, camera = c, bytes = state.len(), "restoring");
-                let _ = a.tx.send(CoordinatorMessage::Restore {
-                    camera: c,
-                    level: last.level.unwrap_or(CALIBRATION_LEVEL),
-                    state,
-                });
-            }
+        for a in self.agents.values() {
+            self.restore_agent(a)?;
         }
         self.next_frame_id = last.next_frame_id;
         self.stats.patterns = last.patterns;
@@ -1351,6 +1664,26 @@ impl Session {
         self.stats.dark_noise_dn = self.store.manifest.capture.dark_noise_dn.clone();
         self.stats.noise_floor = self.store.manifest.capture.noise_floor.clone();
         Ok(history)
+    }
+
+    /// Sends an agent its cameras' state after the last stored level (none
+    /// before the calibration is stored: it starts afresh).
+    fn restore_agent(&self, a: &AgentLink) -> Result<()> {
+        let Some(last) = self.store.manifest.progress.last() else {
+            return Ok(());
+        };
+        for &c in &a.cameras {
+            let (_, state) = self
+                .store
+                .read_checkpoint(self.first_camera + c as usize, last.level)?;
+            debug!(agent = %a.name, camera = c, bytes = state.len(), "restoring");
+            let _ = a.tx.send(CoordinatorMessage::Restore {
+                camera: c,
+                level: last.level.unwrap_or(CALIBRATION_LEVEL),
+                state,
+            });
+        }
+        Ok(())
     }
 
     /// Plans and shows levels until the planner is done. `history` holds the
@@ -1378,6 +1711,7 @@ impl Session {
                 frames = plan.frames.len(),
                 "level planned"
             );
+            self.plan = Some(plan.clone());
             self.broadcast(CoordinatorMessage::Level(plan.clone()));
             let frames = (0..plan.frames.len())
                 .map(|i| {
@@ -1412,9 +1746,20 @@ impl Session {
     /// Ends a level on every agent, collects summaries and columns, stores
     /// them durably and acknowledges. Returns the cameras' reports by rig index.
     async fn end_level(&mut self, level: u32, grid: BlockGrid) -> Result<Vec<CameraLevel>> {
-        self.broadcast(CoordinatorMessage::EndLevel { level });
-        let deadline = Instant::now() + Duration::from_secs_f64(self.cfg().network.level_timeout_s);
+        self.to_projectors(CoordinatorMessage::EndLevel { level });
+        let timeout = Duration::from_secs_f64(self.cfg().network.level_timeout_s);
+        let mut deadline = Instant::now() + timeout;
         loop {
+            if !self.away.is_empty() || !self.rejoined.is_empty() {
+                // Wait for the lost agents and show them the level again.
+                self.show(Vec::new(), false).await?;
+                deadline = Instant::now() + timeout;
+            }
+            for (name, a) in &self.agents {
+                if self.end_sent.insert(name.clone()) {
+                    let _ = a.tx.send(CoordinatorMessage::EndLevel { level });
+                }
+            }
             let complete = self.agents.keys().all(|a| {
                 self.level_done.get(a).is_some_and(|(l, cams)| {
                     *l == level
@@ -1430,8 +1775,11 @@ impl Session {
                         })
                 })
             });
-            if complete {
+            if complete && self.away.is_empty() && self.rejoined.is_empty() {
                 break;
+            }
+            if !self.away.is_empty() {
+                continue;
             }
             let waiting: Vec<String> = self
                 .agents
@@ -1448,20 +1796,15 @@ impl Session {
             if let Some((agent, msg)) = self.background(ev)? {
                 match msg {
                     AgentMessage::LevelDone { level: l, cameras } if l == level => {
-                        let own = &self.agents[&agent].cameras;
-                        let mut got: Vec<u32> = cameras.iter().map(|c| c.camera).collect();
-                        got.sort_unstable();
-                        let mut want = own.clone();
-                        want.sort_unstable();
-                        if got != want {
-                            bail!("agent '{agent}' reported cameras {got:?} for level {level}, it drives {want:?}");
-                        }
-                        self.level_done.insert(agent, (l, cameras));
+                        self.note_level_done(agent, l, cameras)?;
                     }
                     other => bail!("agent '{agent}' sent {other:?} at the end of level {level}"),
                 }
             }
         }
+        self.end_sent.clear();
+        self.level_log.clear();
+        self.plan = None;
         // Store every camera's level, then acknowledge it.
         let mut reports: Vec<(String, CameraLevel)> = self
             .level_done

@@ -286,8 +286,11 @@ fn malformed_truncated_and_oversized_messages_close_only_their_connection() {
 }
 
 #[test]
-fn a_vanished_agent_stops_the_capture_naming_it_and_the_store_stays_readable() {
+fn a_vanished_agent_that_does_not_rejoin_stops_the_capture_naming_it_and_the_store_stays_readable()
+{
     let mut cfg = real_time_rig(2);
+    // The capture pauses for a lost agent this long, then stops.
+    cfg.network.rejoin_timeout_s = 3.0;
     // Longer exposures: the capture lasts long enough to kill an agent mid-way.
     cfg.capture.bracket.exposures_us = vec![1000, 4000, 16000];
     cfg.sensor.sensitivity /= 5.0;
@@ -318,8 +321,14 @@ fn a_vanished_agent_stops_the_capture_naming_it_and_the_store_stays_readable() {
     println!("agent-1 killed: the coordinator stopped after {detected:?}");
     assert!(!s.success());
     let log = rig.log("coordinator");
-    assert!(log.contains("agent 'agent-1' was lost"), "{log}");
-    assert!(detected < Duration::from_secs(8), "{detected:?}");
+    assert!(
+        log.contains("agent 'agent-1' was lost during level")
+            && log.contains("did not rejoin within 3 s"),
+        "{log}"
+    );
+    // The idle timeout (2 s), then the rejoin deadline (3 s).
+    assert!(detected >= Duration::from_secs(3), "{detected:?}");
+    assert!(detected < Duration::from_secs(11), "{detected:?}");
     // The other agent is told and stops; what was acknowledged reads back.
     let s = wait(&mut a0, Duration::from_secs(10)).expect("agent-0 hangs");
     assert!(!s.success());
@@ -499,4 +508,74 @@ fn a_capture_from_a_new_pose_is_appended_to_the_store() {
     let e = evaluate(&scene, &only_new, Reconstruction::Bicubic, 4, 9);
     println!("appended camera: relight {:.4}", e.relight_rel_rmse);
     assert!(e.relight_rel_rmse < 0.05, "{e:?}");
+}
+
+/// Waits until every stored camera has `levels` levels (calibration included),
+/// then a little more, so that the next level is part-way shown.
+fn wait_for_levels(
+    rig: &Rig,
+    coordinator: &mut std::process::Child,
+    levels: usize,
+    extra: Duration,
+) {
+    let t = Instant::now();
+    loop {
+        assert!(
+            t.elapsed() < Duration::from_secs(60),
+            "{}",
+            rig.log("coordinator")
+        );
+        assert!(
+            coordinator.try_wait().unwrap().is_none(),
+            "{}",
+            rig.log("coordinator")
+        );
+        if let Ok(s) = Store::open(&rig.store()) {
+            if s.manifest.cameras.iter().all(|c| c.levels.len() >= levels) {
+                break;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    std::thread::sleep(extra);
+}
+
+#[test]
+fn an_agent_killed_mid_level_and_restarted_rejoins_and_the_t_is_the_undisturbed_one() {
+    let mut cfg = real_time_rig(2);
+    cfg.capture.bracket.exposures_us = vec![200, 800, 3200, 12800];
+    cfg.sensor.sensitivity /= 4.0;
+    let rig = Rig::new("rejoin", cfg);
+    let mut coordinator = rig.start_coordinator();
+    let mut a0 = rig.start_agent("agent-0");
+    let mut a1 = rig.start_agent("agent-1");
+    // Twice: once restarted at once (its old connection not yet timed out),
+    // once after the coordinator noticed the loss.
+    for (levels, pause) in [(2, Duration::ZERO), (4, Duration::from_secs(3))] {
+        wait_for_levels(&rig, &mut coordinator, levels, Duration::from_millis(60));
+        a1.kill().unwrap();
+        a1.wait().unwrap();
+        std::thread::sleep(pause);
+        a1 = rig.start_agent("agent-1");
+    }
+    let s = wait(&mut coordinator, Duration::from_secs(120));
+    let log = rig.log("coordinator");
+    assert!(s.is_some_and(|s| s.success()), "{log}");
+    for a in [&mut a0, &mut a1] {
+        assert!(wait(a, Duration::from_secs(10)).is_some_and(|s| s.success()));
+    }
+    let rejoins: Vec<&str> = log
+        .lines()
+        .filter(|l| l.contains("rejoined after"))
+        .collect();
+    println!("{}", rejoins.join("\n"));
+    assert_eq!(rejoins.len(), 2, "{log}");
+    assert!(rejoins
+        .iter()
+        .all(|l| l.starts_with("agent agent-1 was lost during level")));
+    let store = Store::open(&rig.store()).unwrap();
+    assert!(store.manifest.complete);
+    let t = store.read_transport().unwrap();
+    let scene = Arc::new(SimScene::build(rig.cfg.scene_params()).unwrap());
+    assert_same_transport(&t, &in_process(&rig.cfg, &scene));
 }
