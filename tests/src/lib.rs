@@ -4,9 +4,17 @@
 //! The tests start the real `coordinator` and `node-agent` binaries, which
 //! `cargo test --workspace` builds before running any test.
 
+pub mod netns;
+
+use common::capture::{capture_in_process, CaptureSettings};
 use common::config::{AgentConfig, RigConfig};
+use common::sim::{SceneKind, SimCamera, SimScene};
+use common::store::Store;
+use common::transport::Transport;
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 /// A binary of this workspace, from the same profile as the running test.
@@ -128,6 +136,7 @@ pub struct Showing {
 }
 
 pub struct UsedExposure {
+    pub agent: String,
     pub start_ns: u64,
     pub end_ns: u64,
     /// How many device timestamps came with it.
@@ -161,6 +170,7 @@ pub fn read_timing(path: &Path) -> Vec<Showing> {
                     .iter()
                     .filter(|x| !missed.contains(&x["agent"]))
                     .map(|x| UsedExposure {
+                        agent: x["agent"].as_str().unwrap().to_string(),
                         start_ns: u(&x["start_ns"]),
                         end_ns: u(&x["end_ns"]),
                         device_timestamps: x["device_timestamps_ns"].as_array().unwrap().len(),
@@ -177,12 +187,23 @@ pub struct Rig {
     pub cfg: RigConfig,
     pub config_path: PathBuf,
     pub pki: PathBuf,
+    /// The address agents dial.
     pub addr: String,
+    /// The network namespace each process runs in ("coordinator", agent
+    /// names), when the test gives them hosts of their own.
+    pub netns: HashMap<String, String>,
+    /// Per agent, another address to dial (a relay in front of the coordinator).
+    pub dial: HashMap<String, String>,
 }
 
 impl Rig {
     /// A simulated rig from `cfg`, one agent per camera unless `cfg` lists agents.
-    pub fn new(name: &str, mut cfg: RigConfig) -> Rig {
+    pub fn new(name: &str, cfg: RigConfig) -> Rig {
+        Rig::new_at(name, cfg, &format!("127.0.0.1:{}", free_port()))
+    }
+
+    /// A rig whose coordinator listens on `listen`.
+    pub fn new_at(name: &str, mut cfg: RigConfig, listen: &str) -> Rig {
         let dir = TempDir::new(name);
         let pki = dir.path().join("pki");
         run_ok(
@@ -196,7 +217,7 @@ impl Rig {
         for a in &cfg.agents {
             issue_cert(&pki, &a.name);
         }
-        let addr = format!("127.0.0.1:{}", free_port());
+        let addr = listen.to_string();
         cfg.network.listen = addr.clone();
         cfg.network.pki = pki.clone();
         let config_path = dir.path().join("rig.toml");
@@ -207,6 +228,20 @@ impl Rig {
             config_path,
             pki,
             addr,
+            netns: HashMap::new(),
+            dial: HashMap::new(),
+        }
+    }
+
+    /// `program`, in the namespace of process `who` if it has one.
+    fn command(&self, who: &str, program: &Path) -> Command {
+        match self.netns.get(who) {
+            Some(ns) => {
+                let mut c = Command::new("ip");
+                c.args(["netns", "exec", ns]).arg(program);
+                c
+            }
+            None => Command::new(program),
         }
     }
 
@@ -233,7 +268,7 @@ impl Rig {
             .append(true)
             .open(self.dir.path().join("coordinator.log"))
             .unwrap();
-        let mut cmd = Command::new(bin("coordinator"));
+        let mut cmd = self.command("coordinator", &bin("coordinator"));
         cmd.arg("capture");
         if resume {
             cmd.arg("--resume").arg(self.store());
@@ -262,7 +297,7 @@ impl Rig {
             .unwrap_or_else(|| vec![self.cfg.cameras[0].name.clone()]);
         let a = AgentConfig {
             name: name.into(),
-            coordinator: self.addr.clone(),
+            coordinator: self.dial.get(name).unwrap_or(&self.addr).clone(),
             server_name: common::net::COORDINATOR_NAME.into(),
             ca: ca.to_path_buf(),
             cert: cert.to_path_buf(),
@@ -296,7 +331,7 @@ impl Rig {
 
     fn spawn_agent_with(&self, name: &str, config: &Path, once: bool) -> Child {
         let log = std::fs::File::create(self.dir.path().join(format!("{name}.log"))).unwrap();
-        let mut cmd = Command::new(bin("node-agent"));
+        let mut cmd = self.command(name, &bin("node-agent"));
         cmd.arg("run");
         if once {
             cmd.arg("--once");
@@ -335,4 +370,69 @@ pub fn small_rig(cameras: usize, proj: (u32, u32), cam: (u32, u32)) -> RigConfig
     cfg.projector.height = proj.1;
     cfg.set_cameras(cameras, cam.0, cam.1);
     cfg
+}
+
+/// A rig whose simulated cameras take their exposure time for real: a short
+/// bracket with a sensor 20x as sensitive sees what the demo bracket sees.
+pub fn real_time_rig(cameras: usize) -> RigConfig {
+    let mut cfg = small_rig(cameras, (64, 48), (48, 36));
+    cfg.scene.kind = SceneKind::Plane;
+    cfg.capture.bracket.exposures_us = vec![50, 200, 800, 3200];
+    cfg.sensor.sensitivity *= 20.0;
+    cfg.timing.simulate_exposure_time = true;
+    cfg.timing.readout_us = 100;
+    cfg
+}
+
+pub fn in_process(cfg: &RigConfig, scene: &Arc<SimScene>) -> Transport {
+    let mut cams: Vec<SimCamera> = (0..cfg.views().len())
+        .map(|i| SimCamera::for_rig(scene.clone(), i, i, cfg.sensor.clone(), cfg.scene.seed))
+        .collect();
+    let settings: &CaptureSettings = &cfg.capture;
+    capture_in_process(&mut cams, settings, &mut |_| {}).transport
+}
+
+/// The same entries at every level of every camera, values equal up to the f16
+/// encoding of the columns.
+pub fn assert_same_transport(t: &Transport, reference: &Transport) {
+    assert_eq!(t.cameras.len(), reference.cameras.len());
+    for (c, (a, b)) in t.cameras.iter().zip(&reference.cameras).enumerate() {
+        assert_eq!(a.levels.len(), b.levels.len(), "camera {c}");
+        for (la, lb) in a.levels.iter().zip(&b.levels) {
+            assert_eq!(la.grid, lb.grid);
+            assert_eq!(la.blocks, lb.blocks, "camera {c} {:?}", la.grid);
+            assert_eq!(la.pixels, lb.pixels, "camera {c} {:?}", la.grid);
+            for (va, vb) in la.values.iter().zip(&lb.values) {
+                for k in 0..3 {
+                    let tol = 1e-3 * vb[k].abs() + 1e-9;
+                    assert!((va[k] - vb[k]).abs() <= tol, "{va:?} vs {vb:?}");
+                }
+            }
+        }
+    }
+}
+
+/// Waits until every stored camera has `levels` levels (calibration included),
+/// then a little more, so that the next level is part-way shown.
+pub fn wait_for_levels(rig: &Rig, coordinator: &mut Child, levels: usize, extra: Duration) {
+    let t = Instant::now();
+    loop {
+        assert!(
+            t.elapsed() < Duration::from_secs(60),
+            "{}",
+            rig.log("coordinator")
+        );
+        assert!(
+            coordinator.try_wait().unwrap().is_none(),
+            "{}",
+            rig.log("coordinator")
+        );
+        if let Ok(s) = Store::open(&rig.store()) {
+            if s.manifest.cameras.iter().all(|c| c.levels.len() >= levels) {
+                break;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    std::thread::sleep(extra);
 }

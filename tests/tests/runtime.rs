@@ -2,58 +2,24 @@
 //! processes on loopback, certificates from `coordinator rig`, T read back from
 //! the store and held against the simulated scene's ground truth.
 
-use common::capture::{capture_in_process, evaluate, CaptureSettings};
-use common::config::RigConfig;
+use common::capture::evaluate;
+use common::geometry::BlockGrid;
 use common::net::{self, Liveness, RigPki};
 use common::relight::Reconstruction;
-use common::sim::{SceneKind, SimCamera, SimScene};
+use common::sim::{SceneKind, SimScene};
 use common::store::Store;
 use common::transport::Transport;
-use common::wire::{self, AgentMessage, CameraInfo, CoordinatorMessage, Join, PROTOCOL_VERSION};
-use e2e::{bin, run_ok, small_rig, wait, Rig};
+use common::wire::{
+    self, AgentMessage, CameraInfo, ColumnContent, ColumnHeader, CoordinatorMessage, Join,
+    PROTOCOL_VERSION,
+};
+use e2e::{
+    assert_same_transport, bin, in_process, real_time_rig, run_ok, small_rig, wait,
+    wait_for_levels, Rig,
+};
 use std::process::Command;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
-
-/// A rig whose simulated cameras take their exposure time for real: a short
-/// bracket with a sensor 20x as sensitive sees what the demo bracket sees.
-fn real_time_rig(cameras: usize) -> RigConfig {
-    let mut cfg = small_rig(cameras, (64, 48), (48, 36));
-    cfg.scene.kind = SceneKind::Plane;
-    cfg.capture.bracket.exposures_us = vec![50, 200, 800, 3200];
-    cfg.sensor.sensitivity *= 20.0;
-    cfg.timing.simulate_exposure_time = true;
-    cfg.timing.readout_us = 100;
-    cfg
-}
-
-fn in_process(cfg: &RigConfig, scene: &Arc<SimScene>) -> Transport {
-    let mut cams: Vec<SimCamera> = (0..cfg.views().len())
-        .map(|i| SimCamera::for_rig(scene.clone(), i, i, cfg.sensor.clone(), cfg.scene.seed))
-        .collect();
-    let settings: &CaptureSettings = &cfg.capture;
-    capture_in_process(&mut cams, settings, &mut |_| {}).transport
-}
-
-/// The same entries at every level of every camera, values equal up to the f16
-/// encoding of the columns.
-fn assert_same_transport(t: &Transport, reference: &Transport) {
-    assert_eq!(t.cameras.len(), reference.cameras.len());
-    for (c, (a, b)) in t.cameras.iter().zip(&reference.cameras).enumerate() {
-        assert_eq!(a.levels.len(), b.levels.len(), "camera {c}");
-        for (la, lb) in a.levels.iter().zip(&b.levels) {
-            assert_eq!(la.grid, lb.grid);
-            assert_eq!(la.blocks, lb.blocks, "camera {c} {:?}", la.grid);
-            assert_eq!(la.pixels, lb.pixels, "camera {c} {:?}", la.grid);
-            for (va, vb) in la.values.iter().zip(&lb.values) {
-                for k in 0..3 {
-                    let tol = 1e-3 * vb[k].abs() + 1e-9;
-                    assert!((va[k] - vb[k]).abs() <= tol, "{va:?} vs {vb:?}");
-                }
-            }
-        }
-    }
-}
 
 #[test]
 fn four_agents_capture_the_truth_and_match_the_in_process_capture() {
@@ -192,57 +158,116 @@ fn agents_from_another_ca_or_not_listed_are_refused_and_the_listed_one_captures(
     assert!(Store::open(&rig.store()).unwrap().manifest.complete);
 }
 
-/// Connects with agent-1's certificate, optionally joins, sends `bytes` on the
-/// control stream and returns the reason the coordinator closed the connection.
-async fn send_bad(rig: &Rig, join_first: bool, bytes: Vec<u8>, finish: bool) -> String {
-    let p = RigPki::new(&rig.pki);
-    let client = net::client_config(
-        &p.ca_cert(),
-        &p.agent_cert("agent-1"),
-        &p.agent_key("agent-1"),
-        Liveness::default(),
-    )
-    .unwrap();
-    let mut ep = quinn::Endpoint::client("127.0.0.1:0".parse().unwrap()).unwrap();
-    ep.set_default_client_config(client);
-    let conn = ep
-        .connect(rig.addr.parse().unwrap(), net::COORDINATOR_NAME)
-        .unwrap()
-        .await
+/// A hand-driven agent-1: connected with its certificate, not joined yet.
+struct RawAgent {
+    ep: quinn::Endpoint,
+    conn: quinn::Connection,
+    send: quinn::SendStream,
+    recv: quinn::RecvStream,
+}
+
+impl RawAgent {
+    async fn connect(rig: &Rig) -> RawAgent {
+        let p = RigPki::new(&rig.pki);
+        let client = net::client_config(
+            &p.ca_cert(),
+            &p.agent_cert("agent-1"),
+            &p.agent_key("agent-1"),
+            Liveness::default(),
+        )
         .unwrap();
-    let (mut send, mut recv) = conn.open_bi().await.unwrap();
-    if join_first {
-        let c = &rig.cfg.cameras[1];
+        let mut ep = quinn::Endpoint::client("127.0.0.1:0".parse().unwrap()).unwrap();
+        ep.set_default_client_config(client);
+        let conn = ep
+            .connect(rig.addr.parse().unwrap(), net::COORDINATOR_NAME)
+            .unwrap()
+            .await
+            .unwrap();
+        let (send, recv) = conn.open_bi().await.unwrap();
+        RawAgent {
+            ep,
+            conn,
+            send,
+            recv,
+        }
+    }
+
+    /// Joins declaring `cameras` (name, width, height); the coordinator's answer.
+    async fn join(&mut self, cameras: &[(&str, u32, u32)]) -> CoordinatorMessage {
         let join = AgentMessage::Join(Join {
             protocol_version: PROTOCOL_VERSION,
             agent: "agent-1".into(),
             software: "test".into(),
-            cameras: vec![CameraInfo {
-                name: c.name.clone(),
-                width: c.width,
-                height: c.height,
-                driver: "sim".into(),
-            }],
+            cameras: cameras
+                .iter()
+                .map(|&(name, width, height)| CameraInfo {
+                    name: name.into(),
+                    width,
+                    height,
+                    driver: "sim".into(),
+                })
+                .collect(),
         });
-        net::write_message(&mut send, &join).await.unwrap();
-        let w: Option<CoordinatorMessage> =
-            net::read_message(&mut recv, "welcome", wire::MAX_CONTROL_MESSAGE)
-                .await
-                .unwrap();
-        assert!(matches!(w, Some(CoordinatorMessage::Welcome(_))), "{w:?}");
-    }
-    send.write_all(&bytes).await.unwrap();
-    if finish {
-        send.finish().unwrap();
-    }
-    let reason = match tokio::time::timeout(Duration::from_secs(10), conn.closed()).await {
-        Ok(quinn::ConnectionError::ApplicationClosed(a)) => {
-            String::from_utf8_lossy(&a.reason).into_owned()
+        net::write_message(&mut self.send, &join).await.unwrap();
+        match net::read_message(&mut self.recv, "welcome", wire::MAX_CONTROL_MESSAGE).await {
+            Ok(Some(m)) => m,
+            // Refused, and the close overtook the reject message.
+            _ => CoordinatorMessage::Reject {
+                reason: match self.conn.close_reason() {
+                    Some(quinn::ConnectionError::ApplicationClosed(a)) => {
+                        String::from_utf8_lossy(&a.reason).into_owned()
+                    }
+                    other => format!("{other:?}"),
+                },
+            },
         }
-        other => format!("{other:?}"),
-    };
-    ep.close(0u32.into(), b"");
-    reason
+    }
+
+    /// Joins with agent-1's own camera; returns the session id.
+    async fn join_as_configured(&mut self, rig: &Rig) -> u64 {
+        let c = &rig.cfg.cameras[1];
+        match self.join(&[(&c.name, c.width, c.height)]).await {
+            CoordinatorMessage::Welcome(w) => w.session_id,
+            other => panic!("{other:?}"),
+        }
+    }
+
+    /// The reason the coordinator closed the connection.
+    async fn closed(self) -> String {
+        let reason = match tokio::time::timeout(Duration::from_secs(10), self.conn.closed()).await {
+            Ok(quinn::ConnectionError::ApplicationClosed(a)) => {
+                String::from_utf8_lossy(&a.reason).into_owned()
+            }
+            other => format!("{other:?}"),
+        };
+        self.ep.close(0u32.into(), b"");
+        reason
+    }
+}
+
+/// Connects as agent-1, optionally joins, sends `bytes` on the control stream
+/// and returns the reason the coordinator closed the connection.
+async fn send_bad(rig: &Rig, join_first: bool, bytes: Vec<u8>, finish: bool) -> String {
+    let mut a = RawAgent::connect(rig).await;
+    if join_first {
+        a.join_as_configured(rig).await;
+    }
+    a.send.write_all(&bytes).await.unwrap();
+    if finish {
+        a.send.finish().unwrap();
+    }
+    a.closed().await
+}
+
+/// Joins as agent-1 and sends a column stream with `header` (and a small blob).
+async fn send_columns(rig: &Rig, header: impl FnOnce(u64) -> ColumnHeader) -> String {
+    let mut a = RawAgent::connect(rig).await;
+    let session = a.join_as_configured(rig).await;
+    let mut s = a.conn.open_uni().await.unwrap();
+    net::write_message(&mut s, &header(session)).await.unwrap();
+    let _ = net::write_blob(&mut s, &[0u8; 16]).await;
+    let _ = s.finish();
+    a.closed().await
 }
 
 #[test]
@@ -271,6 +296,42 @@ fn malformed_truncated_and_oversized_messages_close_only_their_connection() {
     );
     let r = rt.block_on(send_bad(&rig, true, vec![3, 0, 0, 0, 0x7f, 0, 0], false));
     assert!(r.contains("malformed control message"), "{r}");
+
+    // Columns for another agent's camera, or for one that does not exist.
+    let columns = |camera, level| {
+        move |session_id| ColumnHeader {
+            session_id,
+            camera,
+            level,
+            content: ColumnContent::Entries {
+                grid: BlockGrid::Quad { level: 0 },
+            },
+            part: 0,
+            parts: 1,
+            entries: 1,
+        }
+    };
+    let r = rt.block_on(send_columns(&rig, columns(0, 0)));
+    assert!(
+        r.contains("sent columns for camera 0, which it did not declare (it drives [1])"),
+        "{r}"
+    );
+    let r = rt.block_on(send_columns(&rig, columns(u32::MAX, 0)));
+    assert!(r.contains("did not declare"), "{r}");
+    // A path in a camera name: refused at the join, nothing written for it.
+    let r = rt.block_on(async {
+        let mut a = RawAgent::connect(&rig).await;
+        let answer = a.join(&[("../../../escaped", 24, 18)]).await;
+        a.ep.close(0u32.into(), b"");
+        answer
+    });
+    assert!(
+        matches!(&r, CoordinatorMessage::Reject { reason } if reason.contains("declares cameras [\"../../../escaped\"]")),
+        "{r:?}"
+    );
+    let outside = rig.dir.path().parent().unwrap().join("escaped");
+    assert!(!outside.exists());
+
     // The coordinator still serves: the real agents join and capture.
     let mut agents = [rig.start_agent("agent-0"), rig.start_agent("agent-1")];
     let s = wait(&mut coordinator, Duration::from_secs(60));
@@ -508,36 +569,6 @@ fn a_capture_from_a_new_pose_is_appended_to_the_store() {
     let e = evaluate(&scene, &only_new, Reconstruction::Bicubic, 4, 9);
     println!("appended camera: relight {:.4}", e.relight_rel_rmse);
     assert!(e.relight_rel_rmse < 0.05, "{e:?}");
-}
-
-/// Waits until every stored camera has `levels` levels (calibration included),
-/// then a little more, so that the next level is part-way shown.
-fn wait_for_levels(
-    rig: &Rig,
-    coordinator: &mut std::process::Child,
-    levels: usize,
-    extra: Duration,
-) {
-    let t = Instant::now();
-    loop {
-        assert!(
-            t.elapsed() < Duration::from_secs(60),
-            "{}",
-            rig.log("coordinator")
-        );
-        assert!(
-            coordinator.try_wait().unwrap().is_none(),
-            "{}",
-            rig.log("coordinator")
-        );
-        if let Ok(s) = Store::open(&rig.store()) {
-            if s.manifest.cameras.iter().all(|c| c.levels.len() >= levels) {
-                break;
-            }
-        }
-        std::thread::sleep(Duration::from_millis(5));
-    }
-    std::thread::sleep(extra);
 }
 
 #[test]
