@@ -265,6 +265,9 @@ fn transport(l: Liveness) -> Arc<quinn::TransportConfig> {
     t.stream_receive_window((16u32 << 20).into());
     t.receive_window((64u32 << 20).into());
     t.send_window(64 << 20);
+    // BBR paces by measured bandwidth and round trip instead of halving on
+    // every loss: camera networks drop packets that are not congestion.
+    t.congestion_controller_factory(Arc::new(quinn::congestion::BbrConfig::default()));
     Arc::new(t)
 }
 
