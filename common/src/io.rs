@@ -191,7 +191,7 @@ fn srgb_encode(x: f32) -> f32 {
     }
 }
 
-fn srgb_decode(c: f32) -> f32 {
+pub fn srgb_decode(c: f32) -> f32 {
     if c <= 0.040_45 {
         c / 12.92
     } else {

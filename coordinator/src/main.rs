@@ -7,6 +7,7 @@ mod demo;
 mod projector;
 mod relight_cmd;
 mod rig;
+mod serve;
 mod session;
 
 use clap::{Parser, Subcommand};
@@ -61,6 +62,15 @@ enum Command {
     ///   coordinator relight out/demo/store --light-field configs/light-beam-sweep.toml --out beam.png
     ///   coordinator relight out/demo/store --primal 0 --pattern stripes.png --out relit.png
     Relight(relight_cmd::RelightArgs),
+    /// Serve a local web page for interactive relighting of a store: the dual
+    /// image under a beam, point light, floodlight or matte in any camera (the
+    /// virtual projectors), each camera's primal view under a projector spot or
+    /// matte, exposure and tone mapping. Open the printed address in a browser.
+    ///
+    /// Examples:
+    ///   coordinator serve out/demo/store
+    ///   coordinator serve captures/scene1 --listen 127.0.0.1:9000
+    Serve(serve::ServeArgs),
     /// Export one camera's full-resolution T for scipy (load_npz).
     ///
     /// Example:
@@ -117,6 +127,7 @@ fn main() {
         Command::Rig(cmd) => rig::run(cmd),
         Command::Relight(a) => relight_cmd::relight(a),
         Command::Export(a) => relight_cmd::export(a),
+        Command::Serve(a) => serve::serve(a),
         Command::Capture {
             config,
             store,
