@@ -4,6 +4,7 @@
 
 mod bench;
 mod demo;
+mod progress;
 mod projector;
 mod relight_cmd;
 mod rig;
@@ -111,6 +112,22 @@ enum Command {
         #[arg(long)]
         timing: Option<PathBuf>,
     },
+    /// Continue an interrupted capture from its last complete level (the same
+    /// as `capture --resume STORE`). Agents reconnect by themselves.
+    ///
+    /// Examples:
+    ///   coordinator resume captures/scene1
+    ///   coordinator resume captures/scene1 --config rig.toml   # e.g. new agent addresses
+    Resume {
+        /// The store of the interrupted capture.
+        store: PathBuf,
+        /// The rig config; the store's own by default.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Where to write the per-frame timing (JSON).
+        #[arg(long)]
+        timing: Option<PathBuf>,
+    },
 }
 
 fn main() {
@@ -144,6 +161,16 @@ fn main() {
             };
             rig::capture(config.as_deref(), &dir, mode, timing.as_deref())
         }
+        Command::Resume {
+            store,
+            config,
+            timing,
+        } => rig::capture(
+            config.as_deref(),
+            &store,
+            session::StoreMode::Resume,
+            timing.as_deref(),
+        ),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

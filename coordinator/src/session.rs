@@ -898,6 +898,9 @@ struct Session {
     end_sent: HashSet<String>,
     /// Showings of each frame so far (retakes and replays count up).
     attempts: HashMap<u64, u32>,
+    progress: crate::progress::Progress,
+    /// T entries in the store so far.
+    entries_stored: u64,
 }
 
 impl Session {
@@ -936,6 +939,8 @@ impl Session {
             level_log: Vec::new(),
             end_sent: HashSet::new(),
             attempts: HashMap::new(),
+            progress: Default::default(),
+            entries_stored: 0,
         }
     }
 
@@ -1534,11 +1539,36 @@ impl Session {
                     if !done[k] && !flight.iter().any(|f| f.schedule.frame_id == id) {
                         done[k] = true;
                         finished += 1;
+                        let health = self.health();
+                        self.progress.frame_done(self.entries_stored, &health);
                     }
                 }
             }
         }
         Ok(saturated)
+    }
+
+    /// Each agent's state, for the progress line.
+    fn health(&self) -> String {
+        let mut parts: Vec<String> = self
+            .agents
+            .keys()
+            .map(|a| {
+                let missed = self.retakes.iter().filter(|((_, n), _)| n == a).count();
+                if missed > 0 {
+                    format!("{a} ok ({missed} retaken)")
+                } else {
+                    format!("{a} ok")
+                }
+            })
+            .collect();
+        for (a, away) in &self.away {
+            parts.push(format!(
+                "{a} LOST {:.0} s",
+                away.since.elapsed().as_secs_f64()
+            ));
+        }
+        parts.join(", ")
     }
 
     /// The next showing's attempt number of frame `id`.
@@ -1570,6 +1600,7 @@ impl Session {
     /// Floodlit bracket (extended downwards until nothing saturates) and dark
     /// brackets, then every camera's calibration.
     async fn calibrate(&mut self) -> Result<Vec<LevelSummary>> {
+        self.progress.begin("calibration".into(), 0, 1);
         let bracket = self.cfg().capture.bracket.exposures_us.clone();
         let mut exposures = bracket.clone();
         let mut flood = exposures.clone();
@@ -1604,6 +1635,7 @@ impl Session {
         let level = self
             .end_level(CALIBRATION_LEVEL, BlockGrid::Quad { level: 0 })
             .await?;
+        self.progress.finish_line();
         let mut summaries = Vec::new();
         for c in level {
             let cal = c
@@ -1657,6 +1689,14 @@ impl Session {
         for a in self.agents.values() {
             self.restore_agent(a)?;
         }
+        self.entries_stored = self
+            .store
+            .manifest
+            .cameras
+            .iter()
+            .flat_map(|c| &c.levels)
+            .map(|l| l.nnz)
+            .sum();
         self.next_frame_id = last.next_frame_id;
         self.stats.patterns = last.patterns;
         self.stats.frames = last.frames;
@@ -1712,6 +1752,16 @@ impl Session {
                 "level planned"
             );
             self.plan = Some(plan.clone());
+            let lit = plan
+                .frames
+                .iter()
+                .map(|f| match f {
+                    Pattern::Blocks { ids, .. } => ids.len(),
+                    _ => 0,
+                })
+                .sum();
+            self.progress
+                .begin(format!("level {}", plan.index), plan.frames.len(), lit);
             self.broadcast(CoordinatorMessage::Level(plan.clone()));
             let frames = (0..plan.frames.len())
                 .map(|i| {
@@ -1728,6 +1778,8 @@ impl Session {
             self.show(frames, true).await?;
             let cams = self.end_level(plan.index, plan.grid).await?;
             let nnz = cams.iter().map(|c| c.entries as usize).sum();
+            self.entries_stored += nnz as u64;
+            self.progress.finish_line();
             summaries = cams.into_iter().map(|c| c.summary).collect();
             let stats = LevelStats::of(&plan, nnz, t.elapsed().as_secs_f64());
             info!(

@@ -405,6 +405,17 @@ impl Processor {
                 },
                 state,
             ));
+            if level == CALIBRATION_LEVEL {
+                tracing::info!(camera, "calibration captured");
+            } else {
+                tracing::info!(
+                    level,
+                    camera,
+                    entries,
+                    subdivide = output.summary.subdivided.len(),
+                    "level captured"
+                );
+            }
             cameras.push(CameraLevel {
                 camera,
                 summary: output.summary,
