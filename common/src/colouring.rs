@@ -8,7 +8,6 @@
 //! give equal frames.
 
 use serde::{Deserialize, Serialize};
-use std::collections::BinaryHeap;
 
 /// How a level's conflict graph is coloured.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -161,57 +160,122 @@ impl ConflictGraph {
 
     fn dsatur(&self, mut colour: Vec<u32>, dense: &[u32]) -> (Vec<u32>, u32) {
         let n = self.vertex_count();
-        // Distinct colours seen among each vertex's neighbours, kept sorted.
-        let mut seen: Vec<Vec<u32>> = vec![Vec::new(); n];
+        // Distinct colours seen among each vertex's neighbours: colours below 64
+        // as a bitmask, the rest (large levels only) in a sorted list.
+        let mut seen = SeenColours::new(n);
         for &v in dense {
             let c = colour[v as usize];
             self.for_each_neighbour(v as usize, |u| {
                 if colour[u as usize] == u32::MAX {
-                    if let Err(pos) = seen[u as usize].binary_search(&c) {
-                        seen[u as usize].insert(pos, c);
-                    }
+                    seen.insert(u as usize, c);
                 }
             });
         }
-        let mut heap: BinaryHeap<(u32, u32, std::cmp::Reverse<u32>)> = (0..n)
-            .filter(|&v| colour[v] == u32::MAX)
-            .map(|v| {
-                (
-                    seen[v].len() as u32,
-                    self.degree_bound(v),
-                    std::cmp::Reverse(v as u32),
-                )
-            })
+        // A bucket queue on saturation (lazy: a vertex is pushed again whenever
+        // its saturation grows, stale entries are skipped). The first bucket
+        // pops by degree, largest first; the others last-in first-out, which
+        // keeps the colouring moving through neighbourhoods just touched.
+        let mut first: Vec<u32> = (0..n as u32)
+            .filter(|&v| colour[v as usize] == u32::MAX)
             .collect();
+        first.sort_by_key(|&v| (self.degree_bound(v as usize), std::cmp::Reverse(v)));
+        let mut buckets: Vec<Vec<u32>> = vec![first];
+        for v in 0..n {
+            if colour[v] == u32::MAX {
+                let sat = seen.count(v) as usize;
+                if sat > 0 {
+                    if buckets.len() <= sat {
+                        buckets.resize(sat + 1, Vec::new());
+                    }
+                    buckets[sat].push(v as u32);
+                }
+            }
+        }
+        let mut top = buckets.len() - 1;
         let mut count = dense.len() as u32;
-        let mut used = Vec::new();
-        while let Some((sat, _, std::cmp::Reverse(v))) = heap.pop() {
+        loop {
+            while top > 0 && buckets[top].is_empty() {
+                top -= 1;
+            }
+            let Some(v) = buckets[top].pop() else {
+                break;
+            };
             let v = v as usize;
-            if colour[v] != u32::MAX || sat as usize != seen[v].len() {
+            if colour[v] != u32::MAX || seen.count(v) as usize != top {
                 continue; // stale entry
             }
-            used.clear();
-            used.extend_from_slice(&seen[v]);
-            let c = Self::smallest_free(&mut used);
+            let c = seen.smallest_free(v);
             colour[v] = c;
             count = count.max(c + 1);
-            seen[v] = Vec::new();
             self.for_each_neighbour(v, |u| {
                 let u = u as usize;
-                if colour[u] != u32::MAX {
-                    return;
-                }
-                if let Err(pos) = seen[u].binary_search(&c) {
-                    seen[u].insert(pos, c);
-                    heap.push((
-                        seen[u].len() as u32,
-                        self.degree_bound(u),
-                        std::cmp::Reverse(u as u32),
-                    ));
+                if colour[u] == u32::MAX && seen.insert(u, c) {
+                    let sat = seen.count(u) as usize;
+                    if buckets.len() <= sat {
+                        buckets.resize(sat + 1, Vec::new());
+                    }
+                    buckets[sat].push(u as u32);
+                    top = top.max(sat);
                 }
             });
         }
         (colour, count)
+    }
+}
+
+/// Per vertex, the set of colours among its coloured neighbours.
+struct SeenColours {
+    low: Vec<u64>,
+    /// Colours 64 and up, sorted, for the vertices that have any.
+    high: std::collections::HashMap<usize, Vec<u32>>,
+}
+
+impl SeenColours {
+    fn new(n: usize) -> Self {
+        SeenColours {
+            low: vec![0; n],
+            high: Default::default(),
+        }
+    }
+
+    /// Adds colour `c` to `v`'s set; whether it was new.
+    fn insert(&mut self, v: usize, c: u32) -> bool {
+        if c < 64 {
+            let bit = 1u64 << c;
+            let new = self.low[v] & bit == 0;
+            self.low[v] |= bit;
+            new
+        } else {
+            let h = self.high.entry(v).or_default();
+            match h.binary_search(&c) {
+                Ok(_) => false,
+                Err(pos) => {
+                    h.insert(pos, c);
+                    true
+                }
+            }
+        }
+    }
+
+    fn count(&self, v: usize) -> u32 {
+        self.low[v].count_ones() + self.high.get(&v).map_or(0, |h| h.len() as u32)
+    }
+
+    /// The smallest colour not in `v`'s set.
+    fn smallest_free(&self, v: usize) -> u32 {
+        let low = self.low[v];
+        if low != u64::MAX {
+            return low.trailing_ones();
+        }
+        let mut c = 64;
+        for &u in self.high.get(&v).map_or(&[][..], |h| &h[..]) {
+            if u == c {
+                c += 1;
+            } else if u > c {
+                break;
+            }
+        }
+        c
     }
 }
 
