@@ -52,10 +52,26 @@ impl AdaptivePlanner {
             children.extend_from_slice(&kids);
         }
         children.sort_unstable();
-        let index_of = |id: u32| {
-            children
+        // Child id -> vertex: a table over the child grid's ids when it is not
+        // much larger than the children (the usual case), else a search.
+        let ids = BlockGrid::Quad {
+            level: parent_level + 1,
+        }
+        .id_count(p);
+        let table: Vec<u32> = if ids <= 16 * children.len() as u64 + 4096 {
+            let mut t = vec![u32::MAX; ids as usize];
+            for (i, &c) in children.iter().enumerate() {
+                t[c as usize] = i as u32;
+            }
+            t
+        } else {
+            Vec::new()
+        };
+        let index_of = |id: u32| match table.get(id as usize) {
+            Some(&i) if i != u32::MAX => i,
+            _ => children
                 .binary_search(&id)
-                .expect("child of a subdivided block") as u32
+                .expect("child of a subdivided block") as u32,
         };
         // Cliques: the children of each parent, and the children of each conflict set.
         let mut cliques: Vec<Vec<u32>> = Vec::new();
