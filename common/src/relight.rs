@@ -229,40 +229,80 @@ pub fn add_dual(
     recon: Reconstruction,
     out: &mut [Rgb],
 ) {
-    assert_eq!(light.len(), cam.pixels());
-    for level in &cam.levels {
-        let basis = LevelBasis::new(level.grid(), p, recon);
-        let mut grid_vals = vec![[0.0f32; 3]; basis.x.len() * basis.y.len()];
-        let sums: Vec<Rgb> = (0..level.blocks.len())
-            .into_par_iter()
-            .map(|i| {
-                let (pix, vals) = level.column(i);
-                let mut s = [0.0f32; 3];
-                for (&k, v) in pix.iter().zip(vals) {
-                    let l = light[k as usize];
-                    for ch in 0..3 {
-                        s[ch] += v[ch] * l[ch];
-                    }
+    let mut grids = GridSums::default();
+    grids.add_camera(cam, light, p, recon);
+    grids.upsample_add(p, out);
+}
+
+/// Block sums `T^T light` per level grid, summed over cameras before the one
+/// reconstruction per grid (it is linear, and it costs more than reading T).
+#[derive(Default)]
+struct GridSums {
+    grids: Vec<(BlockGrid, LevelBasis, Vec<Rgb>)>,
+}
+
+impl GridSums {
+    fn add_camera(
+        &mut self,
+        cam: &CameraTransport,
+        light: &[Rgb],
+        p: ProjectorSize,
+        recon: Reconstruction,
+    ) {
+        assert_eq!(light.len(), cam.pixels());
+        for level in &cam.levels {
+            let g = level.grid();
+            let i = match self.grids.iter().position(|(grid, _, _)| *grid == g) {
+                Some(i) => i,
+                None => {
+                    let basis = LevelBasis::new(g, p, recon);
+                    let n = basis.x.len() * basis.y.len();
+                    self.grids.push((g, basis, vec![[0.0f32; 3]; n]));
+                    self.grids.len() - 1
                 }
-                s
-            })
-            .collect();
-        for (i, s) in sums.into_iter().enumerate() {
-            let (cx, cy) = basis.cell(level.blocks[i]);
-            grid_vals[cy * basis.x.len() + cx] = s;
+            };
+            let (_, basis, vals) = &mut self.grids[i];
+            let sums: Vec<Rgb> = (0..level.blocks.len())
+                .into_par_iter()
+                .map(|i| {
+                    let (pix, v) = level.column(i);
+                    let mut s = [0.0f32; 3];
+                    for (&k, v) in pix.iter().zip(v) {
+                        let l = light[k as usize];
+                        for ch in 0..3 {
+                            s[ch] += v[ch] * l[ch];
+                        }
+                    }
+                    s
+                })
+                .collect();
+            for (i, s) in sums.into_iter().enumerate() {
+                let (cx, cy) = basis.cell(level.blocks[i]);
+                let o = &mut vals[cy * basis.x.len() + cx];
+                for ch in 0..3 {
+                    o[ch] += s[ch];
+                }
+            }
         }
-        basis.upsample_add(&grid_vals, p, out);
+    }
+
+    fn upsample_add(&self, p: ProjectorSize, out: &mut [Rgb]) {
+        for (_, basis, vals) in &self.grids {
+            basis.upsample_add(vals, p, out);
+        }
     }
 }
 
 /// The dual image `sum_c T_c^T light_c`; `lights[c] = None` leaves camera `c` dark.
 pub fn dual_image(t: &Transport, lights: &[Option<&[Rgb]>], recon: Reconstruction) -> Vec<Rgb> {
-    let mut out = vec![[0.0f32; 3]; t.projector.pixels()];
+    let mut grids = GridSums::default();
     for (cam, light) in t.cameras.iter().zip(lights) {
         if let Some(light) = light {
-            add_dual(cam, light, t.projector, recon, &mut out);
+            grids.add_camera(cam, light, t.projector, recon);
         }
     }
+    let mut out = vec![[0.0f32; 3]; t.projector.pixels()];
+    grids.upsample_add(t.projector, &mut out);
     out
 }
 
