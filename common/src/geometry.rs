@@ -85,6 +85,25 @@ impl BlockGrid {
         }
     }
 
+    /// Whether this grid can cut projector `p` into blocks: quad levels up to
+    /// the projector's finest, squares of at least one pixel. A grid from the
+    /// network or from a file is checked before [`Self::dims`] and the rest
+    /// are used with it (they divide by the size and shift by the level).
+    pub fn check(&self, p: ProjectorSize) -> Result<(), String> {
+        if p.width == 0 || p.height == 0 {
+            return Err(format!("a grid of a {}x{} projector", p.width, p.height));
+        }
+        // Level 32 would need a wider block count than u32 (a projector side over 2^31).
+        let finest = p.finest_level().min(31);
+        match *self {
+            BlockGrid::Quad { level } if level > finest => Err(format!(
+                "quad level {level}; the projector's finest is {finest}"
+            )),
+            BlockGrid::Square { size: 0 } => Err("squares of size 0".into()),
+            _ => Ok(()),
+        }
+    }
+
     /// Number of block ids this grid names (an upper bound on its non-empty blocks).
     pub fn id_count(&self, p: ProjectorSize) -> u64 {
         let (c, r) = self.dims(p);

@@ -28,6 +28,26 @@ impl OffsetGrid {
         )
     }
 
+    /// Whether this grid can label projector `p`'s blocks: blocks of at least
+    /// one pixel, shifted by less than a block, every coordinate of the grid
+    /// within `u32` and few enough labels for the Hamming code (26 bits).
+    pub fn check(&self, p: ProjectorSize) -> Result<(), String> {
+        let side = u64::from(p.width.max(p.height));
+        let ok = self.block > 0
+            && self.shift_x < self.block
+            && self.shift_y < self.block
+            && side + 2 * u64::from(self.block) <= u64::from(u32::MAX)
+            && self.label_count(p) <= 1 << 26;
+        if ok {
+            Ok(())
+        } else {
+            Err(format!(
+                "offset grid of {} pixel blocks shifted by ({}, {}) on a {}x{} projector",
+                self.block, self.shift_x, self.shift_y, p.width, p.height
+            ))
+        }
+    }
+
     pub fn label_count(&self, p: ProjectorSize) -> u64 {
         let (c, r) = self.dims(p);
         c as u64 * r as u64
@@ -84,24 +104,31 @@ impl Pattern {
     pub fn check(&self, p: ProjectorSize) -> Result<(), String> {
         match self {
             Pattern::Blocks { grid, ids } => {
-                if let BlockGrid::Quad { level } = grid {
-                    if *level > p.finest_level() {
-                        return Err(format!(
-                            "quad level {level}; the projector's finest is {}",
-                            p.finest_level()
-                        ));
-                    }
-                }
+                grid.check(p)?;
                 let n = grid.id_count(p);
                 match ids.iter().find(|&&b| b as u64 >= n) {
                     Some(b) => Err(format!("block {b} of a grid of {n} blocks")),
                     None => Ok(()),
                 }
             }
-            Pattern::LabelBit { bit, .. } if *bit >= 32 => {
-                Err(format!("label bit {bit} of 32-bit code words"))
+            Pattern::LabelBit { grid, bit } => {
+                grid.check(p)?;
+                if *bit >= 32 {
+                    return Err(format!("label bit {bit} of 32-bit code words"));
+                }
+                Ok(())
             }
-            _ => Ok(()),
+            Pattern::ScanPosition { grid, u, v } => {
+                grid.check(p)?;
+                if *u >= grid.block || *v >= grid.block {
+                    return Err(format!(
+                        "scan position ({u}, {v}) outside a block of {} pixels",
+                        grid.block
+                    ));
+                }
+                Ok(())
+            }
+            Pattern::Dark | Pattern::Flood => Ok(()),
         }
     }
 
@@ -167,6 +194,82 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// Found by `fuzz/fuzz_targets/wire.rs`: a level plan from the network whose
+    /// label-bit frames have offset grids of 0-pixel blocks (and shifts of a
+    /// block or more) passed `check`, and rasterising them divided by zero.
+    #[test]
+    fn fuzz_regression_offset_grid_of_empty_blocks() {
+        let bytes: &[u8] = &[
+            0x24, 0x00, 0x00, 0x00, 0x03, 0x00, 0x01, 0x01, 0x06, 0x03, 0x08, 0x00, 0x00, 0x00,
+            0x03, 0x24, 0x00, 0x00, 0x00, 0x03, 0x00, 0x01, 0x01, 0x06, 0x03, 0x08, 0x00, 0x00,
+            0x00, 0x03, 0x08, 0x00, 0x00, 0x01, 0x03, 0x08, 0x00, 0x00, 0x05, 0x00,
+        ];
+        let msg: crate::wire::CoordinatorMessage =
+            crate::wire::decode_framed("control message", bytes, crate::wire::MAX_CONTROL_MESSAGE)
+                .unwrap();
+        let crate::wire::CoordinatorMessage::Level(plan) = msg else {
+            panic!("not a level plan: {msg:?}");
+        };
+        let p = ProjectorSize::new(37, 21);
+        let mut refused = 0;
+        for f in &plan.frames {
+            match f.check(p) {
+                Ok(()) => f.rasterize(p, &mut vec![0; p.pixels()]),
+                Err(e) => {
+                    assert!(e.contains("offset grid of"), "{e}");
+                    refused += 1;
+                }
+            }
+        }
+        assert!(refused > 0, "{plan:?}");
+    }
+
+    #[test]
+    fn degenerate_grids_are_refused() {
+        let p = ProjectorSize::new(37, 21);
+        let g = |block, shift_x, shift_y| OffsetGrid {
+            block,
+            shift_x,
+            shift_y,
+        };
+        let bad = [
+            Pattern::Blocks {
+                grid: BlockGrid::Square { size: 0 },
+                ids: vec![0],
+            },
+            Pattern::Blocks {
+                grid: BlockGrid::Quad { level: 200 },
+                ids: vec![],
+            },
+            Pattern::LabelBit {
+                grid: g(0, 0, 0),
+                bit: 0,
+            },
+            Pattern::LabelBit {
+                grid: g(8, 8, 0),
+                bit: 0,
+            },
+            Pattern::LabelBit {
+                grid: g(u32::MAX, 1, 1),
+                bit: 0,
+            },
+            Pattern::ScanPosition {
+                grid: g(8, 4, 4),
+                u: 8,
+                v: 0,
+            },
+        ];
+        for b in &bad {
+            assert!(b.check(p).is_err(), "{b:?}");
+        }
+        let good = Pattern::ScanPosition {
+            grid: g(8, 4, 4),
+            u: 7,
+            v: 7,
+        };
+        good.check(p).unwrap();
     }
 
     #[test]

@@ -212,6 +212,31 @@ impl Store {
                 ),
             ));
         }
+        let pr = manifest.projector;
+        if pr.width == 0 || pr.height == 0 {
+            return Err(serr(
+                &path,
+                format!(
+                    "projector {}x{}: both sides must be positive",
+                    pr.width, pr.height
+                ),
+            ));
+        }
+        let n = manifest.cameras.len();
+        for (i, a) in manifest.appended.iter().enumerate() {
+            if a.first_camera
+                .checked_add(a.cameras)
+                .is_none_or(|end| end > n)
+            {
+                return Err(serr(
+                    &path,
+                    format!(
+                        "appended[{i}]: {} cameras from camera {}, the store has {n}",
+                        a.cameras, a.first_camera
+                    ),
+                ));
+            }
+        }
         for c in &manifest.cameras {
             for p in c.flood.iter().chain(c.levels.iter().map(|l| &l.path)) {
                 let rel = Path::new(p);
@@ -473,6 +498,12 @@ impl Store {
         let cam = self.check_camera(camera)?;
         let pixels = cam.width as u64 * cam.height as u64;
         let dir = self.dir.join(&level.path);
+        level.grid.check(self.manifest.projector).map_err(|e| {
+            serr(
+                &self.dir.join(MANIFEST),
+                format!("{}: grid {:?}: {e}", level.path, level.grid),
+            )
+        })?;
         let expect_blocks = level.grid.id_count(self.manifest.projector);
         if level.blocks != expect_blocks {
             return Err(serr(
@@ -633,15 +664,18 @@ fn read_npy<T, const N: usize>(
             ),
         ));
     }
-    let count: usize = shape.iter().product();
+    // The shape comes from the manifest and the file: its size may not fit a usize.
+    let size = shape
+        .iter()
+        .try_fold(N, |acc, &d| acc.checked_mul(d))
+        .ok_or_else(|| serr(&path, format!("shape {shape:?} is too large")))?;
     let data = &bytes[(header.data_offset as usize).min(bytes.len())..];
-    if data.len() != count * N {
+    if data.len() != size {
         return Err(serr(
             &path,
             format!(
-                "truncated or padded: {} data bytes, {} expected",
+                "truncated or padded: {} data bytes, {size} expected",
                 data.len(),
-                count * N
             ),
         ));
     }
@@ -856,6 +890,74 @@ mod s3 {
 mod tests {
     use super::*;
     use crate::acquisition::{LevelEntries, TransportEntry};
+
+    /// Writes a `store` fuzz input (see `fuzz/src/lib.rs`: the manifest, then
+    /// each file after "\n%%file PATH\n") into a fresh directory.
+    fn unpack(name: &str, input: &[u8]) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("store-fuzz-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let sep = b"\n%%file ";
+        let mut parts = Vec::new();
+        let mut rest = input;
+        while let Some(i) = rest.windows(sep.len()).position(|w| w == sep) {
+            parts.push(&rest[..i]);
+            rest = &rest[i + sep.len()..];
+        }
+        parts.push(rest);
+        std::fs::write(dir.join(MANIFEST), parts[0]).unwrap();
+        for part in &parts[1..] {
+            let nl = part.iter().position(|&b| b == b'\n').unwrap();
+            let path = dir.join(std::str::from_utf8(&part[..nl]).unwrap());
+            std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+            std::fs::write(path, &part[nl + 1..]).unwrap();
+        }
+        dir
+    }
+
+    /// Manifests a disk may hold that the reader panicked on (found writing
+    /// `fuzz/fuzz_targets/store.rs`): a quad level past 31 (shift overflow)
+    /// and squares of size 0 (division by zero) in a level's grid, an appended
+    /// capture past the cameras (slice out of range when resuming), and a
+    /// level of 2^62 entries whose file says so too (size overflow).
+    #[test]
+    fn fuzz_regression_manifests_give_errors() {
+        let cases: [(&str, &[u8], &str); 4] = [
+            (
+                "quad",
+                include_bytes!("../tests/fuzz-regressions/store-quad-level-40.bin"),
+                "quad level 40; the projector's finest is 2",
+            ),
+            (
+                "square",
+                include_bytes!("../tests/fuzz-regressions/store-square-size-0.bin"),
+                "squares of size 0",
+            ),
+            (
+                "appended",
+                include_bytes!("../tests/fuzz-regressions/store-appended-past-cameras.bin"),
+                "appended[0]: 1 cameras from camera 5, the store has 1",
+            ),
+            (
+                "nnz",
+                include_bytes!("../tests/fuzz-regressions/store-nnz-overflow.bin"),
+                "l/indices.npy: shape [4611686018427387904] is too large",
+            ),
+        ];
+        for (name, input, want) in cases {
+            let dir = unpack(name, input);
+            let e = match Store::open(&dir) {
+                Err(e) => e,
+                Ok(mut s) => {
+                    let e = s.read_transport().unwrap_err();
+                    assert!(s.truncate_to_progress().is_ok());
+                    e
+                }
+            };
+            assert!(e.to_string().contains(want), "{name}: {e}");
+            std::fs::remove_dir_all(&dir).unwrap();
+        }
+    }
 
     #[test]
     fn levels_round_trip_and_damage_is_named() {
