@@ -281,7 +281,11 @@ impl Fill {
                 _ => {
                     let p = world.rig.projector_size();
                     let mut raster = vec![0u8; p.pixels()];
-                    pattern.rasterize(p, &mut raster);
+                    // A pattern this projector cannot show (a hostile schedule)
+                    // stays dark rather than panic in the camera callback.
+                    if pattern.check(p).is_ok() {
+                        pattern.rasterize(p, &mut raster);
+                    }
                     let emitted = world.scene.emitted(&raster);
                     let views = &world.cameras[self.camera];
                     let refs: Vec<(&SimCamera, common::sim::Rect)> =

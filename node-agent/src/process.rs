@@ -8,7 +8,7 @@ use crate::camera::Pixels;
 use common::acquisition::{LevelEntries, LevelPlan, TransportEntry};
 use common::column::{self, EncodeOptions, ValueFormat};
 use common::config::RigConfig;
-use common::geometry::{BlockGrid, ProjectorSize};
+use common::geometry::ProjectorSize;
 use common::hdr::RawFrame;
 use common::pattern::Pattern;
 use common::pipeline::CameraPipeline;
@@ -201,6 +201,13 @@ impl Processor {
         out: &UnboundedSender<Outgoing>,
     ) -> Result<(), String> {
         let pattern: &Pattern = schedule.pattern_in(self.plan.as_ref())?;
+        // A level's frames were checked with its plan; a calibration frame
+        // carries its own pattern, checked here.
+        if !matches!(schedule.kind, FrameKind::Level { .. }) {
+            pattern
+                .check(self.projector)
+                .map_err(|e| format!("frame {}: {e}", schedule.frame_id))?;
+        }
         // The light the projector emits, shared by every simulated camera.
         let emitted = match &self.scene {
             Some(scene) => {
@@ -497,14 +504,9 @@ fn check_frames(ph: &Physical, frames: &[RawFrame], exposures_us: &[u32]) -> Res
 
 /// A plan from the network must fit the projector before a tracker sees it.
 fn check_plan(plan: &LevelPlan, p: ProjectorSize) -> Result<(), String> {
-    if let BlockGrid::Quad { level } = plan.grid {
-        if level > p.finest_level() {
-            return Err(format!(
-                "level plan on quad level {level}, the projector's finest is {}",
-                p.finest_level()
-            ));
-        }
-    }
+    plan.grid
+        .check(p)
+        .map_err(|e| format!("level plan on grid {:?}: {e}", plan.grid))?;
     if plan.frames.len() >= u16::MAX as usize {
         return Err(format!("level plan of {} frames", plan.frames.len()));
     }
