@@ -570,6 +570,20 @@ impl Store {
     }
 
     /// The whole stored T.
+    /// Every stored camera as a virtual projector (its size and pose), for
+    /// relighting with light fields.
+    pub fn virtual_projectors(&self) -> Vec<crate::lightfield::VirtualProjector> {
+        self.manifest
+            .cameras
+            .iter()
+            .map(|c| crate::lightfield::VirtualProjector {
+                width: c.width,
+                height: c.height,
+                pose: c.pose.clone(),
+            })
+            .collect()
+    }
+
     pub fn read_transport(&self) -> Result<Transport, StoreError> {
         let mut t = Transport {
             projector: self.manifest.projector,

@@ -182,16 +182,7 @@ pub fn relight(a: RelightArgs) -> Result<()> {
             }
         }
     };
-    let vps: Vec<VirtualProjector> = store
-        .manifest
-        .cameras
-        .iter()
-        .map(|c| VirtualProjector {
-            width: c.width,
-            height: c.height,
-            pose: c.pose.clone(),
-        })
-        .collect();
+    let vps: Vec<VirtualProjector> = store.virtual_projectors();
     let steps = lf.steps();
     for step in 0..steps {
         let patterns = lf.patterns(&vps, step).map_err(anyhow::Error::msg)?;

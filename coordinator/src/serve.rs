@@ -62,16 +62,7 @@ pub fn serve(a: ServeArgs) -> Result<()> {
     let t0 = Instant::now();
     let store = Store::open(&a.store)?;
     let t = store.read_transport()?;
-    let vps = store
-        .manifest
-        .cameras
-        .iter()
-        .map(|c| VirtualProjector {
-            width: c.width,
-            height: c.height,
-            pose: c.pose.clone(),
-        })
-        .collect();
+    let vps = store.virtual_projectors();
     let names = store
         .manifest
         .cameras

@@ -436,3 +436,13 @@ pub fn wait_for_levels(rig: &Rig, coordinator: &mut Child, levels: usize, extra:
     }
     std::thread::sleep(extra);
 }
+
+/// The rig's store is complete and its T equals the in-process capture of the
+/// same seed (the undisturbed capture), entry for entry.
+pub fn assert_stored_t_is_undisturbed(rig: &Rig) {
+    let store = Store::open(&rig.store()).unwrap();
+    assert!(store.manifest.complete);
+    let t = store.read_transport().unwrap();
+    let scene = Arc::new(SimScene::build(rig.cfg.scene_params()).unwrap());
+    assert_same_transport(&t, &in_process(&rig.cfg, &scene));
+}

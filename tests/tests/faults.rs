@@ -10,12 +10,10 @@
 //! What they show is written up in docs/reliability.md.
 
 use common::config::RigConfig;
-use common::sim::SimScene;
 use common::store::Store;
 use e2e::netns::{self, Guard, Net};
-use e2e::{assert_same_transport, bin, in_process, real_time_rig, wait, wait_for_levels, Rig};
+use e2e::{assert_stored_t_is_undisturbed, bin, real_time_rig, wait, wait_for_levels, Rig};
 use std::process::{Command, Stdio};
-use std::sync::Arc;
 use std::time::{Duration, Instant, SystemTime};
 
 /// None (and why, printed) where namespaces cannot be made.
@@ -71,14 +69,6 @@ fn fault_rig() -> RigConfig {
     cfg
 }
 
-fn stored_t_is_undisturbed(rig: &Rig) {
-    let store = Store::open(&rig.store()).unwrap();
-    assert!(store.manifest.complete);
-    let t = store.read_transport().unwrap();
-    let scene = Arc::new(SimScene::build(rig.cfg.scene_params()).unwrap());
-    assert_same_transport(&t, &in_process(&rig.cfg, &scene));
-}
-
 #[test]
 fn an_agent_killed_mid_level_on_its_host_rejoins_when_restarted() {
     if !can_run("agent killed") {
@@ -105,7 +95,7 @@ fn an_agent_killed_mid_level_on_its_host_rejoins_when_restarted() {
         "killed and restarted at once: {line}; capture done {:?} after the kill",
         killed.elapsed()
     );
-    stored_t_is_undisturbed(&rig);
+    assert_stored_t_is_undisturbed(&rig);
 }
 
 #[test]
@@ -163,7 +153,7 @@ fn an_agent_cut_off_for_10_s_pauses_the_schedule_and_the_capture_resumes_when_it
         "cut off 10 s: {line}; first frame {:.2} s after the link came back; {replayed} showings for agent-1 alone",
         (first_after - heal_ns) as f64 * 1e-9
     );
-    stored_t_is_undisturbed(&rig);
+    assert_stored_t_is_undisturbed(&rig);
 }
 
 /// One relay per agent on the coordinator's host: every link delays 50 +- 20
@@ -226,7 +216,7 @@ fn five_percent_loss_and_50_ms_jittered_delay_on_every_link_cost_time_not_correc
             },
             wall.last().unwrap()
         );
-        stored_t_is_undisturbed(rig);
+        assert_stored_t_is_undisturbed(rig);
     }
     println!(
         "wall time with loss and delay: {:.2}x the clean links' ({:.2} s vs {:.2} s)",
@@ -266,7 +256,7 @@ fn the_coordinator_killed_on_its_host_and_resumed_is_rejoined_by_the_agents() {
         "coordinator killed after {acknowledged:?} stored levels; resumed capture done {:?} later",
         killed.elapsed()
     );
-    stored_t_is_undisturbed(&rig);
+    assert_stored_t_is_undisturbed(&rig);
 }
 
 /// A store on a small tmpfs: the disk fills during a level write.
@@ -348,5 +338,5 @@ fn a_disk_that_fills_stops_the_capture_clearly_and_the_store_resumes_once_there_
     let s = wait(&mut c, Duration::from_secs(120));
     assert!(s.is_some_and(|s| s.success()), "{}", rig.log("coordinator"));
     println!("resumed after {levels} stored progress entries");
-    stored_t_is_undisturbed(&rig);
+    assert_stored_t_is_undisturbed(&rig);
 }

@@ -496,11 +496,7 @@ fn a_coordinator_killed_and_resumed_yields_the_uninterrupted_t() {
         a.wait().unwrap();
     }
     assert!(rig.log("coordinator").contains("resuming after level"));
-    let store = Store::open(&rig.store()).unwrap();
-    assert!(store.manifest.complete);
-    let t = store.read_transport().unwrap();
-    let scene = Arc::new(SimScene::build(rig.cfg.scene_params()).unwrap());
-    assert_same_transport(&t, &in_process(&rig.cfg, &scene));
+    e2e::assert_stored_t_is_undisturbed(&rig);
 }
 
 /// A camera moved to a new pose and captured again is appended to the store
@@ -604,9 +600,5 @@ fn an_agent_killed_mid_level_and_restarted_rejoins_and_the_t_is_the_undisturbed_
     assert!(rejoins
         .iter()
         .all(|l| l.starts_with("agent agent-1 was lost during level")));
-    let store = Store::open(&rig.store()).unwrap();
-    assert!(store.manifest.complete);
-    let t = store.read_transport().unwrap();
-    let scene = Arc::new(SimScene::build(rig.cfg.scene_params()).unwrap());
-    assert_same_transport(&t, &in_process(&rig.cfg, &scene));
+    e2e::assert_stored_t_is_undisturbed(&rig);
 }

@@ -86,16 +86,7 @@ fn dragging_the_light_in_the_page_changes_the_images_as_the_ground_truth_says() 
     let store = Store::open(&store_dir).unwrap();
     let cfg = RigConfig::parse(store.latest_capture().1, &store_dir.join("manifest.json")).unwrap();
     let scene = SimScene::build(cfg.scene_params()).unwrap();
-    let vps: Vec<VirtualProjector> = store
-        .manifest
-        .cameras
-        .iter()
-        .map(|c| VirtualProjector {
-            width: c.width,
-            height: c.height,
-            pose: c.pose.clone(),
-        })
-        .collect();
+    let vps: Vec<VirtualProjector> = store.virtual_projectors();
 
     let mut server = Command::new(bin("coordinator"))
         .args(["serve", "--listen", "127.0.0.1:0"])
