@@ -274,7 +274,10 @@ fn node_agent_binary() -> Result<PathBuf> {
 /// A coordinator in this process and one node-agent process per agent of the
 /// rig (one per camera by default) on loopback, with a throwaway rig CA.
 fn capture_networked(cfg: &RigConfig, out: &Path) -> Result<Captured> {
-    let rig_dir = out.join("rig");
+    // Absolute: the agents' configs name their certificates, and an agent
+    // config's relative paths are taken from the config's own directory.
+    let rig_dir = std::path::absolute(out.join("rig"))
+        .with_context(|| format!("the output directory {}", out.display()))?;
     let _ = std::fs::remove_dir_all(&rig_dir);
     std::fs::create_dir_all(&rig_dir).with_context(|| format!("creating {}", rig_dir.display()))?;
     let pki = RigPki::new(rig_dir.join("pki"));

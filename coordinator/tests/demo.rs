@@ -14,11 +14,14 @@ fn report(out: &std::path::Path) -> serde_json::Value {
     serde_json::from_str(&text).expect("report.json is JSON")
 }
 
-fn demo(args: &[&str], out: &PathBuf) -> std::process::Output {
+/// Runs the demo with `--out` relative to its working directory, as the
+/// README's first command does.
+fn demo(args: &[&str], out: &std::path::Path) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_coordinator"))
+        .current_dir(out.parent().expect("a directory"))
         .arg("demo")
         .arg("--out")
-        .arg(out)
+        .arg(out.file_name().expect("a name"))
         .args(args)
         .output()
         .expect("run coordinator")
