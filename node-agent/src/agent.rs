@@ -113,6 +113,11 @@ fn classify(e: quinn::ConnectionError) -> SessionError {
         C::TransportError(t) if (0x100..0x200).contains(&u64::from(t.code)) => {
             SessionError::Refused(format!("TLS handshake failed: {e}"))
         }
+        // Closed by a coordinator that is shutting down (0, a capture just
+        // ended) or busy with a capture without this agent (4): try again.
+        C::ApplicationClosed(a) if matches!(u64::from(a.error_code), 0 | 4) => {
+            SessionError::Unreachable(String::from_utf8_lossy(&a.reason).into_owned())
+        }
         C::ApplicationClosed(a) => {
             SessionError::Refused(String::from_utf8_lossy(&a.reason).into_owned())
         }
