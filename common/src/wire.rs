@@ -30,6 +30,24 @@ pub const MAX_COLUMN_BLOB: u32 = 64 << 20;
 /// Entries an agent puts in one column blob at most.
 pub const MAX_ENTRIES_PER_BLOB: usize = 4 << 20;
 
+/// QUIC application close codes; the close reason says why in words.
+/// An agent retries after `CLOSE_DONE` and `CLOSE_BUSY` and gives up after
+/// `CLOSE_REFUSED`; the others mean a connection went wrong, and it reconnects.
+pub mod close {
+    /// A capture ended normally (or the coordinator is shutting down).
+    pub const DONE: u32 = 0;
+    /// The join was refused (or, from an agent, its session failed).
+    pub const REFUSED: u32 = 1;
+    /// The control stream broke or carried a bad message.
+    pub const CONTROL: u32 = 2;
+    /// A column stream was refused.
+    pub const COLUMNS: u32 = 3;
+    /// A capture is running that this peer is not part of: try later.
+    pub const BUSY: u32 = 4;
+    /// A newer connection of the same agent replaced this one.
+    pub const SUPERSEDED: u32 = 5;
+}
+
 /// The level id of the calibration (floodlit) frame's entries and summary.
 pub const CALIBRATION_LEVEL: u32 = u32::MAX;
 

@@ -47,13 +47,14 @@ impl Progress {
         self.last = None;
     }
 
-    /// One more frame of the stage is done.
-    pub fn frame_done(&mut self, entries_stored: u64, agents: &str) {
+    /// One more frame of the stage is done; `agents` describes the agents'
+    /// health, asked for only when the line is drawn.
+    pub fn frame_done(&mut self, entries_stored: u64, agents: impl FnOnce() -> String) {
         self.done += 1;
         let due = self.last.is_none_or(|t| t.elapsed() >= self.every);
         if due || self.done == self.total {
             self.last = Some(Instant::now());
-            let line = self.line(entries_stored, agents);
+            let line = self.line(entries_stored, &agents());
             if self.tty {
                 let mut e = std::io::stderr().lock();
                 let _ = write!(e, "\r\x1b[K{line}");

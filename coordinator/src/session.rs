@@ -23,7 +23,7 @@ use common::pattern::Pattern;
 use common::store::{LevelProgress, Store, StoredCamera, SubviewOf};
 use common::transport::LevelMatrix;
 use common::wire::{
-    AgentMessage, CameraLevel, ColumnContent, ColumnHeader, CoordinatorMessage, FrameKind,
+    close, AgentMessage, CameraLevel, ColumnContent, ColumnHeader, CoordinatorMessage, FrameKind,
     FrameSchedule, Welcome, CALIBRATION_LEVEL, MAX_COLUMN_BLOB, MAX_COLUMN_HEADER,
     MAX_CONTROL_MESSAGE, MAX_ENTRIES_PER_BLOB, PROTOCOL_VERSION,
 };
@@ -333,7 +333,7 @@ pub async fn capture(
     })
     .await;
     acceptor.abort();
-    endpoint.close(0u32.into(), b"capture over");
+    endpoint.close(close::DONE.into(), b"capture over");
     let _ = tokio::time::timeout(Duration::from_secs(1), endpoint.wait_idle()).await;
     result
 }
@@ -366,7 +366,7 @@ async fn connection(
         Ok(j) => j,
         Err(reason) => {
             warn!(%remote, "join refused: {reason}");
-            conn.close(1u32.into(), reason.as_bytes());
+            conn.close(close::REFUSED.into(), reason.as_bytes());
             return;
         }
     };
@@ -474,7 +474,10 @@ async fn join(conn: &quinn::Connection, shared: &Shared) -> Result<Admitted, Str
         // The same certificate again: a restarted agent whose old connection
         // has not timed out yet. The new one wins.
         info!(agent = %join.agent, "connected again: closing its previous connection");
-        old.close(5u32.into(), b"superseded by a new connection of this agent");
+        old.close(
+            close::SUPERSEDED.into(),
+            b"superseded by a new connection of this agent",
+        );
     }
     let welcome = CoordinatorMessage::Welcome(Welcome {
         protocol_version: PROTOCOL_VERSION,
@@ -658,14 +661,14 @@ async fn serve(
     };
     let clean = matches!(
         conn.close_reason(),
-        Some(quinn::ConnectionError::ApplicationClosed(ref a)) if u64::from(a.error_code) == 0
+        Some(quinn::ConnectionError::ApplicationClosed(ref a)) if u64::from(a.error_code) == u64::from(close::DONE)
     );
     if clean {
         info!(agent = %name, "disconnected: {reason}");
     } else {
         warn!(agent = %name, "connection closed: {reason}");
     }
-    conn.close(2u32.into(), reason.as_bytes());
+    conn.close(close::CONTROL.into(), reason.as_bytes());
     columns.abort();
     writer.abort();
     forget(&shared, &name, link);
@@ -705,7 +708,7 @@ async fn column_streams(
                 }
                 Err(reason) => {
                     warn!(agent = %name, "column stream refused: {reason}");
-                    conn.close(3u32.into(), reason.as_bytes());
+                    conn.close(close::COLUMNS.into(), reason.as_bytes());
                 }
             }
         });
@@ -829,6 +832,33 @@ struct Logged {
     kind: FrameKind,
     pattern: Option<Pattern>,
     exposures_us: Vec<u32>,
+}
+
+/// Each agent's state, for the progress line: retakes so far, or how long
+/// it has been lost.
+fn health(
+    agents: &BTreeMap<String, AgentLink>,
+    away: &BTreeMap<String, Away>,
+    retakes: &HashMap<(u64, String), u32>,
+) -> String {
+    let mut missed: HashMap<&str, usize> = HashMap::new();
+    for (_, a) in retakes.keys() {
+        *missed.entry(a.as_str()).or_default() += 1;
+    }
+    let mut parts: Vec<String> = agents
+        .keys()
+        .map(|a| match missed.get(a.as_str()) {
+            Some(n) => format!("{a} ok ({n} retaken)"),
+            None => format!("{a} ok"),
+        })
+        .collect();
+    for (a, away) in away {
+        parts.push(format!(
+            "{a} LOST {:.0} s",
+            away.since.elapsed().as_secs_f64()
+        ));
+    }
+    parts.join(", ")
 }
 
 /// A lost agent the capture waits for.
@@ -1192,7 +1222,8 @@ impl Session {
             }
             Event::Joined(a) if a.watcher => {
                 warn!(host = %a.name, "projector host joined during the capture: refused");
-                a.conn.close(4u32.into(), b"the capture is already running");
+                a.conn
+                    .close(close::BUSY.into(), b"the capture is already running");
                 Ok(None)
             }
             Event::Joined(a) => {
@@ -1204,7 +1235,8 @@ impl Session {
                     self.rejoined.retain(|r| r.name != a.name);
                     self.rejoined.push(a);
                 } else {
-                    a.conn.close(4u32.into(), b"not an agent of this capture");
+                    a.conn
+                        .close(close::BUSY.into(), b"not an agent of this capture");
                 }
                 Ok(None)
             }
@@ -1539,36 +1571,15 @@ impl Session {
                     if !done[k] && !flight.iter().any(|f| f.schedule.frame_id == id) {
                         done[k] = true;
                         finished += 1;
-                        let health = self.health();
-                        self.progress.frame_done(self.entries_stored, &health);
+                        let (agents, away) = (&self.agents, &self.away);
+                        let retakes = &self.retakes;
+                        self.progress
+                            .frame_done(self.entries_stored, || health(agents, away, retakes));
                     }
                 }
             }
         }
         Ok(saturated)
-    }
-
-    /// Each agent's state, for the progress line.
-    fn health(&self) -> String {
-        let mut parts: Vec<String> = self
-            .agents
-            .keys()
-            .map(|a| {
-                let missed = self.retakes.iter().filter(|((_, n), _)| n == a).count();
-                if missed > 0 {
-                    format!("{a} ok ({missed} retaken)")
-                } else {
-                    format!("{a} ok")
-                }
-            })
-            .collect();
-        for (a, away) in &self.away {
-            parts.push(format!(
-                "{a} LOST {:.0} s",
-                away.since.elapsed().as_secs_f64()
-            ));
-        }
-        parts.join(", ")
     }
 
     /// The next showing's attempt number of frame `id`.
@@ -1827,11 +1838,9 @@ impl Session {
                         })
                 })
             });
-            if complete && self.away.is_empty() && self.rejoined.is_empty() {
+            // (Lost and returning agents were waited for at the top.)
+            if complete {
                 break;
-            }
-            if !self.away.is_empty() {
-                continue;
             }
             let waiting: Vec<String> = self
                 .agents

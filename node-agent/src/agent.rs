@@ -9,8 +9,8 @@ use anyhow::{anyhow, Context, Result};
 use common::config::{AgentConfig, RigConfig};
 use common::net::{self, Liveness};
 use common::wire::{
-    AgentMessage, CameraExposure, CameraInfo, CoordinatorMessage, FrameDone, FrameSchedule, Join,
-    MAX_CONTROL_MESSAGE, PROTOCOL_VERSION,
+    close, AgentMessage, CameraExposure, CameraInfo, CoordinatorMessage, FrameDone, FrameSchedule,
+    Join, MAX_CONTROL_MESSAGE, PROTOCOL_VERSION,
 };
 use std::net::SocketAddr;
 use std::path::Path;
@@ -113,9 +113,13 @@ fn classify(e: quinn::ConnectionError) -> SessionError {
         C::TransportError(t) if (0x100..0x200).contains(&u64::from(t.code)) => {
             SessionError::Refused(format!("TLS handshake failed: {e}"))
         }
-        // Closed by a coordinator that is shutting down (0, a capture just
-        // ended) or busy with a capture without this agent (4): try again.
-        C::ApplicationClosed(a) if matches!(u64::from(a.error_code), 0 | 4) => {
+        // A coordinator shutting down (a capture just ended) or busy with a
+        // capture without this agent: try again.
+        C::ApplicationClosed(a)
+            if [close::DONE, close::BUSY]
+                .map(u64::from)
+                .contains(&u64::from(a.error_code)) =>
+        {
             SessionError::Unreachable(String::from_utf8_lossy(&a.reason).into_owned())
         }
         C::ApplicationClosed(a) => {
@@ -256,7 +260,7 @@ async fn watch(
     };
     pinger.abort();
     writer.abort();
-    conn.close(0u32.into(), b"done");
+    conn.close(close::DONE.into(), b"done");
     result
 }
 
@@ -556,10 +560,10 @@ async fn run_capture(
     drop(ctl_tx);
     match &result {
         // Everything this agent sent was acknowledged before the coordinator finished.
-        Ok(()) => conn.close(0u32.into(), b"capture finished"),
+        Ok(()) => conn.close(close::DONE.into(), b"capture finished"),
         Err(SessionError::Lost(e))
         | Err(SessionError::Refused(e))
-        | Err(SessionError::Unreachable(e)) => conn.close(1u32.into(), e.as_bytes()),
+        | Err(SessionError::Unreachable(e)) => conn.close(close::REFUSED.into(), e.as_bytes()),
     }
     result
 }

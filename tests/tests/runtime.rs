@@ -463,22 +463,14 @@ fn a_coordinator_killed_and_resumed_yields_the_uninterrupted_t() {
             .unwrap_or(0)
     };
     let mut coordinator = rig.start_coordinator();
+    // Killed once right after the store exists, once after 3 stored levels.
     for (i, (levels, extra_ms)) in [(0usize, 150u64), (3, 40)].into_iter().enumerate() {
-        let t = Instant::now();
-        while progress() < levels || (levels == 0 && !rig.store().join("manifest.json").exists()) {
-            assert!(
-                t.elapsed() < Duration::from_secs(60),
-                "{}",
-                rig.log("coordinator")
-            );
-            assert!(
-                coordinator.try_wait().unwrap().is_none(),
-                "{}",
-                rig.log("coordinator")
-            );
-            std::thread::sleep(Duration::from_millis(5));
-        }
-        std::thread::sleep(Duration::from_millis(extra_ms));
+        wait_for_levels(
+            &rig,
+            &mut coordinator,
+            levels,
+            Duration::from_millis(extra_ms),
+        );
         coordinator.kill().unwrap();
         coordinator.wait().unwrap();
         println!("kill {i}: after {} stored levels", progress());
