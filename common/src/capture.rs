@@ -5,6 +5,7 @@
 //! simulated scene's ground truth.
 
 use crate::acquisition::{LevelPlan, LevelSummary, Rgb, Scheme};
+use crate::brackets::BracketPlanner;
 use crate::geometry::BlockGrid;
 use crate::hdr::{Bracket, RawFrame};
 use crate::pattern::Pattern;
@@ -37,6 +38,16 @@ pub struct CaptureSettings {
     /// (Debevec-Malik) for a sensor that is not linear.
     #[serde(default)]
     pub response: ResponseMode,
+    /// Plan each level frame's exposures from the parent level's measurements
+    /// (see [`crate::brackets`]); off, every level frame takes the whole
+    /// calibrated bracket (the configured one, extended downwards as far as
+    /// the floodlit frame needed).
+    #[serde(default = "yes")]
+    pub plan_brackets: bool,
+    /// A frame's exposures must hold this multiple of its brightest parent's
+    /// value without saturating.
+    #[serde(default = "default_bracket_margin")]
+    pub bracket_margin: f32,
 }
 
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -56,6 +67,12 @@ fn default_dark_repeats() -> u32 {
 fn default_headroom() -> f32 {
     16.0
 }
+fn yes() -> bool {
+    true
+}
+fn default_bracket_margin() -> f32 {
+    2.0
+}
 
 impl CaptureSettings {
     pub fn new(scheme: Scheme, bracket: Bracket) -> Self {
@@ -67,6 +84,8 @@ impl CaptureSettings {
             renormalise: false,
             headroom_dn: default_headroom(),
             response: ResponseMode::Linear,
+            plan_brackets: true,
+            bracket_margin: default_bracket_margin(),
         }
     }
 
@@ -76,6 +95,12 @@ impl CaptureSettings {
             return Err(format!(
                 "noise_sigmas {} must be positive",
                 self.noise_sigmas
+            ));
+        }
+        if !(self.bracket_margin.is_finite() && self.bracket_margin > 0.0) {
+            return Err(format!(
+                "bracket_margin {} must be a positive number",
+                self.bracket_margin
             ));
         }
         if self.dark_repeats == 0 {
@@ -128,6 +153,10 @@ pub struct CaptureStats {
     pub dark_noise_dn: Vec<f32>,
     pub noise_floor: Vec<f32>,
     pub wall_s: f64,
+    /// Frames taken again with every calibrated exposure because a camera
+    /// saturated at the planned bracket's shortest (counted once per frame).
+    #[serde(default)]
+    pub bracket_retakes: u64,
 }
 
 /// What a running capture reports to its observer.
@@ -179,9 +208,10 @@ pub fn capture_in_process(
 
     // Shows one pattern and exposes every camera at `exposures`.
     // `new_pattern` is false for repeats of the pattern already on screen.
-    // Frames are numbered in the order they are shown, as the coordinator does;
-    // a simulated camera's noise is a function of the frame number.
-    let mut frame_id = 0u64;
+    // Frames are numbered in the order they are shown, as the coordinator does
+    // (a frame taken again keeps its number); a simulated camera's noise is a
+    // function of the frame number.
+    let frame_id = std::cell::Cell::new(0u64);
     let mut shoot = |pattern: &Pattern,
                      new_pattern: bool,
                      exposures: &[u32],
@@ -191,11 +221,29 @@ pub fn capture_in_process(
         let emitted = scene.emitted(&raster);
         stats.patterns += new_pattern as u64;
         stats.frames += exposures.len() as u64;
-        frame_id += 1;
+        frame_id.set(frame_id.get() + 1);
         cams.iter_mut()
             .map(|c| {
                 let radiance = c.render_emitted(&emitted);
-                c.expose_bracket(&radiance, exposures, bracket.gain, frame_id - 1)
+                c.expose_bracket(&radiance, exposures, bracket.gain, frame_id.get() - 1)
+            })
+            .collect::<Vec<Vec<RawFrame>>>()
+    };
+    // Takes the frame just shown again, on `cams` only.
+    let retake = |pattern: &Pattern,
+                  exposures: &[u32],
+                  cams: &[&SimCamera],
+                  frame_id: u64,
+                  stats: &mut CaptureStats| {
+        let mut raster = vec![0u8; p.pixels()];
+        pattern.rasterize(p, &mut raster);
+        let emitted = scene.emitted(&raster);
+        stats.frames += exposures.len() as u64;
+        stats.bracket_retakes += 1;
+        cams.iter()
+            .map(|c| {
+                let radiance = c.render_emitted(&emitted);
+                c.expose_bracket(&radiance, exposures, bracket.gain, frame_id)
             })
             .collect::<Vec<Vec<RawFrame>>>()
     };
@@ -271,6 +319,8 @@ pub fn capture_in_process(
         flood.push(cal.flood);
     }
     let mut planner = settings.scheme.planner(p);
+    let brackets = BracketPlanner::from_calibration(&summaries, settings.bracket_margin)
+        .expect("simulated cameras are calibrated alike");
 
     while let Some(plan) = planner.next_level(&summaries) {
         let level_start = Instant::now();
@@ -278,8 +328,31 @@ pub fn capture_in_process(
         for pl in pipelines.iter_mut() {
             pl.begin_level(&plan).expect("calibrated");
         }
+        // Planned per frame, or the whole calibrated bracket for every frame.
+        let exposures = match settings.plan_brackets {
+            true => brackets.plan(&plan, &summaries, p),
+            false => vec![brackets.ladder().to_vec(); plan.frames.len()],
+        };
         for (f, pattern) in plan.frames.iter().enumerate() {
-            let shots = shoot(pattern, true, &bracket.exposures_us, cameras, &mut stats);
+            let mut shots = shoot(pattern, true, &exposures[f], cameras, &mut stats);
+            // Cameras whose frame saturated where a shorter exposure exists take
+            // it again with every calibrated exposure, under the same number.
+            let again: Vec<usize> = (0..cameras.len())
+                .filter(|&i| pipelines[i].needs_shorter(&shots[i]))
+                .collect();
+            if !again.is_empty() {
+                let cams: Vec<&SimCamera> = again.iter().map(|&i| &cameras[i]).collect();
+                let retaken = retake(
+                    pattern,
+                    brackets.ladder(),
+                    &cams,
+                    frame_id.get() - 1,
+                    &mut stats,
+                );
+                for (&i, s) in again.iter().zip(retaken) {
+                    shots[i] = s;
+                }
+            }
             for (i, s) in shots.iter().enumerate() {
                 let mut image = pipelines[i].merge(s).expect("calibrated");
                 observer(CaptureEvent::Measured {

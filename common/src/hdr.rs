@@ -151,6 +151,30 @@ impl DarkReference {
         &self.mean[i]
     }
 
+    /// For every exposure (shortest first), the brightest radiometric value the
+    /// camera measures at it without any sample reaching saturation, taking
+    /// the brightest dark level of any pixel.
+    pub fn ceilings(
+        &self,
+        gain: f32,
+        response: &SensorResponse,
+        params: &MergeParams,
+    ) -> Vec<(u32, f32)> {
+        let top = response.lin(response.max_dn) - params.headroom_dn;
+        self.exposures_us
+            .iter()
+            .zip(&self.mean)
+            .map(|(&e, mean)| {
+                let dark = mean
+                    .iter()
+                    .flat_map(|v| v.iter().copied())
+                    .fold(0.0f32, f32::max);
+                let scale = e as f32 * gain * response.radiometric_scale;
+                (e, ((top - dark) / scale).max(0.0))
+            })
+            .collect()
+    }
+
     /// The HDR noise floor in radiometric units: `sigmas` standard deviations of a
     /// dark sample at the longest exposure, exposure and gain divided out.
     pub fn noise_floor(&self, sigmas: f32, gain: f32, response: &SensorResponse) -> f32 {
@@ -168,6 +192,15 @@ pub struct MergeParams {
     pub floor_dn: f32,
     /// Samples within this many DN of `max_dn` get zero weight (saturation).
     pub headroom_dn: f32,
+}
+
+/// Whether some sample of `frame` is at saturation (where the merge gives it no weight).
+pub fn saturates(frame: &RawFrame, response: &SensorResponse, params: &MergeParams) -> bool {
+    let top = response.lin(response.max_dn) - params.headroom_dn;
+    frame
+        .data
+        .iter()
+        .any(|v| v.iter().any(|&z| response.lin(z) >= top))
 }
 
 /// Merges one bracket into radiometric RGB values.

@@ -28,6 +28,7 @@
 #![allow(clippy::needless_range_loop)]
 
 pub mod acquisition;
+pub mod brackets;
 pub mod capture;
 pub mod colouring;
 pub mod column;

@@ -9,7 +9,9 @@
 use crate::acquisition::{LevelOutput, LevelPlan, PixelTracker, Rgb};
 use crate::capture::{CaptureSettings, ResponseMode};
 use crate::geometry::ProjectorSize;
-use crate::hdr::{merge, recover_response, DarkReference, MergeParams, RawFrame, SensorResponse};
+use crate::hdr::{
+    merge, recover_response, saturates, DarkReference, MergeParams, RawFrame, SensorResponse,
+};
 use serde::{Deserialize, Serialize};
 
 /// Figures of a camera's calibration.
@@ -157,7 +159,12 @@ impl CameraPipeline {
             .settings
             .scheme
             .tracker(self.projector, self.pixels, noise_floor);
-        let output = tracker.calibrate(&flood);
+        let mut output = tracker.calibrate(&flood);
+        output.summary.ceilings = self.dark.as_ref().expect("just built").ceilings(
+            self.settings.bracket.gain,
+            &self.response,
+            &self.params,
+        );
         self.tracker = Some(tracker);
         self.flood_raw.clear();
         self.darks.clear();
@@ -185,6 +192,22 @@ impl CameraPipeline {
             ));
         }
         Ok(merge(frames, dark, &self.response, &self.params))
+    }
+
+    /// Whether a level frame taken at `frames` must be taken again with every
+    /// calibrated exposure: its shortest exposure saturates somewhere and a
+    /// shorter one was calibrated (the bracket planner predicted the frame
+    /// dimmer than it is). With the shortest calibrated exposure a frame is
+    /// used as it is: the floodlit frame, the brightest, did not saturate there.
+    pub fn needs_shorter(&self, frames: &[RawFrame]) -> bool {
+        let (Some(dark), Some(first)) = (&self.dark, frames.iter().min_by_key(|f| f.exposure_us))
+        else {
+            return false;
+        };
+        dark.exposures_us
+            .first()
+            .is_some_and(|&e| e < first.exposure_us)
+            && saturates(first, &self.response, &self.params)
     }
 
     fn tracker(&mut self) -> Result<&mut Box<dyn PixelTracker>, String> {

@@ -18,7 +18,7 @@ use crate::pattern::Pattern;
 use serde::{de::DeserializeOwned, Deserialize, Serialize};
 
 /// Bumped on every incompatible change; checked at join.
-pub const PROTOCOL_VERSION: u32 = 2;
+pub const PROTOCOL_VERSION: u32 = 3;
 
 /// Largest control-stream message (a level plan of a 4K projector at pixel level
 /// fits with room to spare).
@@ -194,7 +194,10 @@ pub struct CameraExposure {
     /// The camera's own timestamp of each frame of the bracket (its clock;
     /// empty for simulated cameras).
     pub device_timestamps_ns: Vec<u64>,
-    /// For floodlit frames: the shortest exposure saturates somewhere.
+    /// For floodlit frames: the shortest exposure saturates somewhere. For
+    /// level frames: the camera saturated at the frame's shortest exposure
+    /// while a shorter one is calibrated, and did not use the frame; the
+    /// coordinator shows it again with every calibrated exposure.
     pub saturated: bool,
 }
 

@@ -448,3 +448,119 @@ fn renormalisation_matches_the_floodlit_frame() {
     let e = evaluate(&s, &c.transport, Reconstruction::Bicubic, 4, 9);
     assert!(e.relight_rel_rmse < 0.05, "{e:?}");
 }
+
+fn run_settings(
+    scene: &Arc<SimScene>,
+    settings: &CaptureSettings,
+    observer: &mut dyn FnMut(CaptureEvent),
+) -> (Capture, Evaluation) {
+    let mut cams: Vec<SimCamera> = (0..scene.cameras.len())
+        .map(|i| SimCamera::new(scene.clone(), i, SensorModel::default(), 500 + i as u64))
+        .collect();
+    let capture = capture_in_process(&mut cams, settings, observer);
+    let eval = evaluate(scene, &capture.transport, Reconstruction::Bicubic, 8, 9);
+    (capture, eval)
+}
+
+/// No child block is brighter than its parent (light is additive): every
+/// block a tracker subdivides reports a brightest value at most its parent's,
+/// up to the noise of two measurements. This is what the bracket planner
+/// relies on; checked on the measured summaries of a scene with mirror paths.
+#[test]
+fn a_subdivided_block_is_never_brighter_than_its_parent() {
+    use common::geometry::quad;
+    let s = scene(SceneKind::MirrorCaustic, (64, 48), (48, 36), 2, 3);
+    let settings = CaptureSettings::new(Scheme::from_name("adaptive").unwrap(), bracket());
+    let mut parents: Option<Vec<common::acquisition::LevelSummary>> = None;
+    let mut checked = 0;
+    let (c, _) = run_settings(&s, &settings, &mut |ev| {
+        if let CaptureEvent::LevelDone { summaries, .. } = ev {
+            for (cam, now) in summaries.iter().enumerate() {
+                let (Some(prev), Some(BlockGrid::Quad { level })) = (&parents, now.grid) else {
+                    continue;
+                };
+                let prev = &prev[cam];
+                assert_eq!(now.brightest.len(), now.subdivided.len());
+                for (&b, &v) in now.subdivided.iter().zip(&now.brightest) {
+                    let up = quad::parent(level, b);
+                    let i = prev.subdivided.binary_search(&up).unwrap_or_else(|_| {
+                        panic!("camera {cam}: block {b} at level {level} has a parent {up} nobody subdivided")
+                    });
+                    let bound = prev.brightest[i];
+                    assert!(
+                        v <= 1.1 * bound + 1e-3,
+                        "camera {cam}: block {b} at level {level} measured {v}, its parent {bound}"
+                    );
+                    checked += 1;
+                }
+            }
+            parents = Some(summaries.to_vec());
+        }
+    });
+    assert!(
+        c.stats.levels.len() >= 4 && checked > 1000,
+        "{checked} blocks checked"
+    );
+}
+
+/// Brackets planned per frame take fewer exposures than the whole calibrated
+/// bracket and measure T as well (against the ground truth), and their
+/// predictions hold: no frame saturates at its shortest exposure. (On this
+/// scene the saving is small, 4%: most frames light some block on a direct
+/// or mirror path, as bright as the floodlit frame.)
+#[test]
+fn planned_brackets_take_fewer_exposures_and_measure_as_well() {
+    let s = scene(SceneKind::MirrorCaustic, (64, 48), (48, 36), 2, 3);
+    let scheme = Scheme::from_name("hierarchical").unwrap();
+    let mut settings = CaptureSettings::new(scheme, bracket());
+    settings.plan_brackets = false;
+    let (whole, ew) = run_settings(&s, &settings, &mut |_| {});
+    settings.plan_brackets = true;
+    let (planned, ep) = run_settings(&s, &settings, &mut |_| {});
+    println!(
+        "whole bracket: {} patterns, {} frames, dual {:.4}, relight {:.4}; planned: {} patterns, {} frames, dual {:.4}, relight {:.4}, {} retaken",
+        whole.stats.patterns, whole.stats.frames, ew.dual_rel_rmse, ew.relight_rel_rmse,
+        planned.stats.patterns, planned.stats.frames, ep.dual_rel_rmse, ep.relight_rel_rmse,
+        planned.stats.bracket_retakes
+    );
+    assert_eq!(
+        planned.stats.patterns, whole.stats.patterns,
+        "the same levels and frames"
+    );
+    assert!(
+        planned.stats.frames < whole.stats.frames,
+        "{} frames planned, {} with the whole bracket",
+        planned.stats.frames,
+        whole.stats.frames
+    );
+    assert_eq!(planned.stats.bracket_retakes, 0);
+    assert!(ep.dual_rel_rmse <= 1.05 * ew.dual_rel_rmse + 1e-3);
+    assert!(ep.relight_rel_rmse <= 1.05 * ew.relight_rel_rmse + 1e-3);
+}
+
+/// A bracket planned too short (a margin far below 1 predicts every frame
+/// dim) saturates: those cameras' frames are taken again with every
+/// calibrated exposure, and T is as good as with the whole bracket.
+#[test]
+fn a_frame_brighter_than_planned_is_taken_again_with_the_whole_bracket() {
+    let s = scene(SceneKind::MirrorCaustic, (64, 48), (48, 36), 2, 3);
+    let scheme = Scheme::from_name("hierarchical").unwrap();
+    let mut settings = CaptureSettings::new(scheme, bracket());
+    settings.plan_brackets = false;
+    let (whole, ew) = run_settings(&s, &settings, &mut |_| {});
+    settings.plan_brackets = true;
+    settings.bracket_margin = 1e-4;
+    let (short, es) = run_settings(&s, &settings, &mut |_| {});
+    println!(
+        "whole: dual {:.4}; planned too short: {} retaken, {} frames (whole {}), dual {:.4}",
+        ew.dual_rel_rmse,
+        short.stats.bracket_retakes,
+        short.stats.frames,
+        whole.stats.frames,
+        es.dual_rel_rmse
+    );
+    assert!(short.stats.bracket_retakes > 10);
+    assert_eq!(short.stats.patterns, whole.stats.patterns);
+    assert!(es.dual_rel_rmse <= 1.05 * ew.dual_rel_rmse + 1e-3);
+    assert!(es.relight_rel_rmse <= 1.05 * ew.relight_rel_rmse + 1e-3);
+}

@@ -31,6 +31,16 @@ pub struct BenchArgs {
     /// Cameras of the frame-count captures, WxH.
     #[arg(long, value_parser = demo::parse_size, default_value = "80x60")]
     pub camera: (u32, u32),
+    /// Scenes of the frame-count captures.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "plane,mirror-caustic,diffuse-box"
+    )]
+    pub scenes: Vec<String>,
+    /// Camera counts of the frame-count captures.
+    #[arg(long, value_delimiter = ',', default_value = "1,4")]
+    pub frame_cameras: Vec<usize>,
     /// Agent counts of the orchestration figure.
     #[arg(long, value_delimiter = ',', default_value = "1,4,8,16")]
     pub agents: Vec<usize>,
@@ -57,6 +67,7 @@ struct FramesRow {
     scheme: String,
     patterns: u64,
     frames_per_camera: u64,
+    bracket_retakes: u64,
     dual_rel_rmse: f64,
     seconds: f64,
 }
@@ -184,42 +195,70 @@ pub fn run(a: BenchArgs) -> Result<()> {
     Ok(())
 }
 
+/// The paper's algorithm: greedy colouring, every frame at the whole
+/// calibrated bracket (the configured one, extended until the floodlit frame
+/// does not saturate: a fixed bracket must hold the brightest frame).
+const PAPER: &str = "paper: adaptive, greedy, fixed bracket";
+
 /// Frames per scheme: the paper's adaptive algorithm as written (greedy
-/// colouring, one fixed bracket) against the project's hierarchical DSATUR.
+/// colouring, one fixed bracket) against the project's schemes (DSATUR,
+/// brackets planned per frame from the parent level).
 fn frames(a: &BenchArgs, b: &mut Bench) {
+    let adaptive = Scheme::from_name("adaptive").unwrap();
     let schemes = [
         (
-            "paper: adaptive, greedy",
+            PAPER,
             Scheme::Adaptive {
                 colouring: Colouring::Greedy,
             },
+            false,
         ),
-        ("adaptive, dsatur", Scheme::from_name("adaptive").unwrap()),
+        ("adaptive, dsatur, fixed bracket", adaptive.clone(), false),
+        ("adaptive, dsatur, planned brackets", adaptive, true),
         (
-            "hierarchical, dsatur",
+            "hierarchical, dsatur, planned brackets",
             Scheme::from_name("hierarchical").unwrap(),
+            true,
         ),
-        ("fixed-blocks", Scheme::from_name("fixed-blocks").unwrap()),
+        (
+            "hierarchical, paper's store rule, dsatur, planned brackets",
+            Scheme::Hierarchical {
+                colouring: Colouring::Dsatur,
+                subdivide_above: 12.0,
+                min_share: 0.0,
+                concentration: 0.0,
+            },
+            true,
+        ),
+        (
+            "fixed-blocks",
+            Scheme::from_name("fixed-blocks").unwrap(),
+            false,
+        ),
     ];
     for kind in [
         SceneKind::Plane,
         SceneKind::MirrorCaustic,
         SceneKind::DiffuseBox,
     ] {
-        for cameras in [1usize, 4] {
+        if !a.scenes.iter().any(|s| s == kind.name()) {
+            continue;
+        }
+        for &cameras in &a.frame_cameras {
             let mut cfg = RigConfig::demo();
             cfg.scene.kind = kind.clone();
             cfg.projector.width = a.projector.0;
             cfg.projector.height = a.projector.1;
             cfg.set_cameras(cameras, a.camera.0, a.camera.1);
             let scene = Arc::new(SimScene::build(cfg.scene_params()).expect("built-in scene"));
-            for (name, scheme) in &schemes {
+            for (name, scheme, plan_brackets) in &schemes {
                 let t = Instant::now();
                 let mut cams: Vec<SimCamera> = (0..cameras)
                     .map(|i| SimCamera::for_rig(scene.clone(), i, i, cfg.sensor.clone(), 1))
                     .collect();
                 let settings = CaptureSettings {
                     scheme: scheme.clone(),
+                    plan_brackets: *plan_brackets,
                     ..cfg.capture.clone()
                 };
                 let c = capture_in_process(&mut cams, &settings, &mut |_| {});
@@ -230,6 +269,7 @@ fn frames(a: &BenchArgs, b: &mut Bench) {
                     scheme: name.to_string(),
                     patterns: c.stats.patterns,
                     frames_per_camera: c.stats.frames,
+                    bracket_retakes: c.stats.bracket_retakes,
                     dual_rel_rmse: e.dual_rel_rmse,
                     seconds: t.elapsed().as_secs_f64(),
                 };
@@ -280,6 +320,7 @@ fn planner() -> PlannerRow {
                 }),
                 subdivided: all.clone(),
                 conflict_sets: sets,
+                ..Default::default()
             }
         })
         .collect();
@@ -550,29 +591,44 @@ fn print_table(b: &Bench) {
     println!("machine: {}", b.machine);
     if !b.frames.is_empty() {
         println!("\nframes (patterns, exposures per camera, dual error)");
-        println!("| scene | cameras | scheme | patterns | frames | dual_rel_rmse | s |");
-        println!("|---|---|---|---|---|---|---|");
+        println!(
+            "| scene | cameras | scheme | patterns | frames | bracket retakes | dual_rel_rmse | s |"
+        );
+        println!("|---|---|---|---|---|---|---|---|");
         for r in &b.frames {
             println!(
-                "| {} | {} | {} | {} | {} | {:.4} | {:.1} |",
+                "| {} | {} | {} | {} | {} | {} | {:.4} | {:.1} |",
                 r.scene,
                 r.cameras,
                 r.scheme,
                 r.patterns,
                 r.frames_per_camera,
+                r.bracket_retakes,
                 r.dual_rel_rmse,
                 r.seconds
             );
         }
-        for pair in b.frames.chunks(4) {
-            let (paper, best) = (&pair[0], &pair[2]);
+        // Against the paper's row of the same scene and cameras.
+        let mut paper: Option<&FramesRow> = None;
+        for r in &b.frames {
+            if r.scheme == PAPER {
+                paper = Some(r);
+                continue;
+            }
+            let Some(pp) = paper.filter(|p| p.scene == r.scene && p.cameras == r.cameras) else {
+                continue;
+            };
+            let fewer = 1.0 - r.frames_per_camera as f64 / pp.frames_per_camera as f64;
+            let met = fewer >= 0.25 && r.dual_rel_rmse <= pp.dual_rel_rmse;
             println!(
-                "  {} x{}: hierarchical uses {:.0}% fewer frames than the paper's algorithm (target 25%), dual {:.4} vs {:.4}",
-                paper.scene,
-                paper.cameras,
-                100.0 * (1.0 - best.frames_per_camera as f64 / paper.frames_per_camera as f64),
-                best.dual_rel_rmse,
-                paper.dual_rel_rmse
+                "  {} x{} {}: {:.0}% fewer frames than the paper's algorithm, dual {:.5} vs {:.5} (target: 25% fewer at equal or lower error: {})",
+                r.scene,
+                r.cameras,
+                r.scheme,
+                100.0 * fewer,
+                r.dual_rel_rmse,
+                pp.dual_rel_rmse,
+                if met { "met" } else { "missed" }
             );
         }
     }

@@ -85,7 +85,8 @@ pub fn capture(
     let retakes = outcome.frames.iter().filter(|f| f.attempt > 0).count();
     if retakes > 0 {
         eprintln!(
-            "{retakes} frame showings were repeats (windows missed, frames lost, agents rejoining)"
+            "{retakes} frame showings were repeats (windows missed, frames lost, agents rejoining, {} brighter than their planned bracket)",
+            outcome.stats.bracket_retakes
         );
     }
     for r in &outcome.rejoins {

@@ -14,6 +14,7 @@
 
 use anyhow::{anyhow, bail, Context, Result};
 use common::acquisition::{LevelEntries, LevelPlan, LevelSummary, Rgb, TransportEntry};
+use common::brackets::BracketPlanner;
 use common::capture::{CaptureStats, LevelStats};
 use common::column::{self, DecodeLimits, ValueFormat};
 use common::config::{DisplayDriver, RigConfig, View};
@@ -931,6 +932,9 @@ struct Session {
     progress: crate::progress::Progress,
     /// T entries in the store so far.
     entries_stored: u64,
+    /// Every calibrated exposure, shortest first: a level frame a camera
+    /// saturated at its planned bracket is taken again with these.
+    ladder: Vec<u32>,
 }
 
 impl Session {
@@ -971,6 +975,7 @@ impl Session {
             attempts: HashMap::new(),
             progress: Default::default(),
             entries_stored: 0,
+            ladder: Vec::new(),
         }
     }
 
@@ -1547,6 +1552,33 @@ impl Session {
                             );
                             // The retake stands in for this agent's share of the frame.
                             flight.push_back(retake);
+                        } else if matches!(flight[pos].schedule.kind, FrameKind::Level { .. })
+                            && d.cameras.iter().any(|c| c.saturated)
+                        {
+                            // Brighter than its bracket was planned for: the
+                            // cameras that saturated did not use it.
+                            let s = flight[pos].schedule.clone();
+                            if s.exposures_us.first() <= self.ladder.first() {
+                                bail!(
+                                    "agent '{agent}' reported frame {} saturated at {} us, the shortest calibrated exposure",
+                                    d.frame_id,
+                                    s.exposures_us.first().copied().unwrap_or(0)
+                                );
+                            }
+                            let attempt = self.next_attempt(d.frame_id);
+                            debug!(%agent, frame = d.frame_id, attempt, "saturated at its planned bracket: taking it again with every exposure");
+                            let ladder = self.ladder.clone();
+                            let retake = self.schedule(
+                                s.kind,
+                                s.pattern.clone(),
+                                &ladder,
+                                Some((s.frame_id, attempt)),
+                                0,
+                                std::slice::from_ref(&agent),
+                            );
+                            self.stats.frames += ladder.len() as u64;
+                            self.stats.bracket_retakes += 1;
+                            flight.push_back(retake);
                         } else if let Some(k) = ours(d.frame_id) {
                             saturated[k] |= d.cameras.iter().any(|c| c.saturated);
                         }
@@ -1743,7 +1775,7 @@ impl Session {
     async fn levels(&mut self, mut history: Vec<Vec<LevelSummary>>) -> Result<()> {
         let p = self.cfg().projector_size();
         let mut planner = self.cfg().capture.scheme.planner(p);
-        let bracket = self.cfg().capture.bracket.exposures_us.clone();
+        let brackets = self.bracket_planner(&history[0])?;
         let mut summaries = history.pop().expect("the calibration's summaries");
         for (i, s) in history.iter().enumerate() {
             match planner.next_level(s) {
@@ -1774,15 +1806,22 @@ impl Session {
             self.progress
                 .begin(format!("level {}", plan.index), plan.frames.len(), lit);
             self.broadcast(CoordinatorMessage::Level(plan.clone()));
-            let frames = (0..plan.frames.len())
-                .map(|i| {
+            // Planned per frame, or the whole calibrated bracket for every frame.
+            let exposures = match &brackets {
+                Some(b) => b.plan(&plan, &summaries, p),
+                None => vec![self.ladder.clone(); plan.frames.len()],
+            };
+            let frames = exposures
+                .into_iter()
+                .enumerate()
+                .map(|(i, e)| {
                     (
                         FrameKind::Level {
                             level: plan.index,
                             index: i as u32,
                         },
                         None,
-                        bracket.clone(),
+                        e,
                     )
                 })
                 .collect();
@@ -1804,6 +1843,29 @@ impl Session {
             self.record_progress(Some(plan.index), Some(stats))?;
         }
         Ok(())
+    }
+
+    /// The bracket planner, from the calibration's summaries (`None`: every
+    /// level frame takes the whole calibrated bracket, `self.ladder`).
+    fn bracket_planner(&mut self, calibration: &[LevelSummary]) -> Result<Option<BracketPlanner>> {
+        let capture = &self.shared.cfg.capture;
+        self.ladder = calibration
+            .first()
+            .map(|s| s.ceilings.iter().map(|c| c.0).collect())
+            .unwrap_or_default();
+        if self.ladder.is_empty() {
+            // A store written before brackets were planned.
+            self.ladder = capture.bracket.exposures_us.clone();
+            if capture.plan_brackets {
+                warn!(
+                    "the calibration has no exposure ceilings: every frame takes the whole bracket"
+                );
+            }
+            return Ok(None);
+        }
+        let planner = BracketPlanner::from_calibration(calibration, capture.bracket_margin)
+            .map_err(|e| anyhow!("planning brackets: {e}"))?;
+        Ok(capture.plan_brackets.then_some(planner))
     }
 
     /// Ends a level on every agent, collects summaries and columns, stores

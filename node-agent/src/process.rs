@@ -18,6 +18,7 @@ use common::wire::{
     FrameDone, FrameKind, FrameSchedule, CALIBRATION_LEVEL, MAX_ENTRIES_PER_BLOB,
 };
 use rayon::prelude::*;
+use std::collections::HashSet;
 use std::sync::mpsc;
 use std::sync::Arc;
 use tokio::sync::mpsc::UnboundedSender;
@@ -65,6 +66,10 @@ pub struct Processor {
     seed: u64,
     plan: Option<LevelPlan>,
     raster: Vec<u8>,
+    /// (frame, camera) of the level's frames a camera has used: a frame shown
+    /// again (taken again with every exposure after another camera
+    /// saturated) is used only by the cameras that did not use it yet.
+    used: HashSet<(u64, usize)>,
 }
 
 /// A camera this agent drives: one sensor, one or more views (sub-views of a
@@ -145,6 +150,7 @@ impl Processor {
             scene,
             seed: rig.scene.seed,
             plan: None,
+            used: HashSet::new(),
             raster: vec![0; projector.pixels()],
         })
     }
@@ -190,6 +196,7 @@ impl Processor {
             c.pipeline.begin_level(&plan)?;
         }
         self.plan = Some(plan);
+        self.used.clear();
         Ok(())
     }
 
@@ -218,17 +225,22 @@ impl Processor {
         };
         let raws = self.raw_frames(&schedule, &emitted, pixels)?;
         let kind = schedule.kind;
+        let used = &self.used;
+        let id = schedule.frame_id;
         let saturated: Vec<bool> = self
             .cameras
             .par_iter_mut()
+            .enumerate()
             .zip(raws)
-            .map(|(c, raw)| -> Result<bool, String> {
+            .map(|((i, c), raw)| -> Result<bool, String> {
                 match kind {
                     FrameKind::Flood => Ok(c.pipeline.add_flood(raw)),
                     FrameKind::Dark => {
                         c.pipeline.add_dark(raw);
                         Ok(false)
                     }
+                    FrameKind::Level { .. } if used.contains(&(id, i)) => Ok(false),
+                    FrameKind::Level { .. } if c.pipeline.needs_shorter(&raw) => Ok(true),
                     FrameKind::Level { index, .. } => {
                         let image = c.pipeline.merge(&raw)?;
                         c.pipeline.observe(index as usize, &image)?;
@@ -237,6 +249,13 @@ impl Processor {
                 }
             })
             .collect::<Result<_, String>>()?;
+        if let FrameKind::Level { .. } = kind {
+            for (i, s) in saturated.iter().enumerate() {
+                if !s {
+                    self.used.insert((id, i));
+                }
+            }
+        }
         for (e, s) in exposures.iter_mut().zip(saturated) {
             e.saturated = s;
         }

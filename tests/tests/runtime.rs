@@ -594,3 +594,63 @@ fn an_agent_killed_mid_level_and_restarted_rejoins_and_the_t_is_the_undisturbed_
         .all(|l| l.starts_with("agent agent-1 was lost during level")));
     e2e::assert_stored_t_is_undisturbed(&rig);
 }
+
+/// Brackets planned far too short (a margin far below 1): bright level frames
+/// saturate at their shortest exposure; each is shown again for the agents
+/// whose cameras saturated, with every calibrated exposure, and used only by
+/// those cameras. The stored T is the in-process capture's with the same
+/// settings, which takes the same frames again.
+#[test]
+fn frames_brighter_than_their_planned_bracket_are_taken_again_and_t_is_unchanged() {
+    let mut cfg = real_time_rig(2);
+    cfg.capture.bracket_margin = 1e-4;
+    let rig = Rig::new("short-brackets", cfg);
+    let mut coordinator = rig.start_coordinator();
+    let mut agents: Vec<_> = (0..2)
+        .map(|i| rig.start_agent(&format!("agent-{i}")))
+        .collect();
+    let status = wait(&mut coordinator, Duration::from_secs(180));
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "coordinator failed: {}",
+        rig.log("coordinator")
+    );
+    for a in agents.iter_mut() {
+        let _ = wait(a, Duration::from_secs(10));
+    }
+    let scene = Arc::new(SimScene::build(rig.cfg.scene_params()).unwrap());
+    let mut cams: Vec<common::sim::SimCamera> = (0..2)
+        .map(|i| {
+            common::sim::SimCamera::for_rig(
+                scene.clone(),
+                i,
+                i,
+                rig.cfg.sensor.clone(),
+                rig.cfg.scene.seed,
+            )
+        })
+        .collect();
+    let reference = common::capture::capture_in_process(&mut cams, &rig.cfg.capture, &mut |_| {});
+    assert!(
+        reference.stats.bracket_retakes > 0,
+        "the short margin made no frame saturate"
+    );
+    let t = Store::open(&rig.store()).unwrap().read_transport().unwrap();
+    assert_same_transport(&t, &reference.transport);
+
+    // The repeats were taken with the shortest exposure any showing used.
+    let frames = e2e::read_timing(&rig.timing());
+    let shortest = frames.iter().map(|f| f.exposures_us[0]).min().unwrap();
+    let full = frames
+        .iter()
+        .filter(|f| f.attempt > 0 && f.exposures_us[0] == shortest)
+        .count();
+    println!(
+        "{} frames retaken in process; {full} repeats over the network with every exposure",
+        reference.stats.bracket_retakes
+    );
+    assert!(full > 0);
+    assert!(rig
+        .log("coordinator")
+        .contains("brighter than their planned bracket"));
+}

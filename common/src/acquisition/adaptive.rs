@@ -239,6 +239,8 @@ impl AdaptiveTracker {
             stored_counts: Vec<u32>,
             sets: HashSet<Vec<u32>>,
             subdivided: Vec<u32>,
+            /// (block, value) of every measurement above the floor, for `brightest`.
+            seen: Vec<(u32, f32)>,
         }
         let parts: Vec<Part> = bounds
             .par_windows(2)
@@ -251,6 +253,7 @@ impl AdaptiveTracker {
                     stored_counts: Vec::with_capacity(w[1] - w[0]),
                     sets: HashSet::new(),
                     subdivided: Vec::new(),
+                    seen: Vec::new(),
                 };
                 let mut split = Vec::new();
                 let mut split_density = Vec::new();
@@ -268,6 +271,9 @@ impl AdaptiveTracker {
                         let v = peak(m);
                         if v < floor {
                             continue;
+                        }
+                        if !last {
+                            part.seen.push((self.cand[c], v));
                         }
                         let store = last
                             || store_below.is_some_and(|rule| {
@@ -324,6 +330,7 @@ impl AdaptiveTracker {
         let mut entries = Vec::with_capacity(parts.iter().map(|p| p.entries.len()).sum());
         let mut sets: HashSet<Vec<u32>> = HashSet::new();
         let mut subdivided = Vec::new();
+        let mut seen = Vec::with_capacity(parts.iter().map(|p| p.seen.len()).sum());
         let mut stored_counts = Vec::with_capacity(self.pixels);
         for part in parts {
             for n in part.offsets {
@@ -334,10 +341,12 @@ impl AdaptiveTracker {
             entries.extend_from_slice(&part.entries);
             sets.extend(part.sets);
             subdivided.extend_from_slice(&part.subdivided);
+            seen.extend_from_slice(&part.seen);
             stored_counts.extend_from_slice(&part.stored_counts);
         }
         subdivided.sort_unstable();
         subdivided.dedup();
+        let brightest = brightest_of(&subdivided, seen);
         let mut conflict_sets: Vec<Vec<u32>> = sets.into_iter().collect();
         conflict_sets.sort_unstable();
 
@@ -354,6 +363,8 @@ impl AdaptiveTracker {
                 grid: Some(grid),
                 subdivided,
                 conflict_sets,
+                brightest,
+                ceilings: Vec::new(),
             },
         }
     }
@@ -381,6 +392,25 @@ impl AdaptiveTracker {
         self.stored_offsets = offsets;
         self.stored = stored;
     }
+}
+
+/// The brightest value measured from each block of `subdivided` (sorted),
+/// over every pixel that measured it above the floor, whether it subdivided
+/// the block or stored it there.
+fn brightest_of(subdivided: &[u32], mut seen: Vec<(u32, f32)>) -> Vec<f32> {
+    seen.par_sort_unstable_by_key(|x| x.0);
+    let mut out = vec![0.0f32; subdivided.len()];
+    let mut j = 0;
+    for (b, o) in subdivided.iter().zip(out.iter_mut()) {
+        while j < seen.len() && seen[j].0 < *b {
+            j += 1;
+        }
+        while j < seen.len() && seen[j].0 == *b {
+            *o = o.max(seen[j].1);
+            j += 1;
+        }
+    }
+    out
 }
 
 /// Summed-area table of a binary pattern: lit pixels in any rectangle in O(1).

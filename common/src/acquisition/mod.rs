@@ -63,6 +63,18 @@ pub struct LevelSummary {
     /// Distinct sets (two or more blocks each, sorted) that one pixel wants
     /// subdivided together: their children all conflict with each other.
     pub conflict_sets: Vec<Vec<u32>>,
+    /// Per block of `subdivided` (same order), the brightest value (peak
+    /// channel, radiometric) a pixel of this camera measured from it. Light is
+    /// additive, so no child block is brighter at any pixel than its parent:
+    /// the bracket planner ([`crate::brackets`]) takes these as bounds on the
+    /// next level's frames. Empty when the tracker does not know them.
+    #[serde(default)]
+    pub brightest: Vec<f32>,
+    /// Set after the calibration by the camera's pipeline: for every
+    /// calibrated exposure (microseconds, shortest first), the brightest value
+    /// the camera measures at it without saturating anywhere.
+    #[serde(default)]
+    pub ceilings: Vec<(u32, f32)>,
 }
 
 /// One measured T entry: camera pixel `pixel` receives `rgb` when projector block

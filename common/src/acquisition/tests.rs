@@ -8,6 +8,7 @@ fn summary(level: u8, subdivided: Vec<u32>, conflict_sets: Vec<Vec<u32>>) -> Lev
         grid: Some(BlockGrid::Quad { level }),
         subdivided,
         conflict_sets,
+        ..Default::default()
     }
 }
 
