@@ -48,6 +48,17 @@ pub struct CaptureSettings {
     /// value without saturating.
     #[serde(default = "default_bracket_margin")]
     pub bracket_margin: f32,
+    /// Agents round the T values they send to multiples of at most this many
+    /// standard deviations of their camera's dark noise (at the longest
+    /// exposure: the least noise any value has); 0 keeps every f16 bit.
+    #[serde(default = "default_quantise_sigmas")]
+    pub quantise_sigmas: f32,
+    /// Agents keep this many of the f16 mantissa bits of the T values they
+    /// send (7..=10): 7 rounds to 0.39% at most (0.23% RMS), below the shot
+    /// noise of a full pixel on a sensor of up to 65,000 electrons (0.39%),
+    /// and well below that of the 12,000-electron simulated one (0.91%).
+    #[serde(default = "default_value_bits")]
+    pub value_bits: u8,
 }
 
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -73,6 +84,12 @@ fn yes() -> bool {
 fn default_bracket_margin() -> f32 {
     2.0
 }
+fn default_quantise_sigmas() -> f32 {
+    0.5
+}
+fn default_value_bits() -> u8 {
+    7
+}
 
 impl CaptureSettings {
     pub fn new(scheme: Scheme, bracket: Bracket) -> Self {
@@ -86,6 +103,8 @@ impl CaptureSettings {
             response: ResponseMode::Linear,
             plan_brackets: true,
             bracket_margin: default_bracket_margin(),
+            quantise_sigmas: default_quantise_sigmas(),
+            value_bits: default_value_bits(),
         }
     }
 
@@ -101,6 +120,18 @@ impl CaptureSettings {
             return Err(format!(
                 "bracket_margin {} must be a positive number",
                 self.bracket_margin
+            ));
+        }
+        if !(self.quantise_sigmas.is_finite() && (0.0..=4.0).contains(&self.quantise_sigmas)) {
+            return Err(format!(
+                "quantise_sigmas {} must be between 0 and 4",
+                self.quantise_sigmas
+            ));
+        }
+        if !(7..=10).contains(&self.value_bits) {
+            return Err(format!(
+                "value_bits {} must be between 7 and 10",
+                self.value_bits
             ));
         }
         if self.dark_repeats == 0 {

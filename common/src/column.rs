@@ -71,13 +71,25 @@ impl ValueFormat {
 }
 
 /// How [`encode`] writes a blob.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct EncodeOptions {
     pub values: ValueFormat,
     /// zstd compression level: 1 (the default) is fast, 3 was about 5 % smaller
     /// on the demo rig's capture; out-of-range levels are clamped by zstd.
     pub zstd_level: i32,
+    /// F16 only: every value is rounded to the nearest multiple of the largest
+    /// power of two that is at most `quantum` (absolute, in the values' units)
+    /// and not finer than the value's own f16 precision, so the error is at
+    /// most `quantum / 2` besides f16's own. The mantissa bits below it are
+    /// zero and compress. Agents set it to a fraction of their camera's noise
+    /// (`capture.quantise_sigmas`): bits below the noise are noise. 0 (the
+    /// default) keeps every f16 bit. The format is unchanged: decoders never
+    /// need to know.
+    pub quantum: f32,
+    /// F16 only: at most this many of the 10 mantissa bits are kept (values
+    /// rounded to a relative precision of `2^-(bits + 1)`); 10 keeps them all.
+    pub mantissa_bits: u8,
 }
 
 impl Default for EncodeOptions {
@@ -85,6 +97,8 @@ impl Default for EncodeOptions {
         EncodeOptions {
             values: ValueFormat::F16,
             zstd_level: 1,
+            quantum: 0.0,
+            mantissa_bits: 10,
         }
     }
 }
@@ -235,10 +249,24 @@ pub fn encode(entries: &[TransportEntry], opts: &EncodeOptions) -> Vec<u8> {
                 .fold(0.0f64, |m, v| m.max(f64::from(v).abs()));
             let e = scale_exponent(max_abs);
             let factor = 2f64.powi(i32::from(e));
+            // The power of two of the step, in the scaled values' units.
+            let step = if opts.quantum > 0.0 && opts.quantum.is_finite() {
+                (f64::from(opts.quantum) * factor).log2().floor() as i32
+            } else {
+                i32::MIN
+            };
+            let keep = opts.mantissa_bits.min(10);
             let bits: Vec<u16> = order
                 .iter()
                 .flat_map(|e| e.rgb)
-                .map(|v| f16::from_f64(f64::from(v) * factor).to_bits())
+                .map(|v| {
+                    let b = f16::from_f64(f64::from(v) * factor).to_bits();
+                    if step == i32::MIN && keep == 10 {
+                        b
+                    } else {
+                        quantise_f16(b, step, keep)
+                    }
+                })
                 .collect();
             for plane in 0..2 {
                 payload.extend(bits.iter().map(|b| (b >> (8 * plane)) as u8));
@@ -266,6 +294,30 @@ pub fn encode(entries: &[TransportEntry], opts: &EncodeOptions) -> Vec<u8> {
     out.extend_from_slice(&count_u32(payload.len()).to_le_bytes());
     out.extend_from_slice(&frame);
     out
+}
+
+/// f16 `bits` rounded to the nearest multiple of `2^step` or to `keep`
+/// mantissa bits, whichever is coarser, dropping at most its 10 mantissa bits
+/// (a carry into the exponent is the next binade's value).
+fn quantise_f16(bits: u16, step: i32, keep: u8) -> u16 {
+    let sign = bits & 0x8000;
+    let mag = bits & 0x7fff;
+    if mag >= 0x7c00 {
+        return bits; // infinite or NaN: never encoded
+    }
+    // One unit in the last place is 2^(exponent - 25) (subnormals: exponent 1).
+    let ulp = i32::from(mag >> 10).max(1) - 25;
+    let drop = (step.saturating_sub(ulp))
+        .max(10 - i32::from(keep))
+        .clamp(0, 10) as u32;
+    if drop == 0 {
+        return bits;
+    }
+    let rounded = (mag + (1 << (drop - 1))) & !((1u16 << drop) - 1);
+    if rounded >= 0x7c00 {
+        return bits;
+    }
+    sign | rounded
 }
 
 /// Unpacks a blob, checking everything against `limits`. The entries come back
@@ -688,10 +740,14 @@ mod tests {
     const F16: EncodeOptions = EncodeOptions {
         values: ValueFormat::F16,
         zstd_level: 1,
+        quantum: 0.0,
+        mantissa_bits: 10,
     };
     const F32: EncodeOptions = EncodeOptions {
         values: ValueFormat::F32,
         zstd_level: 1,
+        quantum: 0.0,
+        mantissa_bits: 10,
     };
 
     fn limits(blocks: u32, pixels: u32) -> DecodeLimits {
@@ -906,6 +962,8 @@ mod tests {
             let opts = EncodeOptions {
                 values,
                 zstd_level: level,
+                quantum: 0.0,
+                mantissa_bits: 10,
             };
             let blob = encode(&entries, &opts);
             let per = blob.len() as f64 / entries.len() as f64;
@@ -1407,5 +1465,66 @@ mod tests {
             decode(&blob, &limits(8, 12)).unwrap(),
             sorted(entries.to_vec())
         );
+    }
+
+    /// Rounding to a quantum and to fewer mantissa bits: every value within
+    /// `quantum / 2` plus its relative precision (`2^-(bits + 1)`, f16's own
+    /// `2^-11` at 10 bits) of the exact one, the blob smaller, the same entries.
+    #[test]
+    fn values_rounded_to_a_quantum_stay_within_half_of_it_and_compress() {
+        let mut rng = crate::sim::Rng::new(5);
+        let entries: Vec<TransportEntry> = (0..20_000u32)
+            .map(|i| {
+                // Noise-like values over four decades, a few negative.
+                let v = |r: &mut crate::sim::Rng| (10f32.powf(4.0 * r.uniform() - 3.0)) - 0.0005;
+                TransportEntry {
+                    block: i / 8,
+                    pixel: (i * 7919) % 50_000,
+                    rgb: [v(&mut rng), v(&mut rng), v(&mut rng)],
+                }
+            })
+            .collect();
+        let limits = DecodeLimits {
+            blocks: u32::MAX,
+            pixels: u32::MAX,
+            max_entries: entries.len(),
+        };
+        let exact = encode(&entries, &F16);
+        let mut sorted = entries.clone();
+        sorted.sort_by_key(|e| (e.block, e.pixel));
+        for (quantum, mantissa_bits) in [(1e-3f32, 10u8), (0.03, 10), (0.0, 7), (1e-3, 8)] {
+            let opts = EncodeOptions {
+                quantum,
+                mantissa_bits,
+                ..F16
+            };
+            // f16's own rounding, then the dropped bits'.
+            let dropped = if mantissa_bits < 10 {
+                2f32.powi(-(i32::from(mantissa_bits) + 1))
+            } else {
+                0.0
+            };
+            let rel = 2f32.powi(-11) + dropped;
+            let blob = encode(&entries, &opts);
+            assert!(
+                blob.len() < exact.len(),
+                "{} >= {}",
+                blob.len(),
+                exact.len()
+            );
+            let back = decode(&blob, &limits).unwrap();
+            assert_eq!(back.len(), sorted.len());
+            let mut worst = 0.0f32;
+            for (a, b) in back.iter().zip(&sorted) {
+                assert_eq!((a.block, a.pixel), (b.block, b.pixel));
+                for c in 0..3 {
+                    let allowed = quantum / 2.0 + b.rgb[c].abs() * rel;
+                    worst = worst.max((a.rgb[c] - b.rgb[c]).abs() / allowed);
+                }
+            }
+            assert!(worst <= 1.0 + 1e-5, "{opts:?}: error {worst} of the bound");
+            // The rounding was applied: some error comes near the bound.
+            assert!(worst > 0.4, "{opts:?} was not applied ({worst})");
+        }
     }
 }

@@ -210,6 +210,22 @@ impl CameraPipeline {
             && saturates(first, &self.response, &self.params)
     }
 
+    /// The step the camera's T values may be rounded to when they are sent
+    /// (`quantise_sigmas` dark-noise sigmas, radiometric units; 0 before
+    /// calibration or when off).
+    pub fn value_quantum(&self) -> f32 {
+        let Some(dark) = &self.dark else {
+            return 0.0;
+        };
+        let sigma = dark.noise_floor(1.0, self.settings.bracket.gain, &self.response);
+        self.settings.quantise_sigmas * sigma
+    }
+
+    /// The f16 mantissa bits the camera's T values keep when they are sent.
+    pub fn value_bits(&self) -> u8 {
+        self.settings.value_bits
+    }
+
     fn tracker(&mut self) -> Result<&mut Box<dyn PixelTracker>, String> {
         self.tracker
             .as_mut()

@@ -94,7 +94,12 @@ struct AgentRow {
 #[derive(Serialize)]
 struct CodecRow {
     entries: usize,
+    /// Values rounded as agents send them (`quantise_sigmas` of the noise).
+    quantum: f32,
     bytes_per_entry: f64,
+    /// Every f16 bit kept.
+    bytes_per_entry_exact: f64,
+    encode_mb_per_s_exact: f64,
     encode_mb_per_s: f64,
     decode_mb_per_s: f64,
     memcpy_mb_per_s: f64,
@@ -469,7 +474,24 @@ fn codec() -> CodecRow {
         })
         .collect();
     let entries: usize = levels.iter().map(|l| l.len()).sum();
-    let opts = EncodeOptions::default();
+    // What an agent sends: values rounded to `quantise_sigmas` of the noise
+    // and to `value_bits` mantissa bits.
+    let quantum = c.stats.noise_floor[0] * cfg.capture.quantise_sigmas / cfg.capture.noise_sigmas;
+    let opts = EncodeOptions {
+        quantum,
+        mantissa_bits: cfg.capture.value_bits,
+        ..Default::default()
+    };
+    let mut enc_exact = Vec::new();
+    let mut exact = 0;
+    for _ in 0..5 {
+        let t = Instant::now();
+        exact = levels
+            .iter()
+            .map(|l| column::encode(l, &EncodeOptions::default()).len())
+            .sum::<usize>();
+        enc_exact.push(t.elapsed().as_secs_f64());
+    }
     let (mut enc, mut dec, mut cpy) = (Vec::new(), Vec::new(), Vec::new());
     let mut bytes = 0;
     for _ in 0..5 {
@@ -499,14 +521,17 @@ fn codec() -> CodecRow {
     let mb = entries as f64 * 16.0 / 1e6;
     let row = CodecRow {
         entries,
+        quantum,
         bytes_per_entry: bytes as f64 / entries as f64,
+        bytes_per_entry_exact: exact as f64 / entries as f64,
+        encode_mb_per_s_exact: mb / median(enc_exact),
         encode_mb_per_s: mb / median(enc),
         decode_mb_per_s: mb / median(dec),
         memcpy_mb_per_s: mb / median(cpy),
     };
     eprintln!(
-        "  codec: {} entries, {:.2} B/entry, encode {:.0} MB/s, decode {:.0} MB/s (memcpy {:.0} MB/s)",
-        row.entries, row.bytes_per_entry, row.encode_mb_per_s, row.decode_mb_per_s, row.memcpy_mb_per_s
+        "  codec: {} entries, {:.2} B/entry rounded to {:.2e} ({:.2} with every f16 bit), encode {:.0} MB/s, decode {:.0} MB/s (memcpy {:.0} MB/s)",
+        row.entries, row.bytes_per_entry, row.quantum, row.bytes_per_entry_exact, row.encode_mb_per_s, row.decode_mb_per_s, row.memcpy_mb_per_s
     );
     row
 }
@@ -646,8 +671,8 @@ fn print_table(b: &Bench) {
     }
     if let Some(c) = &b.codec {
         println!(
-            "codec: {:.2} bytes per RGB entry, encode {:.0} MB/s, decode {:.0} MB/s, memcpy {:.0} MB/s (targets <= 4.5 B, >= 500 MB/s)",
-            c.bytes_per_entry, c.encode_mb_per_s, c.decode_mb_per_s, c.memcpy_mb_per_s
+            "codec: {:.2} bytes per RGB entry ({:.2} with every f16 bit), encode {:.0} MB/s ({:.0} with every bit), decode {:.0} MB/s, memcpy {:.0} MB/s (targets <= 4.5 B, >= 500 MB/s)",
+            c.bytes_per_entry, c.bytes_per_entry_exact, c.encode_mb_per_s, c.encode_mb_per_s_exact, c.decode_mb_per_s, c.memcpy_mb_per_s
         );
     }
     for o in &b.orchestration {

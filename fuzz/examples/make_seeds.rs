@@ -330,6 +330,8 @@ fn column_seeds(hier: &Run, fixed: &Run) -> Vec<(String, Vec<u8>)> {
                         &EncodeOptions {
                             values,
                             zstd_level: 1,
+                            quantum: 0.0,
+                            mantissa_bits: 10,
                         },
                     );
                     let mut seed = column_prefix(blocks, pixels as u16, entries.len()).to_vec();

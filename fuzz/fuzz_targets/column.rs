@@ -54,6 +54,8 @@ fuzz_target!(|data: &[u8]| {
         &EncodeOptions {
             values,
             zstd_level: 1,
+            quantum: 0.0,
+            mantissa_bits: 10,
         },
     );
     let back = column::decode(&again, &limits).expect("a re-encoded blob decodes");

@@ -397,17 +397,32 @@ impl Processor {
                     level,
                     ColumnContent::Flood,
                     &flood,
-                    ValueFormat::F32,
+                    EncodeOptions {
+                        values: ValueFormat::F32,
+                        ..Default::default()
+                    },
                     out,
                 );
             }
             if let Some(LevelEntries { grid, entries: e }) = output.entries {
+                let pipeline = &self
+                    .cameras
+                    .iter()
+                    .find(|c| c.rig_index == camera)
+                    .expect("own camera")
+                    .pipeline;
+                let opts = EncodeOptions {
+                    values: self.values,
+                    quantum: pipeline.value_quantum(),
+                    mantissa_bits: pipeline.value_bits(),
+                    ..Default::default()
+                };
                 parts = self.send_columns(
                     camera,
                     level,
                     ColumnContent::Entries { grid },
                     &e,
-                    self.values,
+                    opts,
                     out,
                 );
                 entries = e.len() as u64;
@@ -457,29 +472,22 @@ impl Processor {
         Ok(())
     }
 
-    /// Encodes entries in parts and queues them; returns the number of parts.
+    /// Encodes entries in parts (values rounded as `opts` says) and queues
+    /// them; returns the number of parts.
     fn send_columns(
         &self,
         camera: u32,
         level: u32,
         content: ColumnContent,
         entries: &[TransportEntry],
-        values: ValueFormat,
+        opts: EncodeOptions,
         out: &UnboundedSender<Outgoing>,
     ) -> u32 {
         let chunks: Vec<&[TransportEntry]> = entries.chunks(MAX_ENTRIES_PER_BLOB / 4).collect();
         let parts = chunks.len() as u32;
         let blobs: Vec<Vec<u8>> = chunks
             .par_iter()
-            .map(|c| {
-                column::encode(
-                    c,
-                    &EncodeOptions {
-                        values,
-                        ..Default::default()
-                    },
-                )
-            })
+            .map(|c| column::encode(c, &opts))
             .collect();
         for (part, (blob, c)) in blobs.into_iter().zip(&chunks).enumerate() {
             let header = ColumnHeader {

@@ -392,11 +392,23 @@ pub fn in_process(cfg: &RigConfig, scene: &Arc<SimScene>) -> Transport {
     capture_in_process(&mut cams, settings, &mut |_| {}).transport
 }
 
-/// The same entries at every level of every camera, values equal up to the f16
-/// encoding of the columns.
+/// The same entries at every level of every camera, values equal up to the
+/// agents' rounding: to f16 and then 7 mantissa bits (`value_bits`: relative
+/// 2^-11 + 2^-8) and to
+/// a tenth of the noise floor (`quantise_sigmas` 0.5 of `noise_sigmas` 5, the
+/// defaults), so a value is off by at most a twentieth of the floor besides.
+/// Every stored entry is above the floor, so the smallest stored peak bounds
+/// the floor from above.
 pub fn assert_same_transport(t: &Transport, reference: &Transport) {
     assert_eq!(t.cameras.len(), reference.cameras.len());
     for (c, (a, b)) in t.cameras.iter().zip(&reference.cameras).enumerate() {
+        let smallest = b
+            .levels
+            .iter()
+            .flat_map(|l| l.values.iter())
+            .map(|v| v[0].max(v[1]).max(v[2]))
+            .fold(f32::INFINITY, f32::min);
+        let rounding = 0.05 * smallest.min(1e30) * 1.01;
         assert_eq!(a.levels.len(), b.levels.len(), "camera {c}");
         for (la, lb) in a.levels.iter().zip(&b.levels) {
             assert_eq!(la.grid, lb.grid);
@@ -404,7 +416,8 @@ pub fn assert_same_transport(t: &Transport, reference: &Transport) {
             assert_eq!(la.pixels, lb.pixels, "camera {c} {:?}", la.grid);
             for (va, vb) in la.values.iter().zip(&lb.values) {
                 for k in 0..3 {
-                    let tol = 1e-3 * vb[k].abs() + 1e-9;
+                    let tol =
+                        (2f32.powi(-8) + 2f32.powi(-11)) * 1.01 * vb[k].abs() + rounding + 1e-9;
                     assert!((va[k] - vb[k]).abs() <= tol, "{va:?} vs {vb:?}");
                 }
             }
