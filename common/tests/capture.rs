@@ -507,9 +507,12 @@ fn a_subdivided_block_is_never_brighter_than_its_parent() {
 /// bracket and measure T as well (against the ground truth), and their
 /// predictions hold: no frame saturates at its shortest exposure. (On this
 /// scene the saving is small, 4%: most frames light some block on a direct
-/// or mirror path, as bright as the floodlit frame.)
+/// or mirror path, as bright as the floodlit frame.) A bracket planned too
+/// short (a margin far below 1 predicts every frame dim) saturates: those
+/// cameras' frames are taken again with every calibrated exposure, and T is
+/// as good as with the whole bracket.
 #[test]
-fn planned_brackets_take_fewer_exposures_and_measure_as_well() {
+fn planned_brackets_take_fewer_exposures_and_frames_brighter_than_planned_are_taken_again() {
     let s = scene(SceneKind::MirrorCaustic, (64, 48), (48, 36), 2, 3);
     let scheme = Scheme::from_name("hierarchical").unwrap();
     let mut settings = CaptureSettings::new(scheme, bracket());
@@ -517,16 +520,31 @@ fn planned_brackets_take_fewer_exposures_and_measure_as_well() {
     let (whole, ew) = run_settings(&s, &settings, &mut |_| {});
     settings.plan_brackets = true;
     let (planned, ep) = run_settings(&s, &settings, &mut |_| {});
-    println!(
-        "whole bracket: {} patterns, {} frames, dual {:.4}, relight {:.4}; planned: {} patterns, {} frames, dual {:.4}, relight {:.4}, {} retaken",
-        whole.stats.patterns, whole.stats.frames, ew.dual_rel_rmse, ew.relight_rel_rmse,
-        planned.stats.patterns, planned.stats.frames, ep.dual_rel_rmse, ep.relight_rel_rmse,
-        planned.stats.bracket_retakes
-    );
-    assert_eq!(
-        planned.stats.patterns, whole.stats.patterns,
-        "the same levels and frames"
-    );
+    settings.bracket_margin = 1e-4;
+    let (short, es) = run_settings(&s, &settings, &mut |_| {});
+    for (name, c, e) in [
+        ("whole bracket", &whole, &ew),
+        ("planned", &planned, &ep),
+        ("planned too short", &short, &es),
+    ] {
+        println!(
+            "{name}: {} patterns, {} frames, {} retaken, dual {:.4}, relight {:.4}",
+            c.stats.patterns,
+            c.stats.frames,
+            c.stats.bracket_retakes,
+            e.dual_rel_rmse,
+            e.relight_rel_rmse
+        );
+        assert_eq!(
+            c.stats.patterns, whole.stats.patterns,
+            "{name}: the same levels and frames"
+        );
+        assert!(e.dual_rel_rmse <= 1.05 * ew.dual_rel_rmse + 1e-3, "{name}");
+        assert!(
+            e.relight_rel_rmse <= 1.05 * ew.relight_rel_rmse + 1e-3,
+            "{name}"
+        );
+    }
     assert!(
         planned.stats.frames < whole.stats.frames,
         "{} frames planned, {} with the whole bracket",
@@ -534,33 +552,5 @@ fn planned_brackets_take_fewer_exposures_and_measure_as_well() {
         whole.stats.frames
     );
     assert_eq!(planned.stats.bracket_retakes, 0);
-    assert!(ep.dual_rel_rmse <= 1.05 * ew.dual_rel_rmse + 1e-3);
-    assert!(ep.relight_rel_rmse <= 1.05 * ew.relight_rel_rmse + 1e-3);
-}
-
-/// A bracket planned too short (a margin far below 1 predicts every frame
-/// dim) saturates: those cameras' frames are taken again with every
-/// calibrated exposure, and T is as good as with the whole bracket.
-#[test]
-fn a_frame_brighter_than_planned_is_taken_again_with_the_whole_bracket() {
-    let s = scene(SceneKind::MirrorCaustic, (64, 48), (48, 36), 2, 3);
-    let scheme = Scheme::from_name("hierarchical").unwrap();
-    let mut settings = CaptureSettings::new(scheme, bracket());
-    settings.plan_brackets = false;
-    let (whole, ew) = run_settings(&s, &settings, &mut |_| {});
-    settings.plan_brackets = true;
-    settings.bracket_margin = 1e-4;
-    let (short, es) = run_settings(&s, &settings, &mut |_| {});
-    println!(
-        "whole: dual {:.4}; planned too short: {} retaken, {} frames (whole {}), dual {:.4}",
-        ew.dual_rel_rmse,
-        short.stats.bracket_retakes,
-        short.stats.frames,
-        whole.stats.frames,
-        es.dual_rel_rmse
-    );
     assert!(short.stats.bracket_retakes > 10);
-    assert_eq!(short.stats.patterns, whole.stats.patterns);
-    assert!(es.dual_rel_rmse <= 1.05 * ew.dual_rel_rmse + 1e-3);
-    assert!(es.relight_rel_rmse <= 1.05 * ew.relight_rel_rmse + 1e-3);
 }

@@ -427,6 +427,29 @@ pub fn assert_same_transport(t: &Transport, reference: &Transport) {
 
 /// Waits until every stored camera has `levels` levels (calibration included),
 /// then a little more, so that the next level is part-way shown.
+/// Runs a whole capture on `rig` with agents `agent-0..agents`: the
+/// coordinator and every agent must exit successfully within 180 s.
+pub fn run_capture(rig: &Rig, agents: usize) {
+    let mut coordinator = rig.start_coordinator();
+    let mut children: Vec<_> = (0..agents)
+        .map(|i| rig.start_agent(&format!("agent-{i}")))
+        .collect();
+    let status = wait(&mut coordinator, Duration::from_secs(180));
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "coordinator failed: {}",
+        rig.log("coordinator")
+    );
+    for (i, a) in children.iter_mut().enumerate() {
+        let s = wait(a, Duration::from_secs(10));
+        assert!(
+            s.is_some_and(|s| s.success()),
+            "agent-{i}: {}",
+            rig.log(&format!("agent-{i}"))
+        );
+    }
+}
+
 pub fn wait_for_levels(rig: &Rig, coordinator: &mut Child, levels: usize, extra: Duration) {
     let t = Instant::now();
     loop {

@@ -24,24 +24,7 @@ use std::time::{Duration, Instant};
 #[test]
 fn four_agents_capture_the_truth_and_match_the_in_process_capture() {
     let rig = Rig::new("four", real_time_rig(4));
-    let mut coordinator = rig.start_coordinator();
-    let mut agents: Vec<_> = (0..4)
-        .map(|i| rig.start_agent(&format!("agent-{i}")))
-        .collect();
-    let status = wait(&mut coordinator, Duration::from_secs(180));
-    assert!(
-        status.is_some_and(|s| s.success()),
-        "coordinator failed: {}",
-        rig.log("coordinator")
-    );
-    for (i, a) in agents.iter_mut().enumerate() {
-        let s = wait(a, Duration::from_secs(10));
-        assert!(
-            s.is_some_and(|s| s.success()),
-            "agent-{i}: {}",
-            rig.log(&format!("agent-{i}"))
-        );
-    }
+    e2e::run_capture(&rig, 4);
 
     // The stored T against the ground truth, with the capture core's thresholds.
     let store = Store::open(&rig.store()).unwrap();
@@ -605,19 +588,7 @@ fn frames_brighter_than_their_planned_bracket_are_taken_again_and_t_is_unchanged
     let mut cfg = real_time_rig(2);
     cfg.capture.bracket_margin = 1e-4;
     let rig = Rig::new("short-brackets", cfg);
-    let mut coordinator = rig.start_coordinator();
-    let mut agents: Vec<_> = (0..2)
-        .map(|i| rig.start_agent(&format!("agent-{i}")))
-        .collect();
-    let status = wait(&mut coordinator, Duration::from_secs(180));
-    assert!(
-        status.is_some_and(|s| s.success()),
-        "coordinator failed: {}",
-        rig.log("coordinator")
-    );
-    for a in agents.iter_mut() {
-        let _ = wait(a, Duration::from_secs(10));
-    }
+    e2e::run_capture(&rig, 2);
     let scene = Arc::new(SimScene::build(rig.cfg.scene_params()).unwrap());
     let mut cams: Vec<common::sim::SimCamera> = (0..2)
         .map(|i| {
