@@ -184,8 +184,9 @@ pub struct CaptureStats {
     pub dark_noise_dn: Vec<f32>,
     pub noise_floor: Vec<f32>,
     pub wall_s: f64,
-    /// Frames taken again with every calibrated exposure because a camera
-    /// saturated at the planned bracket's shortest (counted once per frame).
+    /// Showings taken again with every calibrated exposure because a camera
+    /// saturated at the planned bracket's shortest: in process one per frame,
+    /// over the network one per agent whose cameras saturated.
     #[serde(default)]
     pub bracket_retakes: u64,
 }
@@ -237,8 +238,8 @@ pub fn capture_in_process(
     let mut stats = CaptureStats::default();
     let mut raster = vec![0u8; p.pixels()];
 
-    // Shows one pattern and exposes every camera at `exposures`.
-    // `new_pattern` is false for repeats of the pattern already on screen.
+    // Shows one pattern and exposes every camera at `exposures`; returns the
+    // brackets and the light the pattern emits. `new_pattern` is false for repeats of the pattern already on screen.
     // Frames are numbered in the order they are shown, as the coordinator does
     // (a frame taken again keeps its number); a simulated camera's noise is a
     // function of the frame number.
@@ -253,27 +254,26 @@ pub fn capture_in_process(
         stats.patterns += new_pattern as u64;
         stats.frames += exposures.len() as u64;
         frame_id.set(frame_id.get() + 1);
-        cams.iter_mut()
+        let shots = cams
+            .iter_mut()
             .map(|c| {
                 let radiance = c.render_emitted(&emitted);
                 c.expose_bracket(&radiance, exposures, bracket.gain, frame_id.get() - 1)
             })
-            .collect::<Vec<Vec<RawFrame>>>()
+            .collect::<Vec<Vec<RawFrame>>>();
+        (shots, emitted)
     };
-    // Takes the frame just shown again, on `cams` only.
-    let retake = |pattern: &Pattern,
+    // Takes the frame just shown (its light `emitted`) again, on `cams` only.
+    let retake = |emitted: &[Rgb],
                   exposures: &[u32],
                   cams: &[&SimCamera],
                   frame_id: u64,
                   stats: &mut CaptureStats| {
-        let mut raster = vec![0u8; p.pixels()];
-        pattern.rasterize(p, &mut raster);
-        let emitted = scene.emitted(&raster);
         stats.frames += exposures.len() as u64;
         stats.bracket_retakes += 1;
         cams.iter()
             .map(|c| {
-                let radiance = c.render_emitted(&emitted);
+                let radiance = c.render_emitted(emitted);
                 c.expose_bracket(&radiance, exposures, bracket.gain, frame_id)
             })
             .collect::<Vec<Vec<RawFrame>>>()
@@ -297,7 +297,7 @@ pub fn capture_in_process(
     let mut exposures = bracket.exposures_us.clone();
     let mut new_pattern = true;
     loop {
-        let shots = shoot(
+        let (shots, _) = shoot(
             &Pattern::Flood,
             new_pattern,
             &exposures,
@@ -317,7 +317,7 @@ pub fn capture_in_process(
     }
     let flood_exposures = pipelines[0].flood_exposures();
     for r in 0..settings.dark_repeats {
-        let shots = shoot(
+        let (shots, _) = shoot(
             &Pattern::Dark,
             r == 0,
             &flood_exposures,
@@ -365,7 +365,7 @@ pub fn capture_in_process(
             false => vec![brackets.ladder().to_vec(); plan.frames.len()],
         };
         for (f, pattern) in plan.frames.iter().enumerate() {
-            let mut shots = shoot(pattern, true, &exposures[f], cameras, &mut stats);
+            let (mut shots, emitted) = shoot(pattern, true, &exposures[f], cameras, &mut stats);
             // Cameras whose frame saturated where a shorter exposure exists take
             // it again with every calibrated exposure, under the same number.
             let again: Vec<usize> = (0..cameras.len())
@@ -374,7 +374,7 @@ pub fn capture_in_process(
             if !again.is_empty() {
                 let cams: Vec<&SimCamera> = again.iter().map(|&i| &cameras[i]).collect();
                 let retaken = retake(
-                    pattern,
+                    &emitted,
                     brackets.ladder(),
                     &cams,
                     frame_id.get() - 1,

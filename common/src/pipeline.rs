@@ -87,14 +87,7 @@ impl CameraPipeline {
     pub fn add_flood(&mut self, frames: Vec<RawFrame>) -> bool {
         self.flood_raw.extend(frames);
         self.flood_raw.sort_by_key(|f| f.exposure_us);
-        let top = self
-            .response
-            .max_dn
-            .saturating_sub(self.settings.headroom_dn as u16);
-        self.flood_raw[0]
-            .data
-            .iter()
-            .any(|v| v.iter().any(|&z| z >= top))
+        saturates(&self.flood_raw[0], &self.response, &self.params)
     }
 
     /// The exposures the floodlit frame was taken at; the dark frames repeat them.

@@ -621,7 +621,13 @@ fn frames_brighter_than_their_planned_bracket_are_taken_again_and_t_is_unchanged
         reference.stats.bracket_retakes
     );
     assert!(full > 0);
-    assert!(rig
-        .log("coordinator")
-        .contains("brighter than their planned bracket"));
+    // The capture's summary counts them.
+    let log = rig.log("coordinator");
+    let counted: u64 = log
+        .split(" brighter than their planned bracket")
+        .next()
+        .and_then(|before| before.rsplit(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no count of bracket retakes in the summary: {log}"));
+    assert!(counted > 0, "{log}");
 }
