@@ -175,6 +175,14 @@ pub struct AdaptiveTracker {
     cand: Vec<u32>,
     meas: Vec<Rgb>,
     frame_of_block: Vec<u16>,
+    /// Per frame of the level, the candidates it lights as (slot, pixel) in
+    /// slot order, frame `f`'s at `lit_offsets[f]..lit_offsets[f + 1]`: an
+    /// observation costs the candidates its frame lights, not all of them.
+    /// Rebuilt by `begin_level`, so not part of the saved state.
+    #[serde(skip)]
+    lit_offsets: Vec<u32>,
+    #[serde(skip)]
+    lit_slots: Vec<(u32, u32)>,
     frames: Vec<Pattern>,
     last: bool,
     /// Coarse entries stored per pixel (level, block, value), for leak correction.
@@ -203,12 +211,47 @@ impl AdaptiveTracker {
             cand: Vec::new(),
             meas: Vec::new(),
             frame_of_block: Vec::new(),
+            lit_offsets: Vec::new(),
+            lit_slots: Vec::new(),
             frames: Vec::new(),
             last: false,
             stored_offsets: vec![0; pixels + 1],
             stored: Vec::new(),
             leak_correction: store_below.is_some(),
         }
+    }
+
+    /// Builds `lit_offsets` and `lit_slots` from `frame_of_block`: a counting
+    /// sort of the candidates by the frame that lights them.
+    fn index_frames(&mut self) {
+        let frames = self.frames.len();
+        // Between levels (a restored checkpoint) the candidates are the next
+        // level's and no frame lights them yet.
+        let frame_of = |c: usize| {
+            let f = *self.frame_of_block.get(self.cand[c] as usize)? as usize;
+            (f < frames).then_some(f)
+        };
+        let mut offsets = vec![0u32; frames + 1];
+        for c in 0..self.cand.len() {
+            if let Some(f) = frame_of(c) {
+                offsets[f + 1] += 1;
+            }
+        }
+        for f in 0..frames {
+            offsets[f + 1] += offsets[f];
+        }
+        let mut next = offsets.clone();
+        let mut slots = vec![(0u32, 0u32); offsets[frames] as usize];
+        for k in 0..self.pixels {
+            for c in self.cand_offsets[k]..self.cand_offsets[k + 1] {
+                if let Some(f) = frame_of(c as usize) {
+                    slots[next[f] as usize] = (c, k as u32);
+                    next[f] += 1;
+                }
+            }
+        }
+        self.lit_offsets = offsets;
+        self.lit_slots = slots;
     }
 
     /// The candidate blocks of camera pixel `k` at the current level.
@@ -447,6 +490,7 @@ impl PixelTracker for AdaptiveTracker {
     }
     fn load_state(&mut self, state: &[u8]) -> Result<(), String> {
         *self = super::load(state)?;
+        self.index_frames();
         Ok(())
     }
 
@@ -484,53 +528,49 @@ impl PixelTracker for AdaptiveTracker {
                 }
             }
         }
+        self.index_frames();
     }
 
     fn observe(&mut self, frame: usize, image: &[Rgb]) {
         assert_eq!(image.len(), self.pixels);
+        let Some(&[from, to]) = self.lit_offsets.get(frame..frame + 2) else {
+            return; // not a frame of this level: it lights no candidate
+        };
         let p = self.projector;
         let lit = (self.leak_correction && !self.stored.is_empty())
             .then(|| LitTable::new(&self.frames[frame], p));
-        let bounds = self.chunk_bounds();
-        let cbounds: Vec<usize> = bounds
-            .iter()
-            .map(|&k| self.cand_offsets[k] as usize)
-            .collect();
+        let slots = &self.lit_slots[from as usize..to as usize];
+        // Slots ascend, so chunks of them write disjoint ranges of `meas`.
+        let mut bounds: Vec<usize> = vec![0];
+        bounds.extend(slots.iter().step_by(CHUNK).skip(1).map(|s| s.0 as usize));
+        bounds.push(self.meas.len());
         let mut meas = std::mem::take(&mut self.meas);
-        let pieces = split_at_bounds(&mut meas, &cbounds);
+        let pieces = split_at_bounds(&mut meas, &bounds);
         let this = &*self;
         pieces
             .into_par_iter()
-            .zip(bounds.par_windows(2))
-            .for_each(|(piece, w)| {
-                let base = this.cand_offsets[w[0]] as usize;
-                for k in w[0]..w[1] {
-                    let (a, b) = (
-                        this.cand_offsets[k] as usize,
-                        this.cand_offsets[k + 1] as usize,
-                    );
-                    for c in a..b {
-                        if this.frame_of_block[this.cand[c] as usize] as usize != frame {
-                            continue;
-                        }
-                        let mut m = image[k];
-                        if let Some(lit) = &lit {
-                            let (sa, sb) = (
-                                this.stored_offsets[k] as usize,
-                                this.stored_offsets[k + 1] as usize,
-                            );
-                            for &(l, id, v) in &this.stored[sa..sb] {
-                                let r = BlockGrid::Quad { level: l }.rect(id, p);
-                                let f = lit.lit(r) as f32 / r.area() as f32;
-                                if f > 0.0 {
-                                    for ch in 0..3 {
-                                        m[ch] -= v[ch] * f;
-                                    }
+            .zip(bounds.par_iter())
+            .zip(slots.par_chunks(CHUNK))
+            .for_each(|((piece, &base), chunk)| {
+                for &(c, k) in chunk {
+                    let k = k as usize;
+                    let mut m = image[k];
+                    if let Some(lit) = &lit {
+                        let (sa, sb) = (
+                            this.stored_offsets[k] as usize,
+                            this.stored_offsets[k + 1] as usize,
+                        );
+                        for &(l, id, v) in &this.stored[sa..sb] {
+                            let r = BlockGrid::Quad { level: l }.rect(id, p);
+                            let f = lit.lit(r) as f32 / r.area() as f32;
+                            if f > 0.0 {
+                                for ch in 0..3 {
+                                    m[ch] -= v[ch] * f;
                                 }
                             }
                         }
-                        piece[c - base] = m;
                     }
+                    piece[c as usize - base] = m;
                 }
             });
         self.meas = meas;
