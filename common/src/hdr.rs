@@ -212,52 +212,193 @@ pub fn merge(
 ) -> Vec<Rgb> {
     assert!(!frames.is_empty());
     let n = frames[0].data.len();
-    let darks: Vec<&[[f32; 3]]> = frames
+    let inputs: Vec<Exposure> = frames
         .iter()
-        .map(|f| dark.for_exposure(f.exposure_us))
+        .map(|f| {
+            assert_eq!(f.data.len(), n, "frames of one bracket differ in size");
+            let dark = dark.for_exposure(f.exposure_us).as_flattened();
+            assert_eq!(dark.len(), 3 * n, "dark frame of another size");
+            Exposure {
+                raw: f.data.as_flattened(),
+                dark,
+                scale: f.exposure_us as f32 * f.gain * response.radiometric_scale,
+            }
+        })
         .collect();
     let top = response.lin(response.max_dn) - params.headroom_dn;
-    let scale: Vec<f32> = frames
-        .iter()
-        .map(|f| f.exposure_us as f32 * f.gain * response.radiometric_scale)
-        .collect();
-    (0..n)
-        .into_par_iter()
-        .map(|k| {
-            let mut out = [0.0f32; 3];
-            for c in 0..3 {
-                let (mut num, mut den) = (0.0f32, 0.0f32);
-                let mut fallback = None;
-                for (i, f) in frames.iter().enumerate() {
-                    let z = response.lin(f.data[k][c]);
-                    let d = darks[i][k][c];
-                    let lo = d + params.floor_dn;
-                    let signal = z - d;
-                    if z >= top {
-                        // Saturated: the shortest such exposure bounds the value from below.
-                        fallback.get_or_insert(signal / scale[i]);
-                        continue;
-                    }
-                    if z <= lo {
-                        fallback = Some(signal / scale[i]); // the longest unsaturated one wins
-                        continue;
-                    }
-                    // Hat weight, zero at the floor and at saturation, times exposure:
-                    // longer exposures of the same value carry less relative noise.
-                    let mid = (lo + top) / 2.0;
-                    let w = 1.0 - ((z - mid) / (top - mid)).abs();
-                    num += w * signal;
-                    den += w * scale[i];
-                }
-                out[c] = if den > 0.0 {
-                    num / den
-                } else {
-                    fallback.unwrap_or(0.0)
-                };
+    let mut out = vec![[0.0f32; 3]; n];
+    out.as_flattened_mut()
+        .par_chunks_mut(3 * MERGE_CHUNK)
+        .enumerate()
+        .for_each(|(i, out)| {
+            let mut acc = Accumulator::new(out.len());
+            let at = i * 3 * MERGE_CHUNK;
+            for e in &inputs {
+                acc.add(e, at, response, top, params.floor_dn);
             }
-            out
-        })
-        .collect()
+            acc.finish(out);
+        });
+    out
+}
+
+/// An [`Accumulator`]'s arrays, borrowed apart: as arguments of
+/// [`accumulate`] the compiler knows they do not overlap and vectorises its
+/// loop (as fields of one struct it would have to check at run time).
+struct Sums<'a> {
+    num: &'a mut [f32],
+    den: &'a mut [f32],
+    low: &'a mut [f32],
+    has_low: &'a mut [u32],
+    high: &'a mut [f32],
+    has_high: &'a mut [u32],
+}
+
+/// Adds one exposure's samples to the sums, without a branch: eight at a
+/// time with AVX2 where the CPU has it (the compiler finds SSE2's four not
+/// worth it). Both give the same bits: Rust never fuses a multiply and an add.
+fn accumulate(
+    raw: &[u16],
+    dark: &[f32],
+    scale: f32,
+    top: f32,
+    floor_dn: f32,
+    lin: impl Fn(u16) -> f32,
+    s: Sums,
+) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2, checked just above.
+        return unsafe { accumulate_avx2(raw, dark, scale, top, floor_dn, lin, s) };
+    }
+    accumulate_any(raw, dark, scale, top, floor_dn, lin, s)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn accumulate_avx2(
+    raw: &[u16],
+    dark: &[f32],
+    scale: f32,
+    top: f32,
+    floor_dn: f32,
+    lin: impl Fn(u16) -> f32,
+    s: Sums,
+) {
+    accumulate_any(raw, dark, scale, top, floor_dn, lin, s)
+}
+
+#[inline(always)]
+fn accumulate_any(
+    raw: &[u16],
+    dark: &[f32],
+    scale: f32,
+    top: f32,
+    floor_dn: f32,
+    lin: impl Fn(u16) -> f32,
+    s: Sums,
+) {
+    let len = raw.len();
+    let dark = &dark[..len];
+    let (num, den) = (&mut s.num[..len], &mut s.den[..len]);
+    let (low_v, has_low) = (&mut s.low[..len], &mut s.has_low[..len]);
+    let (high_v, has_high) = (&mut s.high[..len], &mut s.has_high[..len]);
+    for j in 0..len {
+        let z = lin(raw[j]);
+        let d = dark[j];
+        let lo = d + floor_dn;
+        let signal = z - d;
+        let saturated = z >= top;
+        // `&`, not `&&`: no branch.
+        let low = !saturated & (z <= lo);
+        // Hat weight, zero at the floor and at saturation, times exposure:
+        // longer exposures of the same value carry less relative noise.
+        let mid = (lo + top) * 0.5;
+        let w = 1.0 - ((z - mid) / (top - mid)).abs();
+        let used = !saturated & !low;
+        num[j] += if used { w * signal } else { 0.0 };
+        den[j] += if used { w * scale } else { 0.0 };
+        let value = signal / scale;
+        // Exposures come shortest first: the last low one is the longest,
+        // the first saturated one the shortest.
+        low_v[j] = if low { value } else { low_v[j] };
+        has_low[j] |= u32::from(low);
+        let first_high = saturated & (has_high[j] == 0);
+        high_v[j] = if first_high { value } else { high_v[j] };
+        has_high[j] |= u32::from(saturated);
+    }
+}
+
+/// Samples per channel a merge task takes (a few per core's L1).
+const MERGE_CHUNK: usize = 1024;
+
+/// One exposure of a bracket, flattened to samples (R, G, B of each pixel).
+struct Exposure<'a> {
+    raw: &'a [u16],
+    dark: &'a [f32],
+    /// Radiometric units to DN: exposure x gain x the sensor's scale.
+    scale: f32,
+}
+
+/// The merge's running sums over the exposures of a run of samples, kept per
+/// sample in arrays so that the loops over them have no branches (they
+/// vectorise).
+struct Accumulator {
+    num: Vec<f32>,
+    den: Vec<f32>,
+    /// The longest exposure's value where a sample was at or below the floor.
+    low: Vec<f32>,
+    has_low: Vec<u32>,
+    /// The shortest exposure's value where a sample was saturated.
+    high: Vec<f32>,
+    has_high: Vec<u32>,
+}
+
+impl Accumulator {
+    fn new(len: usize) -> Self {
+        Accumulator {
+            num: vec![0.0; len],
+            den: vec![0.0; len],
+            low: vec![0.0; len],
+            has_low: vec![0; len],
+            high: vec![0.0; len],
+            has_high: vec![0; len],
+        }
+    }
+
+    fn add(&mut self, e: &Exposure, at: usize, response: &SensorResponse, top: f32, floor_dn: f32) {
+        let len = self.num.len();
+        let (raw, dark) = (&e.raw[at..at + len], &e.dark[at..at + len]);
+        let sums = Sums {
+            num: &mut self.num,
+            den: &mut self.den,
+            low: &mut self.low,
+            has_low: &mut self.has_low,
+            high: &mut self.high,
+            has_high: &mut self.has_high,
+        };
+        if response.linearise.is_empty() {
+            accumulate(raw, dark, e.scale, top, floor_dn, f32::from, sums);
+        } else {
+            accumulate(raw, dark, e.scale, top, floor_dn, |z| response.lin(z), sums);
+        }
+    }
+
+    fn finish(&self, out: &mut [f32]) {
+        for (j, o) in out.iter_mut().enumerate() {
+            let fallback = if self.has_low[j] != 0 {
+                self.low[j]
+            } else if self.has_high[j] != 0 {
+                self.high[j]
+            } else {
+                0.0
+            };
+            *o = if self.den[j] > 0.0 {
+                self.num[j] / self.den[j]
+            } else {
+                fallback
+            };
+        }
+    }
 }
 
 #[cfg(test)]
@@ -312,6 +453,115 @@ mod tests {
             noise_dn: 3.0,
         };
         assert!((dark.noise_floor(4.0, 2.0, &resp) - 4.0 * 3.0 / 1000.0).abs() < 1e-9);
+    }
+
+    /// The merge as its definition reads, one sample at a time.
+    fn merge_one_at_a_time(
+        frames: &[RawFrame],
+        dark: &DarkReference,
+        response: &SensorResponse,
+        params: &MergeParams,
+    ) -> Vec<Rgb> {
+        let top = response.lin(response.max_dn) - params.headroom_dn;
+        (0..frames[0].data.len())
+            .map(|k| {
+                let mut out = [0.0f32; 3];
+                for (c, o) in out.iter_mut().enumerate() {
+                    let (mut num, mut den) = (0.0f32, 0.0f32);
+                    let mut fallback = None;
+                    for f in frames {
+                        let scale = f.exposure_us as f32 * f.gain * response.radiometric_scale;
+                        let z = response.lin(f.data[k][c]);
+                        let d = dark.for_exposure(f.exposure_us)[k][c];
+                        let lo = d + params.floor_dn;
+                        if z >= top {
+                            fallback.get_or_insert((z - d) / scale);
+                        } else if z <= lo {
+                            fallback = Some((z - d) / scale);
+                        } else {
+                            let mid = (lo + top) / 2.0;
+                            let w = 1.0 - ((z - mid) / (top - mid)).abs();
+                            num += w * (z - d);
+                            den += w * scale;
+                        }
+                    }
+                    *o = if den > 0.0 {
+                        num / den
+                    } else {
+                        fallback.unwrap_or(0.0)
+                    };
+                }
+                out
+            })
+            .collect()
+    }
+
+    /// The vectorised merge gives the same bits as the definition, over
+    /// samples below the floor, saturated, in between, and every mix of them
+    /// across a bracket (in any order), for a linear and a non-linear sensor,
+    /// and over more pixels than one task takes.
+    #[test]
+    fn merge_equals_its_definition_sample_by_sample() {
+        let mut rng = crate::sim::Rng::new(11);
+        let n = 3 * MERGE_CHUNK + 17;
+        let exposures = [4000u32, 250, 1000, 16000];
+        let dark = DarkReference {
+            exposures_us: exposures.to_vec(),
+            mean: exposures
+                .iter()
+                .map(|_| {
+                    (0..n)
+                        .map(|_| [0; 3].map(|_: u8| 60.0 + 8.0 * rng.uniform()))
+                        .collect()
+                })
+                .collect(),
+            noise_dn: 2.0,
+        };
+        let frames: Vec<RawFrame> = exposures
+            .iter()
+            .map(|&exposure_us| RawFrame {
+                exposure_us,
+                gain: 1.5,
+                // Uniform over the whole range: a quarter of the samples
+                // saturate at the longest exposure, some sit at the floor.
+                data: (0..n)
+                    .map(|_| [0; 3].map(|_: u8| (rng.uniform() * 4096.0).min(4095.0) as u16))
+                    .collect(),
+            })
+            .collect();
+        let params = MergeParams {
+            floor_dn: 5.0,
+            headroom_dn: 16.0,
+        };
+        let linear = SensorResponse {
+            max_dn: 4095,
+            radiometric_scale: 0.75,
+            linearise: vec![],
+        };
+        let gamma = SensorResponse {
+            linearise: (0..=4095)
+                .map(|z| 4095.0 * (z as f32 / 4095.0).powf(2.2))
+                .collect(),
+            ..linear.clone()
+        };
+        for response in [&linear, &gamma] {
+            let fast = merge(&frames, &dark, response, &params);
+            let slow = merge_one_at_a_time(&frames, &dark, response, &params);
+            let mismatches = fast
+                .iter()
+                .flatten()
+                .zip(slow.iter().flatten())
+                .filter(|(a, b)| a.to_bits() != b.to_bits())
+                .count();
+            assert_eq!(mismatches, 0, "of {} samples", 3 * n);
+            // Every branch of the definition was taken.
+            let top = response.lin(4095) - params.headroom_dn;
+            let all = frames.iter().flat_map(|f| f.data.iter().flatten());
+            assert!(all.clone().any(|&z| response.lin(z) >= top));
+            assert!(all
+                .clone()
+                .any(|&z| response.lin(z) <= 60.0 + params.floor_dn));
+        }
     }
 }
 
