@@ -15,6 +15,7 @@
 
 use crate::acquisition::TransportEntry;
 use half::f16;
+use half::slice::{HalfBitsSliceExt, HalfFloatSliceExt};
 use serde::{Deserialize, Serialize};
 
 /// The first four bytes of every blob.
@@ -202,85 +203,34 @@ pub fn encode(entries: &[TransportEntry], opts: &EncodeOptions) -> Vec<u8> {
         entries.iter().all(|e| e.rgb.iter().all(|v| v.is_finite())),
         "column::encode: non-finite value in the entries"
     );
-    let mut order: Vec<&TransportEntry> = entries.iter().collect();
-    // Stable, so that of two duplicates the first given comes first and stays.
-    order.sort_by_key(|e| (e.block, e.pixel));
-    let before = order.len();
-    order.dedup_by_key(|e| (e.block, e.pixel));
-    debug_assert_eq!(
-        before,
-        order.len(),
-        "column::encode: duplicate (block, pixel) entries"
-    );
-
-    let n = order.len();
     let values = opts.values;
-    let mut payload = Vec::with_capacity(n * (2 + 3 * values.value_bytes()) + 16);
-
-    // Index section: per column the block delta, the entry count, the pixel deltas.
-    let mut columns: u32 = 0;
-    let mut prev_block = 0u32;
-    let mut i = 0;
-    while i < n {
-        let block = order[i].block;
-        let mut j = i;
-        while j < n && order[j].block == block {
-            j += 1;
-        }
-        put_varint(&mut payload, block - prev_block);
-        put_varint(&mut payload, count_u32(j - i));
-        let mut prev_pixel = 0u32;
-        for e in &order[i..j] {
-            put_varint(&mut payload, e.pixel - prev_pixel);
-            prev_pixel = e.pixel;
-        }
-        prev_block = block;
-        columns += 1;
-        i = j;
-    }
-
-    // Value section: R, G, B of every entry in order, byte-shuffled into planes.
-    let scale = match values {
-        ValueFormat::F16 => {
-            let max_abs = order
-                .iter()
-                .flat_map(|e| e.rgb)
-                .filter(|v| v.is_finite())
-                .fold(0.0f64, |m, v| m.max(f64::from(v).abs()));
-            let e = scale_exponent(max_abs);
-            let factor = 2f64.powi(i32::from(e));
-            // The power of two of the step, in the scaled values' units.
-            let step = if opts.quantum > 0.0 && opts.quantum.is_finite() {
-                (f64::from(opts.quantum) * factor).log2().floor() as i32
-            } else {
-                i32::MIN
-            };
-            let keep = opts.mantissa_bits.min(10);
-            let bits: Vec<u16> = order
-                .iter()
-                .flat_map(|e| e.rgb)
-                .map(|v| {
-                    let b = f16::from_f64(f64::from(v) * factor).to_bits();
-                    if step == i32::MIN && keep == 10 {
-                        b
-                    } else {
-                        quantise_f16(b, step, keep)
-                    }
-                })
-                .collect();
-            for plane in 0..2 {
-                payload.extend(bits.iter().map(|b| (b >> (8 * plane)) as u8));
-            }
-            e
-        }
-        ValueFormat::F32 => {
-            let bits: Vec<u32> = order.iter().flat_map(|e| e.rgb).map(f32::to_bits).collect();
-            for plane in 0..4 {
-                payload.extend(bits.iter().map(|b| (b >> (8 * plane)) as u8));
-            }
-            0
-        }
+    // Agents give entries sorted: then they are used as they are.
+    let key = |e: &TransportEntry| u64::from(e.block) << 32 | u64::from(e.pixel);
+    let sorted;
+    let order: &[TransportEntry] = if entries.windows(2).all(|w| key(&w[0]) < key(&w[1])) {
+        entries
+    } else {
+        let mut v = entries.to_vec();
+        // Stable, so that of two duplicates the first given comes first and stays.
+        v.sort_by_key(key);
+        let before = v.len();
+        v.dedup_by_key(|e| key(e));
+        debug_assert_eq!(
+            before,
+            v.len(),
+            "column::encode: duplicate (block, pixel) entries"
+        );
+        sorted = v;
+        &sorted
     };
+    let n = order.len();
+    // The two sections are independent: side by side where that pays.
+    let ((mut payload, columns), (value_bytes, scale)) = if n >= PARALLEL_ENTRIES {
+        rayon::join(|| index_section(order), || value_section(order, opts))
+    } else {
+        (index_section(order), value_section(order, opts))
+    };
+    payload.extend_from_slice(&value_bytes);
 
     let frame = zstd::bulk::compress(&payload, opts.zstd_level)
         .expect("zstd compresses an in-memory buffer");
@@ -296,28 +246,155 @@ pub fn encode(entries: &[TransportEntry], opts: &EncodeOptions) -> Vec<u8> {
     out
 }
 
-/// f16 `bits` rounded to the nearest multiple of `2^step` or to `keep`
-/// mantissa bits, whichever is coarser, dropping at most its 10 mantissa bits
-/// (a carry into the exponent is the next binade's value).
-fn quantise_f16(bits: u16, step: i32, keep: u8) -> u16 {
-    let sign = bits & 0x8000;
-    let mag = bits & 0x7fff;
-    if mag >= 0x7c00 {
-        return bits; // infinite or NaN: never encoded
+/// Entries from which [`encode`] builds its two sections on two threads.
+const PARALLEL_ENTRIES: usize = 1 << 15;
+
+/// The index section of sorted `entries` (per column the block delta, the
+/// entry count, the pixel deltas) and the number of columns.
+fn index_section(entries: &[TransportEntry]) -> (Vec<u8>, u32) {
+    // About two bytes an entry; room for the value section after it.
+    let mut out = Vec::with_capacity(entries.len() * 8 + 16);
+    let n = entries.len();
+    let mut columns: u32 = 0;
+    let mut prev_block = 0u32;
+    let mut i = 0;
+    while i < n {
+        let block = entries[i].block;
+        let mut j = i;
+        while j < n && entries[j].block == block {
+            j += 1;
+        }
+        put_varint(&mut out, block - prev_block);
+        put_varint(&mut out, count_u32(j - i));
+        let mut prev_pixel = 0u32;
+        for e in &entries[i..j] {
+            put_varint(&mut out, e.pixel - prev_pixel);
+            prev_pixel = e.pixel;
+        }
+        prev_block = block;
+        columns += 1;
+        i = j;
     }
-    // One unit in the last place is 2^(exponent - 25) (subnormals: exponent 1).
-    let ulp = i32::from(mag >> 10).max(1) - 25;
-    let drop = (step.saturating_sub(ulp))
-        .max(10 - i32::from(keep))
-        .clamp(0, 10) as u32;
-    if drop == 0 {
-        return bits;
+    (out, columns)
+}
+
+/// The value section of `entries`: R, G, B of every entry in order,
+/// byte-shuffled into planes; and the f16 scale exponent (0 for f32).
+fn value_section(entries: &[TransportEntry], opts: &EncodeOptions) -> (Vec<u8>, i8) {
+    let n = entries.len();
+    match opts.values {
+        ValueFormat::F16 => {
+            let e = scale_exponent(f64::from(max_magnitude(entries)));
+            // A power of two, exact in f32 for every i8 exponent, and so is
+            // every product that f16 does not flush to zero: one rounding.
+            let factor = 2f64.powi(i32::from(e)) as f32;
+            // The power of two of the step, in the scaled values' units.
+            let step = if opts.quantum > 0.0 && opts.quantum.is_finite() {
+                (f64::from(opts.quantum) * f64::from(factor)).log2().floor() as i32
+            } else {
+                i32::MIN
+            };
+            let rounding = Rounding::new(step, opts.mantissa_bits.min(10));
+            // Low bytes, then high bytes; a run of entries at a time, in cache.
+            let mut out = vec![0u8; 6 * n];
+            let (low, high) = out.split_at_mut(3 * n);
+            const RUN: usize = 512;
+            let mut scaled = [0.0f32; 3 * RUN];
+            let mut bits = [0u16; 3 * RUN];
+            for ((run, low), high) in entries
+                .chunks(RUN)
+                .zip(low.chunks_mut(3 * RUN))
+                .zip(high.chunks_mut(3 * RUN))
+            {
+                let m = 3 * run.len();
+                for (s, v) in scaled.iter_mut().zip(run.iter().flat_map(|e| e.rgb)) {
+                    *s = v * factor;
+                }
+                // Eight at a time with F16C where the CPU has it.
+                bits[..m]
+                    .reinterpret_cast_mut::<f16>()
+                    .convert_from_f32_slice(&scaled[..m]);
+                for ((&b, l), h) in bits[..m].iter().zip(low).zip(high) {
+                    let b = rounding.apply(b);
+                    *l = b as u8;
+                    *h = (b >> 8) as u8;
+                }
+            }
+            (out, e)
+        }
+        ValueFormat::F32 => {
+            let bits: Vec<u32> = entries
+                .iter()
+                .flat_map(|e| e.rgb)
+                .map(f32::to_bits)
+                .collect();
+            let mut out = Vec::with_capacity(12 * n);
+            for plane in 0..4 {
+                out.extend(bits.iter().map(|b| (b >> (8 * plane)) as u8));
+            }
+            (out, 0)
+        }
     }
-    let rounded = (mag + (1 << (drop - 1))) & !((1u16 << drop) - 1);
-    if rounded >= 0x7c00 {
-        return bits;
+}
+
+/// The largest finite magnitude of any value (0 if there is none).
+fn max_magnitude(entries: &[TransportEntry]) -> f32 {
+    // Per channel, the largest magnitude's bits: for finite magnitudes the
+    // integer order is the numeric one, and three chains run side by side.
+    let mut max_bits = [0u32; 3];
+    for e in entries {
+        for (m, v) in max_bits.iter_mut().zip(e.rgb) {
+            let b = v.to_bits() & 0x7fff_ffff;
+            // Infinities and NaN (at and above 0x7f80_0000) never win.
+            *m = (*m).max(if b < 0x7f80_0000 { b } else { 0 });
+        }
     }
-    sign | rounded
+    f32::from_bits(max_bits.into_iter().max().unwrap_or(0))
+}
+
+/// f16 bits rounded to the nearest multiple of `2^step` or to `keep`
+/// mantissa bits, whichever is coarser, dropping at most the 10 mantissa bits
+/// (a carry into the exponent is the next binade's value). What to add and
+/// what to mask depend only on the exponent, so they are tabled per blob and
+/// [`Rounding::apply`] has no branch but the final select.
+struct Rounding {
+    add: [u16; 32],
+    mask: [u16; 32],
+}
+
+impl Rounding {
+    fn new(step: i32, keep: u8) -> Rounding {
+        let mut r = Rounding {
+            add: [0; 32],
+            mask: [!0; 32],
+        };
+        // Exponent 31 is infinity and NaN (never encoded): left as they are.
+        for exp in 0..31 {
+            // One unit in the last place is 2^(exponent - 25) (subnormals: exponent 1).
+            let ulp = exp.max(1) - 25;
+            let drop = step
+                .saturating_sub(ulp)
+                .max(10 - i32::from(keep))
+                .clamp(0, 10) as u32;
+            if drop > 0 {
+                r.add[exp as usize] = 1 << (drop - 1);
+                r.mask[exp as usize] = !((1u16 << drop) - 1);
+            }
+        }
+        r
+    }
+
+    fn apply(&self, bits: u16) -> u16 {
+        let mag = bits & 0x7fff;
+        let exp = usize::from(mag >> 10);
+        let rounded = (mag + self.add[exp]) & self.mask[exp];
+        // Rounding the largest finite values up would give infinity: keep them.
+        if rounded >= 0x7c00 {
+            bits
+        } else {
+            (bits & 0x8000) | rounded
+        }
+    }
 }
 
 /// Unpacks a blob, checking everything against `limits`. The entries come back
@@ -947,6 +1024,37 @@ mod tests {
         ];
         let back = decode(&encode(&entries, &F32), &limits(2, 6)).unwrap();
         assert_eq!(back, vec![entries[1], entries[0]]);
+    }
+
+    /// Over [`PARALLEL_ENTRIES`] the sections are built on two threads: the
+    /// blob is the same for the entries in any order, and decodes to every
+    /// value as f16 at the blob's scale stores it, negative ones too.
+    #[test]
+    fn a_blob_built_on_two_threads_round_trips() {
+        let mut entries = realistic(3 * PARALLEL_ENTRIES);
+        assert!(entries.len() > PARALLEL_ENTRIES);
+        for e in entries.iter_mut().step_by(7) {
+            e.rgb[1] = -e.rgb[1];
+        }
+        let blob = encode(&entries, &F16);
+        let mut shuffled = entries.clone();
+        let mut rng = Rng(17);
+        for i in (1..shuffled.len()).rev() {
+            shuffled.swap(i, (rng.next() % (i as u64 + 1)) as usize);
+        }
+        assert_eq!(encode(&shuffled, &F16), blob);
+        let back = decode(&blob, &limits(u32::MAX, u32::MAX)).unwrap();
+        let e = scale_exponent(
+            entries
+                .iter()
+                .flat_map(|e| e.rgb)
+                .fold(0.0f64, |m, v| m.max(f64::from(v).abs())),
+        );
+        assert_eq!(back.len(), entries.len());
+        for (a, b) in back.iter().zip(&entries) {
+            assert_eq!((a.block, a.pixel), (b.block, b.pixel));
+            assert_eq!(a.rgb, f16_round_trip(b.rgb, e));
+        }
     }
 
     #[test]
