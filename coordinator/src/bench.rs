@@ -41,6 +41,11 @@ pub struct BenchArgs {
     /// Camera counts of the frame-count captures.
     #[arg(long, value_delimiter = ',', default_value = "1,4")]
     pub frame_cameras: Vec<usize>,
+    /// Noise seeds per frame-count row: rows give the mean over them (sensor
+    /// noise moves the dual error in its 4th digit, and the paper's pattern
+    /// count by up to 3x).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
+    pub seeds: u64,
     /// Agent counts of the orchestration figure.
     #[arg(long, value_delimiter = ',', default_value = "1,4,8,16")]
     pub agents: Vec<usize>,
@@ -65,10 +70,18 @@ struct FramesRow {
     scene: String,
     cameras: usize,
     scheme: String,
-    patterns: u64,
-    frames_per_camera: u64,
-    bracket_retakes: u64,
+    /// Noise seeds the row is the mean over (1, 2, ...).
+    seeds: u64,
+    /// Means over the seeds.
+    patterns: f64,
+    frames_per_camera: f64,
+    bracket_retakes: f64,
     dual_rel_rmse: f64,
+    /// The smallest and largest over the seeds.
+    frames_range: (u64, u64),
+    dual_range: (f64, f64),
+    /// Per seed (1, 2, ...): the dual error.
+    duals: Vec<f64>,
     seconds: f64,
 }
 
@@ -204,12 +217,24 @@ pub fn run(a: BenchArgs) -> Result<()> {
 /// calibrated bracket (the configured one, extended until the floodlit frame
 /// does not saturate: a fixed bracket must hold the brightest frame).
 const PAPER: &str = "paper: adaptive, greedy, fixed bracket";
+/// The project's best against the paper: the paper's store rule at twice the
+/// noise floor, the floor at 4 sigmas (the paper's plain adaptive would let
+/// noise through there, and subdivide it), DSATUR, planned brackets.
+const BEST: &str =
+    "hierarchical, paper's store rule at 2x a 4-sigma floor, dsatur, planned brackets";
 
 /// Frames per scheme: the paper's adaptive algorithm as written (greedy
 /// colouring, one fixed bracket) against the project's schemes (DSATUR,
 /// brackets planned per frame from the parent level).
 fn frames(a: &BenchArgs, b: &mut Bench) {
     let adaptive = Scheme::from_name("adaptive").unwrap();
+    let paper_rule = |subdivide_above| Scheme::Hierarchical {
+        colouring: Colouring::Dsatur,
+        subdivide_above,
+        min_share: 0.0,
+        concentration: 0.0,
+    };
+    // (name, scheme, planned brackets, noise floor in sigmas if not the configured one)
     let schemes = [
         (
             PAPER,
@@ -217,28 +242,33 @@ fn frames(a: &BenchArgs, b: &mut Bench) {
                 colouring: Colouring::Greedy,
             },
             false,
+            None,
         ),
-        ("adaptive, dsatur, fixed bracket", adaptive.clone(), false),
-        ("adaptive, dsatur, planned brackets", adaptive, true),
+        (
+            "adaptive, dsatur, fixed bracket",
+            adaptive.clone(),
+            false,
+            None,
+        ),
+        ("adaptive, dsatur, planned brackets", adaptive, true, None),
         (
             "hierarchical, dsatur, planned brackets",
             Scheme::from_name("hierarchical").unwrap(),
             true,
+            None,
         ),
         (
             "hierarchical, paper's store rule, dsatur, planned brackets",
-            Scheme::Hierarchical {
-                colouring: Colouring::Dsatur,
-                subdivide_above: 12.0,
-                min_share: 0.0,
-                concentration: 0.0,
-            },
+            paper_rule(12.0),
             true,
+            None,
         ),
+        (BEST, paper_rule(2.0), true, Some(4.0)),
         (
             "fixed-blocks",
             Scheme::from_name("fixed-blocks").unwrap(),
             false,
+            None,
         ),
     ];
     for kind in [
@@ -256,36 +286,61 @@ fn frames(a: &BenchArgs, b: &mut Bench) {
             cfg.projector.height = a.projector.1;
             cfg.set_cameras(cameras, a.camera.0, a.camera.1);
             let scene = Arc::new(SimScene::build(cfg.scene_params()).expect("built-in scene"));
-            for (name, scheme, plan_brackets) in &schemes {
+            for (name, scheme, plan_brackets, noise_sigmas) in &schemes {
                 let t = Instant::now();
-                let mut cams: Vec<SimCamera> = (0..cameras)
-                    .map(|i| SimCamera::for_rig(scene.clone(), i, i, cfg.sensor.clone(), 1))
-                    .collect();
                 let settings = CaptureSettings {
                     scheme: scheme.clone(),
                     plan_brackets: *plan_brackets,
+                    noise_sigmas: noise_sigmas.unwrap_or(cfg.capture.noise_sigmas),
                     ..cfg.capture.clone()
                 };
-                let c = capture_in_process(&mut cams, &settings, &mut |_| {});
-                let e = evaluate(&scene, &c.transport, Reconstruction::Bicubic, 2, 1);
+                let runs: Vec<(common::capture::CaptureStats, f64)> = (1..=a.seeds)
+                    .map(|seed| {
+                        let mut cams: Vec<SimCamera> = (0..cameras)
+                            .map(|i| {
+                                SimCamera::for_rig(scene.clone(), i, i, cfg.sensor.clone(), seed)
+                            })
+                            .collect();
+                        let c = capture_in_process(&mut cams, &settings, &mut |_| {});
+                        let e = evaluate(&scene, &c.transport, Reconstruction::Bicubic, 2, 1);
+                        (c.stats, e.dual_rel_rmse)
+                    })
+                    .collect();
+                let n = runs.len() as f64;
+                let mean = |f: &dyn Fn(&(common::capture::CaptureStats, f64)) -> f64| {
+                    runs.iter().map(f).sum::<f64>() / n
+                };
+                let frames = runs.iter().map(|r| r.0.frames);
+                let duals = runs.iter().map(|r| r.1);
                 let row = FramesRow {
                     scene: kind.name().into(),
                     cameras,
                     scheme: name.to_string(),
-                    patterns: c.stats.patterns,
-                    frames_per_camera: c.stats.frames,
-                    bracket_retakes: c.stats.bracket_retakes,
-                    dual_rel_rmse: e.dual_rel_rmse,
-                    seconds: t.elapsed().as_secs_f64(),
+                    seeds: a.seeds,
+                    patterns: mean(&|r| r.0.patterns as f64),
+                    frames_per_camera: mean(&|r| r.0.frames as f64),
+                    bracket_retakes: mean(&|r| r.0.bracket_retakes as f64),
+                    dual_rel_rmse: mean(&|r| r.1),
+                    frames_range: (frames.clone().min().unwrap(), frames.max().unwrap()),
+                    dual_range: (
+                        duals.clone().fold(f64::MAX, f64::min),
+                        duals.clone().fold(0.0, f64::max),
+                    ),
+                    duals: duals.collect(),
+                    seconds: t.elapsed().as_secs_f64() / n,
                 };
                 eprintln!(
-                    "  frames: {} x{} {}: {} patterns, {} frames, dual {:.4}, {:.1} s",
+                    "  frames: {} x{} {}: {:.0} patterns, {:.0} frames ({}-{}), dual {:.5} ({:.5}-{:.5}), {:.1} s a capture",
                     row.scene,
                     cameras,
                     row.scheme,
                     row.patterns,
                     row.frames_per_camera,
+                    row.frames_range.0,
+                    row.frames_range.1,
                     row.dual_rel_rmse,
+                    row.dual_range.0,
+                    row.dual_range.1,
                     row.seconds
                 );
                 b.frames.push(row);
@@ -617,20 +672,29 @@ fn print_table(b: &Bench) {
     if !b.frames.is_empty() {
         println!("\nframes (patterns, exposures per camera, dual error)");
         println!(
-            "| scene | cameras | scheme | patterns | frames | bracket retakes | dual_rel_rmse | s |"
+            "| scene | cameras | scheme | seeds | patterns | frames | bracket retakes | dual_rel_rmse | s a capture |"
         );
-        println!("|---|---|---|---|---|---|---|---|");
+        println!("|---|---|---|---|---|---|---|---|---|");
         for r in &b.frames {
+            let frames = if r.seeds > 1 {
+                format!(
+                    "{:.0} ({}-{})",
+                    r.frames_per_camera, r.frames_range.0, r.frames_range.1
+                )
+            } else {
+                format!("{:.0}", r.frames_per_camera)
+            };
+            let dual = if r.seeds > 1 {
+                format!(
+                    "{:.5} ({:.5}-{:.5})",
+                    r.dual_rel_rmse, r.dual_range.0, r.dual_range.1
+                )
+            } else {
+                format!("{:.5}", r.dual_rel_rmse)
+            };
             println!(
-                "| {} | {} | {} | {} | {} | {} | {:.4} | {:.1} |",
-                r.scene,
-                r.cameras,
-                r.scheme,
-                r.patterns,
-                r.frames_per_camera,
-                r.bracket_retakes,
-                r.dual_rel_rmse,
-                r.seconds
+                "| {} | {} | {} | {} | {:.0} | {frames} | {:.0} | {dual} | {:.1} |",
+                r.scene, r.cameras, r.scheme, r.seeds, r.patterns, r.bracket_retakes, r.seconds
             );
         }
         // Against the paper's row of the same scene and cameras.
@@ -643,17 +707,44 @@ fn print_table(b: &Bench) {
             let Some(pp) = paper.filter(|p| p.scene == r.scene && p.cameras == r.cameras) else {
                 continue;
             };
-            let fewer = 1.0 - r.frames_per_camera as f64 / pp.frames_per_camera as f64;
-            let met = fewer >= 0.25 && r.dual_rel_rmse <= pp.dual_rel_rmse;
+            let fewer = 1.0 - r.frames_per_camera / pp.frames_per_camera;
+            // Seed by seed (the same noise for both), the error's difference
+            // and its standard error over the seeds.
+            let diffs: Vec<f64> = r.duals.iter().zip(&pp.duals).map(|(a, b)| a - b).collect();
+            let k = diffs.len() as f64;
+            let mean_diff = diffs.iter().sum::<f64>() / k;
+            let stderr = if diffs.len() > 1 {
+                (diffs.iter().map(|d| (d - mean_diff).powi(2)).sum::<f64>() / (k - 1.0) / k).sqrt()
+            } else {
+                0.0
+            };
+            let verdict = if fewer < 0.25 {
+                "missed".to_string()
+            } else if r.dual_rel_rmse <= pp.dual_rel_rmse {
+                "met".to_string()
+            } else if mean_diff <= stderr {
+                format!(
+                    "error equal within noise: {:+.3}% against a standard error of {:.3}% over the seeds",
+                    100.0 * mean_diff / pp.dual_rel_rmse,
+                    100.0 * stderr / pp.dual_rel_rmse
+                )
+            } else {
+                "missed".to_string()
+            };
             println!(
-                "  {} x{} {}: {:.0}% fewer frames than the paper's algorithm, dual {:.5} vs {:.5} (target: 25% fewer at equal or lower error: {})",
+                "  {} x{} {}: {:.0}% fewer frames than the paper's algorithm, dual {:.6} vs {:.6}{} (target: 25% fewer at equal or lower error: {})",
                 r.scene,
                 r.cameras,
                 r.scheme,
                 100.0 * fewer,
                 r.dual_rel_rmse,
                 pp.dual_rel_rmse,
-                if met { "met" } else { "missed" }
+                if r.seeds > 1 {
+                    format!(", means over {} noise seeds", r.seeds)
+                } else {
+                    String::new()
+                },
+                verdict
             );
         }
     }
