@@ -253,50 +253,46 @@ struct Sums<'a> {
     has_high: &'a mut [u32],
 }
 
+/// One exposure's samples of a run, and what the merge compares them with.
+#[derive(Clone, Copy)]
+struct Run<'a> {
+    raw: &'a [u16],
+    dark: &'a [f32],
+    /// Radiometric units to DN: exposure x gain x the sensor's scale.
+    scale: f32,
+    /// Linear DN from which a sample counts as saturated.
+    top: f32,
+    /// Samples this many DN above the dark level or less get no weight.
+    floor_dn: f32,
+}
+
 /// Adds one exposure's samples to the sums, without a branch: eight at a
 /// time with AVX2 where the CPU has it (the compiler finds SSE2's four not
 /// worth it). Both give the same bits: Rust never fuses a multiply and an add.
-fn accumulate(
-    raw: &[u16],
-    dark: &[f32],
-    scale: f32,
-    top: f32,
-    floor_dn: f32,
-    lin: impl Fn(u16) -> f32,
-    s: Sums,
-) {
+fn accumulate(run: Run, lin: impl Fn(u16) -> f32, s: Sums) {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
         // SAFETY: the CPU has AVX2, checked just above.
-        return unsafe { accumulate_avx2(raw, dark, scale, top, floor_dn, lin, s) };
+        return unsafe { accumulate_avx2(run, lin, s) };
     }
-    accumulate_any(raw, dark, scale, top, floor_dn, lin, s)
+    accumulate_any(run, lin, s)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn accumulate_avx2(
-    raw: &[u16],
-    dark: &[f32],
-    scale: f32,
-    top: f32,
-    floor_dn: f32,
-    lin: impl Fn(u16) -> f32,
-    s: Sums,
-) {
-    accumulate_any(raw, dark, scale, top, floor_dn, lin, s)
+unsafe fn accumulate_avx2(run: Run, lin: impl Fn(u16) -> f32, s: Sums) {
+    accumulate_any(run, lin, s)
 }
 
 #[inline(always)]
-fn accumulate_any(
-    raw: &[u16],
-    dark: &[f32],
-    scale: f32,
-    top: f32,
-    floor_dn: f32,
-    lin: impl Fn(u16) -> f32,
-    s: Sums,
-) {
+fn accumulate_any(run: Run, lin: impl Fn(u16) -> f32, s: Sums) {
+    let Run {
+        raw,
+        dark,
+        scale,
+        top,
+        floor_dn,
+    } = run;
     let len = raw.len();
     let dark = &dark[..len];
     let (num, den) = (&mut s.num[..len], &mut s.den[..len]);
@@ -367,7 +363,13 @@ impl Accumulator {
 
     fn add(&mut self, e: &Exposure, at: usize, response: &SensorResponse, top: f32, floor_dn: f32) {
         let len = self.num.len();
-        let (raw, dark) = (&e.raw[at..at + len], &e.dark[at..at + len]);
+        let run = Run {
+            raw: &e.raw[at..at + len],
+            dark: &e.dark[at..at + len],
+            scale: e.scale,
+            top,
+            floor_dn,
+        };
         let sums = Sums {
             num: &mut self.num,
             den: &mut self.den,
@@ -377,9 +379,9 @@ impl Accumulator {
             has_high: &mut self.has_high,
         };
         if response.linearise.is_empty() {
-            accumulate(raw, dark, e.scale, top, floor_dn, f32::from, sums);
+            accumulate(run, f32::from, sums);
         } else {
-            accumulate(raw, dark, e.scale, top, floor_dn, |z| response.lin(z), sums);
+            accumulate(run, |z| response.lin(z), sums);
         }
     }
 

@@ -676,22 +676,24 @@ fn print_table(b: &Bench) {
         );
         println!("|---|---|---|---|---|---|---|---|---|");
         for r in &b.frames {
-            let frames = if r.seeds > 1 {
-                format!(
-                    "{:.0} ({}-{})",
-                    r.frames_per_camera, r.frames_range.0, r.frames_range.1
-                )
-            } else {
-                format!("{:.0}", r.frames_per_camera)
+            // The mean, and over several seeds the range.
+            let ranged = |mean: String, lo: String, hi: String| {
+                if r.seeds > 1 {
+                    format!("{mean} ({lo}-{hi})")
+                } else {
+                    mean
+                }
             };
-            let dual = if r.seeds > 1 {
-                format!(
-                    "{:.5} ({:.5}-{:.5})",
-                    r.dual_rel_rmse, r.dual_range.0, r.dual_range.1
-                )
-            } else {
-                format!("{:.5}", r.dual_rel_rmse)
-            };
+            let frames = ranged(
+                format!("{:.0}", r.frames_per_camera),
+                r.frames_range.0.to_string(),
+                r.frames_range.1.to_string(),
+            );
+            let dual = ranged(
+                format!("{:.5}", r.dual_rel_rmse),
+                format!("{:.5}", r.dual_range.0),
+                format!("{:.5}", r.dual_range.1),
+            );
             println!(
                 "| {} | {} | {} | {} | {:.0} | {frames} | {:.0} | {dual} | {:.1} |",
                 r.scene, r.cameras, r.scheme, r.seeds, r.patterns, r.bracket_retakes, r.seconds
