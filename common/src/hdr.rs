@@ -212,20 +212,22 @@ pub fn merge(
 ) -> Vec<Rgb> {
     assert!(!frames.is_empty());
     let n = frames[0].data.len();
-    let inputs: Vec<Exposure> = frames
+    let top = response.lin(response.max_dn) - params.headroom_dn;
+    let inputs: Vec<Run> = frames
         .iter()
         .map(|f| {
             assert_eq!(f.data.len(), n, "frames of one bracket differ in size");
             let dark = dark.for_exposure(f.exposure_us).as_flattened();
             assert_eq!(dark.len(), 3 * n, "dark frame of another size");
-            Exposure {
+            Run {
                 raw: f.data.as_flattened(),
                 dark,
                 scale: f.exposure_us as f32 * f.gain * response.radiometric_scale,
+                top,
+                floor_dn: params.floor_dn,
             }
         })
         .collect();
-    let top = response.lin(response.max_dn) - params.headroom_dn;
     let mut out = vec![[0.0f32; 3]; n];
     out.as_flattened_mut()
         .par_chunks_mut(3 * MERGE_CHUNK)
@@ -234,7 +236,7 @@ pub fn merge(
             let mut acc = Accumulator::new(out.len());
             let at = i * 3 * MERGE_CHUNK;
             for e in &inputs {
-                acc.add(e, at, response, top, params.floor_dn);
+                acc.add(e, at, response);
             }
             acc.finish(out);
         });
@@ -253,7 +255,8 @@ struct Sums<'a> {
     has_high: &'a mut [u32],
 }
 
-/// One exposure's samples of a run, and what the merge compares them with.
+/// One exposure's samples (R, G, B of each pixel, of the frame or of a run
+/// of it), and what the merge compares them with.
 #[derive(Clone, Copy)]
 struct Run<'a> {
     raw: &'a [u16],
@@ -327,14 +330,6 @@ fn accumulate_any(run: Run, lin: impl Fn(u16) -> f32, s: Sums) {
 /// Samples per channel a merge task takes (a few per core's L1).
 const MERGE_CHUNK: usize = 1024;
 
-/// One exposure of a bracket, flattened to samples (R, G, B of each pixel).
-struct Exposure<'a> {
-    raw: &'a [u16],
-    dark: &'a [f32],
-    /// Radiometric units to DN: exposure x gain x the sensor's scale.
-    scale: f32,
-}
-
 /// The merge's running sums over the exposures of a run of samples, kept per
 /// sample in arrays so that the loops over them have no branches (they
 /// vectorise).
@@ -361,14 +356,13 @@ impl Accumulator {
         }
     }
 
-    fn add(&mut self, e: &Exposure, at: usize, response: &SensorResponse, top: f32, floor_dn: f32) {
+    /// Adds samples `at..` of exposure `e` (as long as this accumulator).
+    fn add(&mut self, e: &Run, at: usize, response: &SensorResponse) {
         let len = self.num.len();
         let run = Run {
             raw: &e.raw[at..at + len],
             dark: &e.dark[at..at + len],
-            scale: e.scale,
-            top,
-            floor_dn,
+            ..*e
         };
         let sums = Sums {
             num: &mut self.num,
