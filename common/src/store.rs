@@ -36,6 +36,42 @@ fn serr(path: &Path, message: impl Into<String>) -> StoreError {
     }
 }
 
+/// One camera's level for [`Store::write_levels`]: `level` is the capture's
+/// level index or [`CALIBRATION_LEVEL`]; `checkpoint` the level summary and
+/// the pipeline state to resume from; `flood` the camera's merged floodlit
+/// image (the calibration level's).
+#[derive(Clone, Copy)]
+pub struct LevelWrite<'a> {
+    pub camera: usize,
+    pub level: u32,
+    pub matrix: &'a LevelMatrix,
+    pub checkpoint: Option<(&'a crate::acquisition::LevelSummary, &'a [u8])>,
+    pub flood: Option<&'a [Rgb]>,
+}
+
+/// Levels encoded by [`Store::stage_levels`], to be written (on any thread)
+/// and then recorded by [`Store::commit_levels`].
+/// A store file to write: its key (path in the store) and bytes.
+type File = (String, Vec<u8>);
+
+pub struct StagedLevels {
+    backend: Backend,
+    files: Vec<File>,
+    stored: Vec<(usize, StoredLevel, bool)>,
+}
+
+impl StagedLevels {
+    /// Writes and fsyncs every file (each by temp file and rename).
+    pub fn write(&self) -> Result<(), StoreError> {
+        self.backend.put_many(&self.files)
+    }
+
+    /// Bytes of the files.
+    pub fn bytes(&self) -> usize {
+        self.files.iter().map(|(_, b)| b.len()).sum()
+    }
+}
+
 /// One stored level of one camera.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct StoredLevel {
@@ -283,6 +319,81 @@ impl Store {
         m: &LevelMatrix,
         checkpoint: Option<(&crate::acquisition::LevelSummary, &[u8])>,
     ) -> Result<(), StoreError> {
+        self.write_levels(&[LevelWrite {
+            camera,
+            level,
+            matrix: m,
+            checkpoint,
+            flood: None,
+        }])
+    }
+
+    /// Stores a level of several cameras at once: every file is written and
+    /// fsynced (the fsyncs in parallel, which lets the file system commit them
+    /// together), then the manifest names them all in one replacement. The
+    /// same guarantee as one [`Self::write_level`] at a time (a crash leaves
+    /// the old manifest or one naming only whole files) at the cost of a few
+    /// fsyncs instead of a dozen per camera. On an error nothing is recorded.
+    pub fn write_levels(&mut self, writes: &[LevelWrite<'_>]) -> Result<(), StoreError> {
+        let staged = self.stage_levels(writes)?;
+        staged.write()?;
+        self.commit_levels(staged, None)
+    }
+
+    /// [`Self::write_levels`] in three steps, so that the slow one (writing
+    /// and fsyncing the files: [`StagedLevels::write`]) can run on another
+    /// thread while the store is used: this checks the levels and encodes
+    /// their files.
+    pub fn stage_levels(&self, writes: &[LevelWrite<'_>]) -> Result<StagedLevels, StoreError> {
+        let mut files: Vec<File> = Vec::new();
+        let mut stored = Vec::with_capacity(writes.len());
+        for w in writes {
+            let (f, s) = self.level_files(w)?;
+            files.extend(f);
+            stored.push((w.camera, s, w.flood.is_some()));
+        }
+        Ok(StagedLevels {
+            backend: self.backend.clone(),
+            files,
+            stored,
+        })
+    }
+
+    /// Records levels whose files [`StagedLevels::write`] made durable, and
+    /// with them `progress` (see [`Self::record_progress`]): one manifest
+    /// replacement names them all.
+    pub fn commit_levels(
+        &mut self,
+        staged: StagedLevels,
+        progress: Option<LevelProgress>,
+    ) -> Result<(), StoreError> {
+        if let Some(p) = progress {
+            self.manifest.progress.retain(|q| q.level != p.level);
+            self.manifest.progress.push(p);
+        }
+        for (camera, s, flood) in staged.stored {
+            let cam = &mut self.manifest.cameras[camera];
+            if flood {
+                cam.flood = Some(Self::flood_key(camera));
+            }
+            cam.levels.retain(|l| l.level != s.level);
+            cam.levels.push(s);
+            cam.levels
+                .sort_by_key(|l| l.level.map(|v| v as i64).unwrap_or(-1));
+        }
+        self.write_manifest()
+    }
+
+    /// The files of one camera's level (and its floodlit image), checked
+    /// against the camera and the grid, and the manifest entry naming them.
+    fn level_files(&self, w: &LevelWrite<'_>) -> Result<(Vec<File>, StoredLevel), StoreError> {
+        let LevelWrite {
+            camera,
+            level,
+            matrix: m,
+            checkpoint,
+            flood,
+        } = *w;
         let cam = self.check_camera(camera)?;
         let pixels = cam.width as u64 * cam.height as u64;
         let grid = m.grid();
@@ -309,27 +420,31 @@ impl Store {
             return Err(serr(&dir, format!("camera pixel {p} outside {pixels}")));
         }
         let nnz = m.pixels.len();
-        self.backend.put(
-            &format!("{rel}/indptr.npy"),
-            &npy(
+        let mut files = Vec::with_capacity(6);
+        if let Some(flood) = flood {
+            files.push(self.flood_file(camera, flood)?);
+        }
+        files.push((
+            format!("{rel}/indptr.npy"),
+            npy(
                 "<u8",
                 &[indptr.len()],
                 bytes_of(&indptr, |v| v.to_le_bytes()),
             ),
-        )?;
-        self.backend.put(
-            &format!("{rel}/indices.npy"),
-            &npy("<u4", &[nnz], bytes_of(&m.pixels, |v| v.to_le_bytes())),
-        )?;
+        ));
+        files.push((
+            format!("{rel}/indices.npy"),
+            npy("<u4", &[nnz], bytes_of(&m.pixels, |v| v.to_le_bytes())),
+        ));
         let flat: Vec<f32> = m.values.iter().flatten().copied().collect();
-        self.backend.put(
-            &format!("{rel}/data.npy"),
-            &npy("<f4", &[nnz, 3], bytes_of(&flat, |v| v.to_le_bytes())),
-        )?;
+        files.push((
+            format!("{rel}/data.npy"),
+            npy("<f4", &[nnz, 3], bytes_of(&flat, |v| v.to_le_bytes())),
+        ));
         if let Some((summary, state)) = checkpoint {
             let json = serde_json::to_vec(summary).expect("summary serialises");
-            self.backend.put(&format!("{rel}/summary.json"), &json)?;
-            self.backend.put(&format!("{rel}/state.bin"), state)?;
+            files.push((format!("{rel}/summary.json"), json));
+            files.push((format!("{rel}/state.bin"), state.to_vec()));
         }
         let stored = StoredLevel {
             level: (level != CALIBRATION_LEVEL).then_some(level),
@@ -339,11 +454,7 @@ impl Store {
             path: rel,
             checkpoint: checkpoint.is_some(),
         };
-        let levels = &mut self.manifest.cameras[camera].levels;
-        levels.retain(|l| l.level != stored.level);
-        levels.push(stored);
-        levels.sort_by_key(|l| l.level.map(|v| v as i64).unwrap_or(-1));
-        self.write_manifest()
+        Ok((files, stored))
     }
 
     /// Replaces the values of a stored level (same entries), e.g. after energy
@@ -377,13 +488,24 @@ impl Store {
 
     /// Stores a camera's merged floodlit image.
     pub fn write_flood(&mut self, camera: usize, flood: &[Rgb]) -> Result<(), StoreError> {
+        let (key, bytes) = self.flood_file(camera, flood)?;
+        self.backend.put(&key, &bytes)?;
+        self.manifest.cameras[camera].flood = Some(key);
+        self.write_manifest()
+    }
+
+    fn flood_key(camera: usize) -> String {
+        format!("{}/flood.npy", Self::camera_dir(camera))
+    }
+
+    /// A camera's floodlit image as a file, checked against its size.
+    fn flood_file(&self, camera: usize, flood: &[Rgb]) -> Result<File, StoreError> {
         let cam = self.check_camera(camera)?;
         let (w, h) = (cam.width as usize, cam.height as usize);
-        let rel = format!("{}/flood.npy", Self::camera_dir(camera));
-        let path = self.dir.join(&rel);
+        let rel = Self::flood_key(camera);
         if flood.len() != w * h {
             return Err(serr(
-                &path,
+                &self.dir.join(&rel),
                 format!(
                     "floodlit image of {} pixels for a {w}x{h} camera",
                     flood.len()
@@ -391,12 +513,8 @@ impl Store {
             ));
         }
         let flat: Vec<f32> = flood.iter().flatten().copied().collect();
-        self.backend.put(
-            &rel,
-            &npy("<f4", &[h, w, 3], bytes_of(&flat, |v| v.to_le_bytes())),
-        )?;
-        self.manifest.cameras[camera].flood = Some(rel);
-        self.write_manifest()
+        let bytes = npy("<f4", &[h, w, 3], bytes_of(&flat, |v| v.to_le_bytes()));
+        Ok((rel, bytes))
     }
 
     /// Appends the cameras of a new capture (same projector) to a complete
@@ -698,16 +816,72 @@ fn read_npy<T, const N: usize>(
 
 /// Writes a file by temp file, fsync and rename.
 fn write_durable(path: &Path, bytes: &[u8]) -> Result<(), StoreError> {
-    let tmp = path.with_extension("tmp");
-    let res = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
-    })();
-    res.map_err(|e| {
-        let _ = std::fs::remove_file(&tmp);
-        serr(path, format!("write failed: {e}"))
+    write_all_durable(&[(path.to_path_buf(), bytes)])
+}
+
+/// Writes files by temp file, fsync and rename: every temp file is written,
+/// then all are fsynced (in parallel: concurrent fsyncs share the file
+/// system's journal commits, about ten times fewer waits than one at a time
+/// on ext4), then renamed. On an error the temp files are removed and no file
+/// is replaced.
+fn write_all_durable(files: &[(PathBuf, &[u8])]) -> Result<(), StoreError> {
+    let tmp = |p: &Path| p.with_extension("tmp");
+    let cleanup = || {
+        for (p, _) in files {
+            let _ = std::fs::remove_file(tmp(p));
+        }
+    };
+    let mut handles = Vec::with_capacity(files.len());
+    for (path, bytes) in files {
+        let f = std::fs::File::create(tmp(path))
+            .and_then(|mut f| f.write_all(bytes).map(|()| f))
+            .map_err(|e| serr(path, format!("write failed: {e}")));
+        match f {
+            Ok(f) => handles.push((path, f)),
+            Err(e) => {
+                cleanup();
+                return Err(e);
+            }
+        }
+    }
+    let synced = in_parallel(&handles, |(path, f)| {
+        f.sync_all()
+            .map_err(|e| serr(path, format!("write failed: fsync: {e}")))
+    });
+    drop(handles);
+    if let Err(e) = synced {
+        cleanup();
+        return Err(e);
+    }
+    for (path, _) in files {
+        if let Err(e) = std::fs::rename(tmp(path), path) {
+            cleanup();
+            return Err(serr(path, format!("write failed: rename: {e}")));
+        }
+    }
+    Ok(())
+}
+
+/// Runs a blocking I/O job per item on up to eight threads; the first error.
+fn in_parallel<T: Sync>(
+    items: &[T],
+    job: impl Fn(&T) -> Result<(), StoreError> + Sync,
+) -> Result<(), StoreError> {
+    const THREADS: usize = 8;
+    if items.len() <= 1 {
+        return items.iter().try_for_each(&job);
+    }
+    let per = items.len().div_ceil(THREADS);
+    std::thread::scope(|s| {
+        let workers: Vec<_> = items
+            .chunks(per)
+            .map(|c| s.spawn(|| c.iter().try_for_each(&job)))
+            .collect();
+        workers
+            .into_iter()
+            .map(|w| w.join().expect("an fsync thread panicked"))
+            .collect::<Result<Vec<()>, _>>()
+            .map(|_| ())
     })
 }
 
@@ -718,6 +892,7 @@ fn sync_dir(dir: &Path) -> Result<(), StoreError> {
 }
 
 /// Where a store's files live.
+#[derive(Clone)]
 enum Backend {
     Local(PathBuf),
     #[cfg(feature = "s3")]
@@ -769,6 +944,34 @@ impl Backend {
         }
     }
 
+    /// [`Self::put`] of several files, durable together: each is whole and
+    /// in place when this returns, and their directories are fsynced (each
+    /// once, and the parent of each, which holds a new directory's entry).
+    fn put_many(&self, files: &[File]) -> Result<(), StoreError> {
+        match self {
+            Backend::Local(d) => {
+                let mut dirs = std::collections::BTreeSet::new();
+                let mut paths = Vec::with_capacity(files.len());
+                for (key, bytes) in files {
+                    let path = d.join(key);
+                    let parent = path.parent().expect("a store file has a directory");
+                    if dirs.insert(parent.to_path_buf()) {
+                        std::fs::create_dir_all(parent).map_err(|e| serr(parent, e.to_string()))?;
+                        if let Some(up) = parent.parent().filter(|u| u.starts_with(d)) {
+                            dirs.insert(up.to_path_buf());
+                        }
+                    }
+                    paths.push((path, bytes.as_slice()));
+                }
+                write_all_durable(&paths)?;
+                let dirs: Vec<PathBuf> = dirs.into_iter().collect();
+                in_parallel(&dirs, |dir| sync_dir(dir))
+            }
+            #[cfg(feature = "s3")]
+            Backend::S3(_) => files.iter().try_for_each(|(k, v)| self.put(k, v)),
+        }
+    }
+
     fn get(&self, key: &str) -> Result<Vec<u8>, StoreError> {
         match self {
             Backend::Local(d) => {
@@ -813,6 +1016,7 @@ mod s3 {
 
     type Reply = Result<Option<Vec<u8>>, String>;
 
+    #[derive(Clone)]
     pub struct Bucket {
         bucket: String,
         prefix: String,
@@ -971,6 +1175,104 @@ mod tests {
             assert!(e.to_string().contains(want), "{name}: {e}");
             std::fs::remove_dir_all(&dir).unwrap();
         }
+    }
+
+    /// Several cameras' levels in one write, as the coordinator stores them
+    /// while the next level is captured: the files durable first, named by
+    /// the manifest only at the commit (a crash before it leaves the store
+    /// as it was), and a level that does not fit its camera records nothing.
+    #[test]
+    fn levels_written_together_appear_only_when_committed() {
+        let dir = std::env::temp_dir().join(format!("store-staged-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let p = ProjectorSize::new(8, 6);
+        let cams = [
+            StoredCamera::new("a".into(), 4, 3),
+            StoredCamera::new("b".into(), 2, 2),
+        ];
+        let mut s = Store::create(&dir, p, &cams, String::new()).unwrap();
+        let level = |pixel: u32, v: f32| {
+            LevelMatrix::from_entries(LevelEntries {
+                grid: BlockGrid::Quad { level: 1 },
+                entries: vec![
+                    TransportEntry {
+                        block: 3,
+                        pixel,
+                        rgb: [v, 2.0 * v, 3.0 * v],
+                    },
+                    TransportEntry {
+                        block: 0,
+                        pixel: 1,
+                        rgb: [v, v, v],
+                    },
+                ],
+            })
+        };
+        let (ma, mb) = (level(11, 1.0), level(3, 0.5));
+        let summary = crate::acquisition::LevelSummary::default();
+        let flood = vec![[0.25f32, 0.5, 1.0]; 4];
+        let writes = [
+            LevelWrite {
+                camera: 0,
+                level: 0,
+                matrix: &ma,
+                checkpoint: Some((&summary, b"state a")),
+                flood: None,
+            },
+            LevelWrite {
+                camera: 1,
+                level: 0,
+                matrix: &mb,
+                checkpoint: Some((&summary, b"state b")),
+                flood: Some(&flood),
+            },
+        ];
+        let staged = s.stage_levels(&writes).unwrap();
+        staged.write().unwrap();
+        // Written, not committed: what a crash here leaves.
+        let before = Store::open(&dir).unwrap();
+        assert!(before.manifest.cameras.iter().all(|c| c.levels.is_empty()));
+        assert!(before.manifest.progress.is_empty());
+        assert!(dir.join("cameras/001/level-00/data.npy").exists());
+        let progress = LevelProgress {
+            level: Some(0),
+            next_frame_id: 7,
+            patterns: 4,
+            frames: 8,
+            stats: None,
+        };
+        s.commit_levels(staged, Some(progress.clone())).unwrap();
+        let s = Store::open(&dir).unwrap();
+        let t = s.read_transport().unwrap();
+        assert_eq!(t.cameras[0].levels, vec![ma.clone()]);
+        assert_eq!(t.cameras[1].levels, vec![mb.clone()]);
+        assert_eq!(s.read_flood(1).unwrap().unwrap(), flood);
+        assert_eq!(s.read_flood(0).unwrap(), None);
+        assert_eq!(s.read_checkpoint(1, Some(0)).unwrap().1, b"state b");
+        assert_eq!(s.manifest.progress, vec![progress]);
+        // Camera b has 4 pixels: pixel 11 is outside it, and neither level
+        // of this write is staged.
+        let bad = [
+            LevelWrite {
+                camera: 0,
+                level: 1,
+                ..writes[0]
+            },
+            LevelWrite {
+                camera: 1,
+                level: 1,
+                matrix: &ma,
+                ..writes[1]
+            },
+        ];
+        let e = s.stage_levels(&bad).err().unwrap().to_string();
+        assert!(
+            e.contains("cameras/001/level-01") && e.contains("pixel 11 outside 4"),
+            "{e}"
+        );
+        assert_eq!(Store::open(&dir).unwrap().manifest, s.manifest);
+        assert!(s.manifest.cameras.iter().all(|c| c.levels.len() == 1));
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]
