@@ -3,7 +3,7 @@
 //! the camera stage (exposes every frame inside its display window), the
 //! processing stage (a thread, see [`crate::process`]) and the streams out.
 
-use crate::camera::{CameraThread, Clock, ExposeCommand};
+use crate::camera::{CameraThread, Clock, ExposeCommand, Exposed};
 use crate::process::{Outgoing, Processor, Work};
 use anyhow::{anyhow, Context, Result};
 use common::config::{AgentConfig, RigConfig};
@@ -16,7 +16,7 @@ use std::net::SocketAddr;
 use std::path::Path;
 use std::sync::Arc;
 use std::time::Duration;
-use tokio::sync::mpsc;
+use tokio::sync::{mpsc, oneshot};
 use tracing::{debug, info, warn};
 
 /// How a session ended badly.
@@ -301,8 +301,14 @@ async fn read_control(
     }
 }
 
+/// What reaches the camera stage, in the order the coordinator sent it: a
+/// frame already handed to the camera threads (its exposures, one per
+/// camera, still to come), or work for the processing stage.
 enum Stage {
-    Frame(FrameSchedule),
+    Frame(
+        FrameSchedule,
+        Vec<oneshot::Receiver<Result<Exposed, String>>>,
+    ),
     Pass(Work),
 }
 
@@ -391,9 +397,12 @@ async fn run_capture(
     let pinger = spawn_pinger(ctl_tx.clone());
 
     // Camera stage: frames in order, each camera on its thread, in parallel.
+    // A frame is handed to the camera threads the moment its schedule
+    // arrives, so that a camera thread waits for the next display window
+    // while this stage is still collecting the frame before (back-to-back
+    // windows leave it only the slack to do so).
     let (stage_tx, mut stage_rx) = mpsc::unbounded_channel::<Stage>();
     let ctl = ctl_tx.clone();
-    let timing2 = timing.clone();
     let view_lists: Vec<Vec<u32>> = welcome
         .camera_indices
         .iter()
@@ -408,16 +417,9 @@ async fn run_capture(
                     }
                     continue;
                 }
-                Stage::Frame(f) => f,
+                Stage::Frame(f, pending) => (f, pending),
             };
-            let cmd = ExposeCommand {
-                exposures_us: schedule.exposures_us.clone(),
-                display_start_ns: schedule.display_start_ns,
-                settle_us: timing2.settle_us,
-                readout_us: timing2.readout_us,
-                gain: schedule.gain,
-            };
-            let pending: Vec<_> = threads.iter().map(|t| t.submit(cmd.clone())).collect();
+            let (schedule, pending) = schedule;
             let mut exposures = Vec::new();
             let mut pixels = Vec::new();
             let mut lost = Vec::new();
@@ -519,7 +521,15 @@ async fn run_capture(
                 let _ = stage_tx.send(Stage::Pass(Work::Level(plan)));
             }
             CoordinatorMessage::Frame(f) => {
-                let _ = stage_tx.send(Stage::Frame(f));
+                let cmd = ExposeCommand {
+                    exposures_us: f.exposures_us.clone(),
+                    display_start_ns: f.display_start_ns,
+                    settle_us: timing.settle_us,
+                    readout_us: timing.readout_us,
+                    gain: f.gain,
+                };
+                let pending = threads.iter().map(|t| t.submit(cmd.clone())).collect();
+                let _ = stage_tx.send(Stage::Frame(f, pending));
             }
             CoordinatorMessage::EndLevel { level } => {
                 let _ = stage_tx.send(Stage::Pass(Work::EndLevel(level)));

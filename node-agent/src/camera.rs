@@ -180,6 +180,7 @@ impl CameraThread {
         std::thread::Builder::new()
             .name(format!("camera-{name}"))
             .spawn(move || {
+                trigger_priority(&name);
                 while let Some((cmd, reply)) = rx.blocking_recv() {
                     let _ = reply.send(driver.expose(&cmd, &clock));
                 }
@@ -196,3 +197,28 @@ impl CameraThread {
         rx
     }
 }
+
+/// Gives the calling camera thread what a software trigger needs to wake on
+/// time: real-time (FIFO) scheduling, so that it runs as soon as its timer
+/// fires rather than after whatever else this host is computing, and a timer
+/// slack of 1 us instead of Linux's default 50 us. The thread only waits and
+/// hands frames on, so it cannot starve the processing threads. Without the
+/// privilege (`CAP_SYS_NICE`, or root) it keeps normal scheduling, and says so.
+#[cfg(target_os = "linux")]
+fn trigger_priority(camera: &str) {
+    // SAFETY: plain system calls on the calling thread with valid arguments.
+    unsafe {
+        libc::prctl(libc::PR_SET_TIMERSLACK, 1 as libc::c_ulong, 0, 0, 0);
+        let param = libc::sched_param { sched_priority: 10 };
+        if libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) != 0 {
+            tracing::info!(
+                camera,
+                "camera thread at normal priority ({}): triggers may wake late on a busy host",
+                std::io::Error::last_os_error()
+            );
+        }
+    }
+}
+
+#[cfg(not(target_os = "linux"))]
+fn trigger_priority(_camera: &str) {}

@@ -70,6 +70,11 @@ pub struct Processor {
     /// again (taken again with every exposure after another camera
     /// saturated) is used only by the cameras that did not use it yet.
     used: HashSet<(u64, usize)>,
+    /// Per camera, how many of the level's frames it has used.
+    used_frames: Vec<usize>,
+    /// The level whose results were sent as soon as every camera had used
+    /// every frame of it (the coordinator's end of it then asks for nothing).
+    ended: Option<u32>,
 }
 
 /// A camera this agent drives: one sensor, one or more views (sub-views of a
@@ -151,6 +156,8 @@ impl Processor {
             seed: rig.scene.seed,
             plan: None,
             used: HashSet::new(),
+            used_frames: Vec::new(),
+            ended: None,
             raster: vec![0; projector.pixels()],
         })
     }
@@ -165,6 +172,8 @@ impl Processor {
                     exposures,
                     pixels,
                 } => self.frame(schedule, exposures, pixels, &out),
+                // Sent already, when its last frame was used.
+                Work::EndLevel(level) if self.ended == Some(level) => Ok(()),
                 Work::EndLevel(level) => self.end_level(level, &out),
                 Work::Restore { camera, state } => self.restore(camera, &state),
             };
@@ -187,6 +196,7 @@ impl Processor {
             .restore(state)
             .map_err(|e| format!("camera {camera}: {e}"))?;
         self.plan = None;
+        self.ended = None;
         Ok(())
     }
 
@@ -197,6 +207,8 @@ impl Processor {
         }
         self.plan = Some(plan);
         self.used.clear();
+        self.used_frames = vec![0; self.cameras.len()];
+        self.ended = None;
         Ok(())
     }
 
@@ -251,8 +263,8 @@ impl Processor {
             .collect::<Result<_, String>>()?;
         if let FrameKind::Level { .. } = kind {
             for (i, s) in saturated.iter().enumerate() {
-                if !s {
-                    self.used.insert((id, i));
+                if !s && self.used.insert((id, i)) {
+                    self.used_frames[i] += 1;
                 }
             }
         }
@@ -265,6 +277,18 @@ impl Processor {
             missed: false,
             cameras: exposures,
         })));
+        // Every camera has used every frame of the level: nothing more of it
+        // can come to this agent (a frame is shown again only to an agent
+        // that missed it or saturated in it), so its results go now, while
+        // the other agents finish, instead of after the coordinator's end of
+        // the level.
+        if let (FrameKind::Level { level, .. }, Some(plan)) = (kind, &self.plan) {
+            let n = plan.frames.len();
+            if self.ended.is_none() && self.used_frames.iter().all(|&u| u == n) {
+                self.end_level(level, out)?;
+                self.ended = Some(level);
+            }
+        }
         Ok(())
     }
 
