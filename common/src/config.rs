@@ -187,10 +187,16 @@ pub struct TimingConfig {
     /// Sensor readout after each exposure.
     #[serde(default)]
     pub readout_us: u64,
-    /// Spare time added to every display window (the least; it grows by half, up
-    /// to 50 ms, after a missed window and shrinks back after 25 frames without one).
+    /// Spare time after the bracket in the first display windows, for the
+    /// cameras' trigger latency. The coordinator then chooses it from the
+    /// overruns it measures (the slack that minimises the expected time per
+    /// frame, retakes included), widens it by half (up to 50 ms) after a
+    /// missed window, and never goes below `min_slack_us`.
     #[serde(default = "default_slack")]
     pub slack_us: u64,
+    /// The least slack the coordinator chooses.
+    #[serde(default = "default_min_slack")]
+    pub min_slack_us: u64,
     /// Frames scheduled ahead of the slowest agent: 2 lets agents process frame f
     /// while frame f+1 is exposed.
     #[serde(default = "default_depth")]
@@ -210,6 +216,9 @@ fn default_lead() -> u64 {
 fn default_slack() -> u64 {
     2000
 }
+fn default_min_slack() -> u64 {
+    200
+}
 fn default_depth() -> u32 {
     2
 }
@@ -224,6 +233,7 @@ impl Default for TimingConfig {
             settle_us: 0,
             readout_us: 0,
             slack_us: default_slack(),
+            min_slack_us: default_min_slack(),
             pipeline_depth: default_depth(),
             simulate_exposure_time: false,
             max_retakes: default_retakes(),
@@ -233,8 +243,7 @@ impl Default for TimingConfig {
 
 impl TimingConfig {
     /// The display window of a frame exposed at `exposures_us`, with `slack_us`
-    /// of spare time (at least [`Self::slack_us`]; the coordinator widens it when
-    /// agents miss windows). `real_cameras`: some camera takes its exposure
+    /// of spare time (the coordinator's current choice). `real_cameras`: some camera takes its exposure
     /// time for real (a device, not the simulated shutter), so the window
     /// holds the whole bracket whatever `simulate_exposure_time` says.
     pub fn window_ns(&self, exposures_us: &[u32], slack_us: u64, real_cameras: bool) -> u64 {
@@ -245,7 +254,7 @@ impl TimingConfig {
         } else {
             0
         };
-        (self.settle_us + cameras + slack_us.max(self.slack_us)) * 1000
+        (self.settle_us + cameras + slack_us) * 1000
     }
 }
 

@@ -76,7 +76,10 @@ pub struct NetworkFigures {
     pub agents: usize,
     /// Wall time of the capture session, first frame to last acknowledgement.
     pub session_wall_s: f64,
-    /// Sum over frame showings of the bracket's exposure plus readout.
+    /// Camera time the capture needed: the sum, over every frame and every
+    /// re-exposure of a frame that saturated at its planned bracket, of the
+    /// bracket's exposures plus readout. Showings again after a missed window
+    /// or for a rejoining agent are overhead, not camera time.
     pub camera_bound_s: f64,
     pub wall_over_camera_bound: f64,
     pub frame_showings: usize,

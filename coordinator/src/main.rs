@@ -10,6 +10,7 @@ mod relight_cmd;
 mod rig;
 mod serve;
 mod session;
+mod slack;
 
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;

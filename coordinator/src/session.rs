@@ -21,7 +21,9 @@ use common::config::{DisplayDriver, RigConfig, View};
 use common::geometry::BlockGrid;
 use common::net::{self, Liveness, RigPki};
 use common::pattern::Pattern;
-use common::store::{LevelProgress, Store, StoredCamera, SubviewOf};
+use common::store::{
+    LevelProgress, LevelWrite, StagedLevels, Store, StoreError, StoredCamera, SubviewOf,
+};
 use common::transport::LevelMatrix;
 use common::wire::{
     close, AgentMessage, CameraLevel, ColumnContent, ColumnHeader, CoordinatorMessage, FrameKind,
@@ -819,10 +821,20 @@ enum Payload {
 // The session
 
 /// A frame on its way: shown, waiting for the agents' reports.
+/// A level's files being written on a thread of their own; the level is
+/// recorded (with its progress entry) and acknowledged when they are durable.
+struct Storing {
+    job: std::thread::JoinHandle<(StagedLevels, Result<(), StoreError>, f64)>,
+    progress: Option<LevelProgress>,
+    acks: Vec<(String, u32, u32)>,
+}
+
 struct InFlight {
     schedule: FrameSchedule,
     waiting: HashSet<String>,
     timing: usize,
+    /// When the cameras should be done: the window's end less its slack.
+    planned_end_ns: u64,
 }
 
 /// A frame shown in the current level (or calibration): what a rejoining
@@ -911,11 +923,12 @@ struct Session {
     level_done: HashMap<String, (u32, Vec<CameraLevel>)>,
     incoming: HashMap<(u32, u32, u8), Incoming>,
     retakes: HashMap<(u64, String), u32>,
-    /// Current display-window slack, and frames reported since the last miss.
-    slack_us: u64,
+    /// The level being written to the store while the next one is captured.
+    storing: Option<Storing>,
+    /// The display windows' slack, chosen from the overruns measured.
+    slack: crate::slack::Slack,
     /// Store index of this capture's camera 0 (non-zero for an appended capture).
     first_camera: usize,
-    clean_frames: u64,
     camera_events: Vec<CameraEvent>,
     /// Lost agents the capture is paused for.
     away: BTreeMap<String, Away>,
@@ -944,7 +957,8 @@ impl Session {
         store: Store,
         first_camera: usize,
     ) -> Session {
-        let slack_us = shared.cfg.timing.slack_us;
+        let timing = &shared.cfg.timing;
+        let slack = crate::slack::Slack::new(timing.slack_us, timing.min_slack_us);
         Session {
             shared,
             events,
@@ -962,9 +976,9 @@ impl Session {
             level_done: HashMap::new(),
             incoming: HashMap::new(),
             retakes: HashMap::new(),
-            slack_us,
+            slack,
+            storing: None,
             first_camera,
-            clean_frames: 0,
             camera_events: Vec::new(),
             away: BTreeMap::new(),
             rejoined: Vec::new(),
@@ -1021,9 +1035,10 @@ impl Session {
         self.wait_for_agents().await?;
         self.real_cameras = self.cfg().display.driver != DisplayDriver::Virtual
             || self.agents.values().any(|a| a.real_cameras);
-        let start = Instant::now();
-        // A moment for the agents' clock estimates to settle.
+        // A moment for the agents' clock estimates to settle; the capture's
+        // wall time starts after it, with the first frame.
         tokio::time::sleep(Duration::from_millis(200)).await;
+        let start = Instant::now();
         let history = if self.store.manifest.progress.is_empty() {
             self.store.manifest.capture.started_unix_s = Some(unix_s());
             self.store.manifest.capture.settings = Some(self.cfg().capture.clone());
@@ -1031,7 +1046,12 @@ impl Session {
         } else {
             self.restore()?
         };
-        self.levels(history).await?;
+        let captured = self.levels(history).await;
+        // The last level's write, or (after an error) whatever was captured
+        // whole before it: a resumed capture starts from there.
+        let settled = self.settle_store();
+        captured?;
+        settled?;
         if self.cfg().capture.renormalise {
             self.renormalise()?;
         }
@@ -1162,6 +1182,7 @@ impl Session {
             let Some(away) = self.away.remove(&a.name) else {
                 continue;
             };
+            self.settle_store()?;
             self.restore_agent(&a)?;
             if let Some(plan) = &self.plan {
                 let _ = a.tx.send(CoordinatorMessage::Level(plan.clone()));
@@ -1334,7 +1355,8 @@ impl Session {
         to: &[String],
     ) -> InFlight {
         let timing = &self.shared.cfg.timing;
-        let window_ns = timing.window_ns(exposures_us, self.slack_us, self.real_cameras);
+        let slack_ns = self.slack.current_us() * 1000;
+        let window_ns = timing.window_ns(exposures_us, self.slack.current_us(), self.real_cameras);
         // A retake gets a longer lead: a late schedule is the usual cause of a miss.
         let attempt_lead = timing.schedule_lead_us << lead_shift.min(6);
         let lead = net::now_ns() + attempt_lead * 1000;
@@ -1344,9 +1366,6 @@ impl Session {
             self.next_frame_id += 1;
             (self.next_frame_id - 1, 0)
         });
-        let readout = timing.readout_us * exposures_us.len() as u64;
-        self.camera_bound_s +=
-            (exposures_us.iter().map(|&e| e as u64).sum::<u64>() + readout) as f64 * 1e-6;
         let schedule = FrameSchedule {
             frame_id,
             attempt,
@@ -1390,27 +1409,14 @@ impl Session {
             schedule,
             waiting: to.iter().cloned().collect(),
             timing: self.frames.len() - 1,
+            planned_end_ns: display_start_ns + window_ns - slack_ns,
         }
     }
 
-    /// Widens the display windows after a miss (timing jitter is larger than
-    /// the slack allowed for), and narrows them again after a clean stretch.
-    fn adapt_slack(&mut self, missed: bool) {
-        let floor = self.cfg().timing.slack_us;
-        if missed {
-            self.slack_us = (self.slack_us * 3 / 2).clamp(floor, floor.max(50_000));
-            self.clean_frames = 0;
-            info!(
-                slack_us = self.slack_us,
-                "display windows widened after a miss"
-            );
-        } else {
-            self.clean_frames += 1;
-            if self.clean_frames >= 25 && self.slack_us > floor {
-                self.slack_us = (self.slack_us * 4 / 5).max(floor);
-                self.clean_frames = 0;
-            }
-        }
+    /// Camera time a bracket needs: its exposures and their readouts.
+    fn bracket_s(&self, exposures_us: &[u32]) -> f64 {
+        let readout = self.cfg().timing.readout_us * exposures_us.len() as u64;
+        (exposures_us.iter().map(|&e| e as u64).sum::<u64>() + readout) as f64 * 1e-6
     }
 
     /// Shows `frames` in order, at most `pipeline_depth` ahead of the slowest
@@ -1465,6 +1471,7 @@ impl Session {
                     let (kind, pattern, exposures) = frames[next].clone();
                     let everyone: Vec<String> = self.agents.keys().cloned().collect();
                     let f = self.schedule(kind, pattern.clone(), &exposures, None, 0, &everyone);
+                    self.camera_bound_s += self.bracket_s(&exposures);
                     self.level_log.push(Logged {
                         frame_id: f.schedule.frame_id,
                         kind,
@@ -1525,7 +1532,25 @@ impl Session {
                                 device_timestamps_ns: e.device_timestamps_ns.clone(),
                             });
                         }
-                        self.adapt_slack(d.missed);
+                        // How late this agent's cameras were done (the slack is
+                        // chosen from these).
+                        let planned = flight[pos].planned_end_ns;
+                        let overrun_us = d
+                            .cameras
+                            .iter()
+                            .map(|c| c.end_ns.saturating_sub(planned) / 1000)
+                            .max()
+                            .unwrap_or(0);
+                        let before = self.slack.current_us();
+                        let window_us = flight[pos].schedule.window_ns / 1000;
+                        self.slack
+                            .report(overrun_us, d.missed, self.agents.len(), window_us);
+                        if self.slack.current_us() > before {
+                            info!(
+                                slack_us = self.slack.current_us(),
+                                overrun_us, "display windows widened after a miss"
+                            );
+                        }
                         flight[pos].waiting.remove(&agent);
                         if d.missed {
                             self.frames[timing].missed_by.push(agent.clone());
@@ -1578,6 +1603,7 @@ impl Session {
                             );
                             self.stats.frames += ladder.len() as u64;
                             self.stats.bracket_retakes += 1;
+                            self.camera_bound_s += self.bracket_s(&ladder);
                             flight.push_back(retake);
                         } else if let Some(k) = ours(d.frame_id) {
                             saturated[k] |= d.cameras.iter().any(|c| c.saturated);
@@ -1694,14 +1720,40 @@ impl Session {
         Ok(summaries)
     }
 
+    /// Records that every camera captured `level`: in the store now, or, while
+    /// the level is still being written, with it once it is durable.
     fn record_progress(&mut self, level: Option<u32>, stats: Option<LevelStats>) -> Result<()> {
-        self.store.record_progress(LevelProgress {
+        let p = LevelProgress {
             level,
             next_frame_id: self.next_frame_id,
             patterns: self.stats.patterns,
             frames: self.stats.frames,
             stats,
-        })?;
+        };
+        match &mut self.storing {
+            Some(s) => s.progress = Some(p),
+            None => self.store.record_progress(p)?,
+        }
+        Ok(())
+    }
+
+    /// Waits for the level being written: records it in the manifest (with
+    /// its progress entry) and acknowledges it to the agents.
+    fn settle_store(&mut self) -> Result<()> {
+        let Some(s) = self.storing.take() else {
+            return Ok(());
+        };
+        let (staged, written, secs) = tokio::task::block_in_place(|| s.job.join())
+            .map_err(|_| anyhow!("the store's writing thread panicked"))?;
+        written?;
+        let t = Instant::now();
+        self.store.commit_levels(staged, s.progress)?;
+        self.ingest.store_s += secs + t.elapsed().as_secs_f64();
+        for (agent, level, camera) in s.acks {
+            if let Some(a) = self.agents.get(&agent) {
+                let _ = a.tx.send(CoordinatorMessage::Ack { level, camera });
+            }
+        }
         Ok(())
     }
 
@@ -1786,8 +1838,12 @@ impl Session {
                 ),
             }
         }
-        while let Some(plan) = planner.next_level(&summaries) {
+        loop {
             let t = Instant::now();
+            let Some(plan) = planner.next_level(&summaries) else {
+                break;
+            };
+            let planned = t.elapsed();
             info!(
                 level = plan.index,
                 grid = ?plan.grid,
@@ -1811,6 +1867,12 @@ impl Session {
                 Some(b) => b.plan(&plan, &summaries, p),
                 None => vec![self.ladder.clone(); plan.frames.len()],
             };
+            debug!(
+                level = plan.index,
+                blocks_s = planned.as_secs_f64(),
+                brackets_s = (t.elapsed() - planned).as_secs_f64(),
+                "level and brackets planned"
+            );
             let frames = exposures
                 .into_iter()
                 .enumerate()
@@ -1872,6 +1934,7 @@ impl Session {
     /// them durably and acknowledges. Returns the cameras' reports by rig index.
     async fn end_level(&mut self, level: u32, grid: BlockGrid) -> Result<Vec<CameraLevel>> {
         self.to_projectors(CoordinatorMessage::EndLevel { level });
+        let started = Instant::now();
         let timeout = Duration::from_secs_f64(self.cfg().network.level_timeout_s);
         let mut deadline = Instant::now() + timeout;
         loop {
@@ -1925,6 +1988,7 @@ impl Session {
                 }
             }
         }
+        let waited = started.elapsed();
         self.end_sent.clear();
         self.level_log.clear();
         self.plan = None;
@@ -1936,17 +2000,17 @@ impl Session {
             .collect();
         reports.sort_by_key(|(_, c)| c.camera);
         let t = Instant::now();
+        let mut levels = Vec::with_capacity(reports.len());
         for (agent, c) in &reports {
-            if let Some(inc) = self.incoming.remove(&(c.camera, level, FLOOD)) {
+            let flood = self.incoming.remove(&(c.camera, level, FLOOD)).map(|inc| {
                 let mut flood: Vec<Rgb> = vec![[0.0; 3]; inc.entries.len()];
                 for e in &inc.entries {
                     if let Some(v) = flood.get_mut(e.pixel as usize) {
                         *v = e.rgb;
                     }
                 }
-                self.store
-                    .write_flood(self.first_camera + c.camera as usize, &flood)?;
-            }
+                flood
+            });
             let inc = self
                 .incoming
                 .remove(&(c.camera, level, ENTRIES))
@@ -1968,20 +2032,48 @@ impl Session {
                 .remove(&(c.camera, level, STATE))
                 .and_then(|i| i.state)
                 .expect("checked above");
-            tokio::task::block_in_place(|| {
-                self.store.write_level(
-                    self.first_camera + c.camera as usize,
-                    level,
-                    &m,
-                    Some((&c.summary, &state)),
-                )
-            })?;
-            let _ = self.agents[agent].tx.send(CoordinatorMessage::Ack {
-                level,
-                camera: c.camera,
-            });
+            levels.push((m, state, flood));
         }
+        // Every camera's level in one durable write, on a thread of its own
+        // while the next level is captured; recorded and acknowledged once
+        // durable (the level before, first).
+        self.settle_store()?;
+        let writes: Vec<LevelWrite> = reports
+            .iter()
+            .zip(&levels)
+            .map(|((_, c), (m, state, flood))| LevelWrite {
+                camera: self.first_camera + c.camera as usize,
+                level,
+                matrix: m,
+                checkpoint: Some((&c.summary, state)),
+                flood: flood.as_deref(),
+            })
+            .collect();
+        let staged = self.store.stage_levels(&writes)?;
+        debug!(
+            level,
+            results_s = waited.as_secs_f64(),
+            encode_s = t.elapsed().as_secs_f64(),
+            bytes = staged.bytes(),
+            "level results in, storing"
+        );
         self.ingest.store_s += t.elapsed().as_secs_f64();
+        let job = std::thread::Builder::new()
+            .name("store".into())
+            .spawn(move || {
+                let t = Instant::now();
+                let r = staged.write();
+                (staged, r, t.elapsed().as_secs_f64())
+            })
+            .context("starting the store's writing thread")?;
+        self.storing = Some(Storing {
+            job,
+            progress: None,
+            acks: reports
+                .iter()
+                .map(|(agent, c)| (agent.clone(), level, c.camera))
+                .collect(),
+        });
         Ok(reports.into_iter().map(|(_, c)| c).collect())
     }
 
