@@ -9,8 +9,8 @@ use anyhow::{anyhow, Context, Result};
 use common::config::{AgentConfig, RigConfig};
 use common::net::{self, Liveness};
 use common::wire::{
-    close, AgentMessage, CameraExposure, CameraInfo, CoordinatorMessage, FrameDone, FrameSchedule,
-    Join, MAX_CONTROL_MESSAGE, PROTOCOL_VERSION,
+    close, AgentMessage, CameraExposure, CameraInfo, ColumnHeader, CoordinatorMessage, FrameDone,
+    FrameSchedule, Join, MAX_CONTROL_MESSAGE, PROTOCOL_VERSION,
 };
 use std::net::SocketAddr;
 use std::path::Path;
@@ -335,16 +335,43 @@ async fn run_capture(
         threads.push(CameraThread::spawn(c.name.clone(), driver, clock.clone()));
     }
 
-    // Control messages out, in order.
+    // Control messages out, in order, and column streams. One task writes
+    // both, control first: a control message queued before a column stream
+    // is in QUIC's buffers before any byte of the columns. (Written from two
+    // tasks, a level's last frame report could go out behind its columns,
+    // wait for the coordinator to acknowledge them, and hold the next level
+    // back: 31 ms, QUIC's acknowledgement delay, at 16 agents.)
     let (ctl_tx, mut ctl_rx) = mpsc::unbounded_channel::<AgentMessage>();
-    let writer = tokio::spawn(async move {
-        while let Some(m) = ctl_rx.recv().await {
-            if let Err(e) = net::write_message(&mut send, &m).await {
-                return Err(e.to_string());
+    let (col_tx, mut col_rx) = mpsc::unbounded_channel::<(ColumnHeader, Vec<u8>)>();
+    let conn2 = conn.clone();
+    let mut writer = tokio::spawn(async move {
+        let mut columns_open = true;
+        loop {
+            tokio::select! {
+                biased;
+                m = ctl_rx.recv() => match m {
+                    Some(m) => net::write_message(&mut send, &m)
+                        .await
+                        .map_err(|e| e.to_string())?,
+                    None => break,
+                },
+                c = col_rx.recv(), if columns_open => match c {
+                    Some((header, blob)) => {
+                        let mut s = conn2.open_uni().await.map_err(|e| e.to_string())?;
+                        net::write_message(&mut s, &header)
+                            .await
+                            .map_err(|e| e.to_string())?;
+                        net::write_blob(&mut s, &blob)
+                            .await
+                            .map_err(|e| e.to_string())?;
+                        let _ = s.finish();
+                    }
+                    None => columns_open = false,
+                },
             }
         }
         let _ = send.finish();
-        Ok(())
+        Ok::<(), String>(())
     });
 
     // Processing stage.
@@ -366,8 +393,7 @@ async fn run_capture(
         )
         .expect("spawn processing thread");
 
-    // Outgoing: control messages and column streams.
-    let conn2 = conn.clone();
+    // Outgoing: control messages and column streams, to the writer.
     let ctl = ctl_tx.clone();
     let mut outgoing = tokio::spawn(async move {
         while let Some(o) = out_rx.recv().await {
@@ -376,14 +402,7 @@ async fn run_capture(
                     let _ = ctl.send(m);
                 }
                 Outgoing::Columns(header, blob) => {
-                    let mut s = conn2.open_uni().await.map_err(|e| e.to_string())?;
-                    net::write_message(&mut s, &header)
-                        .await
-                        .map_err(|e| e.to_string())?;
-                    net::write_blob(&mut s, &blob)
-                        .await
-                        .map_err(|e| e.to_string())?;
-                    let _ = s.finish();
+                    let _ = col_tx.send((header, blob));
                 }
                 Outgoing::Failed(e) => {
                     let _ = ctl.send(AgentMessage::Error { message: e.clone() });
@@ -503,6 +522,12 @@ async fn run_capture(
                 break Err(SessionError::Lost(match r {
                     Ok(Err(e)) => format!("this agent failed: {e}"),
                     _ => "the outgoing stage stopped".into(),
+                }));
+            }
+            r = &mut writer => {
+                break Err(SessionError::Lost(match r {
+                    Ok(Err(e)) => format!("sending to the coordinator failed: {e}"),
+                    _ => "the sending stage stopped".into(),
                 }));
             }
         };
