@@ -125,6 +125,7 @@ struct OrchestrationRow {
     camera_bound_s: f64,
     ratio: f64,
     retakes: usize,
+    overhead: demo::Overhead,
 }
 
 #[derive(Serialize)]
@@ -615,6 +616,7 @@ fn orchestration(a: &BenchArgs, n: usize) -> Result<OrchestrationRow> {
         camera_bound_s: net.camera_bound_s,
         ratio: net.wall_over_camera_bound,
         retakes: net.retakes,
+        overhead: net.overhead,
     })
 }
 
@@ -772,6 +774,11 @@ fn print_table(b: &Bench) {
         println!(
             "orchestration {} agents: wall {:.2} s / camera-bound {:.2} s = {:.3} ({} retakes; target <= 1.05 at 16)",
             o.agents, o.wall_s, o.camera_bound_s, o.ratio, o.retakes
+        );
+        let h = &o.overhead;
+        println!(
+            "  beyond camera-bound: slack {:.3} s, shown again {:.3} s, between windows {:.3} s (between levels {:.3} s), before the first and after the last {:.3} s",
+            h.slack_s, h.shown_again_s, h.between_windows_s, h.between_levels_s, h.before_and_after_s
         );
     }
     if let Some(r) = &b.relight {

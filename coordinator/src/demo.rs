@@ -82,6 +82,8 @@ pub struct NetworkFigures {
     /// or for a rejoining agent are overhead, not camera time.
     pub camera_bound_s: f64,
     pub wall_over_camera_bound: f64,
+    /// Where the wall time beyond the camera-bound time went.
+    pub overhead: Overhead,
     pub frame_showings: usize,
     pub retakes: usize,
     pub column_blobs: u64,
@@ -92,6 +94,62 @@ pub struct NetworkFigures {
     pub ingest_mb_per_s: f64,
     pub store: String,
     pub timing: String,
+}
+
+/// Wall time beyond the camera-bound time, by cause (seconds).
+#[derive(Serialize, Debug, Clone, Default)]
+pub struct Overhead {
+    /// Display windows' slack: spare time after the bracket.
+    pub slack_s: f64,
+    /// Brackets shown again after a missed window (or for a rejoining agent).
+    pub shown_again_s: f64,
+    /// Time between one window's end and the next one's start...
+    pub between_windows_s: f64,
+    /// ...of which between calibration and the levels, or two levels
+    /// (results in, planning, the next schedule's lead).
+    pub between_levels_s: f64,
+    /// Before the first window and after the last (the last level's store).
+    pub before_and_after_s: f64,
+}
+
+impl Overhead {
+    /// From the showings of a capture: `busy_ns` is the part of a window
+    /// the cameras take (the rest is slack).
+    pub fn of(
+        frames: &[crate::session::FrameTiming],
+        busy_ns: impl Fn(&[u32]) -> u64,
+        wall_s: f64,
+    ) -> Overhead {
+        let mut o = Overhead::default();
+        let mut shown: Vec<&crate::session::FrameTiming> = frames.iter().collect();
+        shown.sort_by_key(|f| f.display_start_ns);
+        let missed: std::collections::HashSet<u64> = frames
+            .iter()
+            .filter(|f| !f.missed_by.is_empty())
+            .map(|f| f.frame_id)
+            .collect();
+        let mut span_ns = 0;
+        for (i, f) in shown.iter().enumerate() {
+            let busy = busy_ns(&f.exposures_us).min(f.window_ns);
+            o.slack_s += (f.window_ns - busy) as f64 * 1e-9;
+            if f.attempt > 0 && missed.contains(&f.frame_id) {
+                o.shown_again_s += busy as f64 * 1e-9;
+            }
+            span_ns += f.window_ns;
+            if let Some(prev) = i.checked_sub(1).map(|j| shown[j]) {
+                let gap = f
+                    .display_start_ns
+                    .saturating_sub(prev.display_start_ns + prev.window_ns);
+                o.between_windows_s += gap as f64 * 1e-9;
+                if (prev.kind == "level") != (f.kind == "level") || prev.level != f.level {
+                    o.between_levels_s += gap as f64 * 1e-9;
+                }
+                span_ns += gap;
+            }
+        }
+        o.before_and_after_s = (wall_s - span_ns as f64 * 1e-9).max(0.0);
+        o
+    }
 }
 
 pub fn parse_size(s: &str) -> Result<(u32, u32), String> {
@@ -364,6 +422,11 @@ fn capture_networked(cfg: &RigConfig, out: &Path) -> Result<Captured> {
         session_wall_s: outcome.stats.wall_s,
         camera_bound_s: outcome.camera_bound_s,
         wall_over_camera_bound: outcome.stats.wall_s / outcome.camera_bound_s.max(1e-9),
+        overhead: Overhead::of(
+            &outcome.frames,
+            |e| cfg.timing.window_ns(e, 0, false),
+            outcome.stats.wall_s,
+        ),
         frame_showings: outcome.frames.len(),
         retakes: outcome.frames.iter().filter(|f| f.attempt > 0).count(),
         column_blobs: ing.blobs,
