@@ -158,11 +158,30 @@ impl ConflictGraph {
         (colour, count)
     }
 
-    fn dsatur(&self, mut colour: Vec<u32>, dense: &[u32]) -> (Vec<u32>, u32) {
+    fn dsatur(&self, colour: Vec<u32>, dense: &[u32]) -> (Vec<u32>, u32) {
+        // A level needs at least as many colours as its largest clique; one
+        // whose largest clique is past 32 keeps two words of bits per vertex
+        // (a colour past the bits costs a hash lookup: 3x the time of a level
+        // of 120 colours), others one (half the memory traffic on the largest
+        // levels, which colour in few).
+        let largest = self
+            .clique_offsets
+            .windows(2)
+            .map(|w| w[1] - w[0])
+            .max()
+            .unwrap_or(0) as usize;
+        if largest.max(dense.len()) > 32 {
+            self.dsatur_with::<2>(colour, dense)
+        } else {
+            self.dsatur_with::<1>(colour, dense)
+        }
+    }
+
+    fn dsatur_with<const W: usize>(&self, mut colour: Vec<u32>, dense: &[u32]) -> (Vec<u32>, u32) {
         let n = self.vertex_count();
         // Distinct colours seen among each vertex's neighbours: colours below 64
         // as a bitmask, the rest (large levels only) in a sorted list.
-        let mut seen = SeenColours::new(n);
+        let mut seen = SeenColours::<W>::new(n);
         for &v in dense {
             let c = colour[v as usize];
             self.for_each_neighbour(v as usize, |u| {
@@ -223,27 +242,33 @@ impl ConflictGraph {
     }
 }
 
-/// Per vertex, the set of colours among its coloured neighbours.
-struct SeenColours {
-    low: Vec<u64>,
-    /// Colours 64 and up, sorted, for the vertices that have any.
+/// Per vertex, the set of colours among its coloured neighbours: colours
+/// below `64 * W` as bits...
+struct SeenColours<const W: usize> {
+    low: Vec<[u64; W]>,
+    /// ...the others sorted, for the vertices that have any...
     high: std::collections::HashMap<usize, Vec<u32>>,
+    /// ...and how many, per vertex (counting needs no lookup).
+    high_count: Vec<u32>,
 }
 
-impl SeenColours {
+impl<const W: usize> SeenColours<W> {
+    const LOW: u32 = 64 * W as u32;
+
     fn new(n: usize) -> Self {
         SeenColours {
-            low: vec![0; n],
+            low: vec![[0; W]; n],
             high: Default::default(),
+            high_count: vec![0; n],
         }
     }
 
     /// Adds colour `c` to `v`'s set; whether it was new.
     fn insert(&mut self, v: usize, c: u32) -> bool {
-        if c < 64 {
-            let bit = 1u64 << c;
-            let new = self.low[v] & bit == 0;
-            self.low[v] |= bit;
+        if c < Self::LOW {
+            let (w, bit) = ((c / 64) as usize, 1u64 << (c % 64));
+            let new = self.low[v][w] & bit == 0;
+            self.low[v][w] |= bit;
             new
         } else {
             let h = self.high.entry(v).or_default();
@@ -251,6 +276,7 @@ impl SeenColours {
                 Ok(_) => false,
                 Err(pos) => {
                     h.insert(pos, c);
+                    self.high_count[v] += 1;
                     true
                 }
             }
@@ -258,16 +284,17 @@ impl SeenColours {
     }
 
     fn count(&self, v: usize) -> u32 {
-        self.low[v].count_ones() + self.high.get(&v).map_or(0, |h| h.len() as u32)
+        self.low[v].iter().map(|w| w.count_ones()).sum::<u32>() + self.high_count[v]
     }
 
     /// The smallest colour not in `v`'s set.
     fn smallest_free(&self, v: usize) -> u32 {
-        let low = self.low[v];
-        if low != u64::MAX {
-            return low.trailing_ones();
+        for (i, &w) in self.low[v].iter().enumerate() {
+            if w != u64::MAX {
+                return 64 * i as u32 + w.trailing_ones();
+            }
         }
-        let mut c = 64;
+        let mut c = Self::LOW;
         for &u in self.high.get(&v).map_or(&[][..], |h| &h[..]) {
             if u == c {
                 c += 1;
@@ -334,6 +361,41 @@ mod tests {
             assert!(is_proper(&g, &c));
             assert_eq!(n, 8, "{how:?}");
         }
+    }
+
+    #[test]
+    fn colourings_past_64_and_128_colours_are_proper_and_tight() {
+        // Overlapping cliques: K150 on 0..150 and K100 on 100..200 (sharing
+        // 50), then a crown graph on 200..216 hung off vertex 0 (its greedy
+        // order would take 8 colours, DSATUR 2, which K150 already covers):
+        // chromatic number 150. Colours past 64 and past 128 are both used,
+        // the two ways a vertex keeps the colours around it.
+        let k150: Vec<u32> = (0..150).collect();
+        let k100: Vec<u32> = (100..200).collect();
+        let mut cliques = vec![k150, k100];
+        for i in 0..8u32 {
+            for j in 0..8u32 {
+                if i != j {
+                    cliques.push(vec![200 + 2 * i, 200 + 2 * j + 1]);
+                }
+            }
+            cliques.push(vec![0, 200 + 2 * i]);
+        }
+        let g = ConflictGraph::from_cliques(216, cliques.iter().map(|c| &c[..]));
+        for how in [Colouring::Greedy, Colouring::Dsatur] {
+            let (c, n) = g.colour(how);
+            assert!(is_proper(&g, &c), "{how:?}");
+            assert_eq!(n, 150, "{how:?}");
+        }
+        // The same with the first 40 as a dense clique (coloured first).
+        let dense: Vec<u32> = (0..40).collect();
+        let (c, n) = g.colour_with_dense(&dense, Colouring::Dsatur);
+        assert!(is_proper(&g, &c));
+        assert_eq!(n, 150);
+        assert!(dense
+            .iter()
+            .enumerate()
+            .all(|(i, &v)| c[v as usize] == i as u32));
     }
 
     #[test]
