@@ -190,8 +190,8 @@ pub struct TimingConfig {
     /// Spare time after the bracket in the first display windows, for the
     /// cameras' trigger latency. The coordinator then chooses it from the
     /// overruns it measures (the slack that minimises the expected time per
-    /// frame, retakes included), widens it by half (up to 50 ms) after a
-    /// missed window, and never goes below `min_slack_us`.
+    /// frame, retakes included), widens it at once past the overrun of a
+    /// missed window (up to 50 ms), and never goes below `min_slack_us`.
     #[serde(default = "default_slack")]
     pub slack_us: u64,
     /// The least slack the coordinator chooses.

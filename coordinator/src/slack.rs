@@ -10,7 +10,7 @@ use std::collections::VecDeque;
 
 /// Overruns kept (across agents and cameras): about 130 frames of 16 agents.
 const SAMPLES: usize = 2048;
-/// Reports without a miss between two choices of the slack.
+/// Reports between two choices of the slack.
 const EVERY: u64 = 64;
 /// Reports before the first choice (until then, the configured slack).
 const FIRST: u64 = 16;
@@ -52,12 +52,14 @@ impl Slack {
         }
         self.overruns_us.push_back(overrun_us);
         if missed {
-            // At once, before the statistics catch up: misses come in bursts.
-            self.slack_us = (self.slack_us * 3 / 2)
+            // At once, before the next choice: misses come in bursts (a host
+            // that stalls). Only as far as the overrun that missed: widening
+            // by a factor per miss ratchets the slack up through a burst, and
+            // the next choice weighs the burst against the rest anyway.
+            self.slack_us = self
+                .slack_us
                 .max(overrun_us + overrun_us / 4)
                 .clamp(self.min_us, MAX_SLACK_US.max(self.min_us));
-            self.since_choice = 0;
-            return;
         }
         self.since_choice += 1;
         let due = if self.chosen { EVERY } else { FIRST };
@@ -143,19 +145,25 @@ mod tests {
     }
 
     #[test]
-    fn a_miss_widens_the_slack_at_once() {
-        let mut s = Slack::new(1000, 200);
-        s.report(3000, true, 2, 12_500);
-        assert_eq!(
-            s.current_us(),
-            3750,
-            "past the overrun that missed, with a quarter to spare"
-        );
-        s.report(100, true, 2, 12_500);
-        assert_eq!(s.current_us(), 5625, "half again");
-        for _ in 0..20 {
-            s.report(100_000, true, 2, 12_500);
-        }
-        assert_eq!(s.current_us(), MAX_SLACK_US);
+    fn a_miss_widens_the_slack_at_once_and_a_burst_is_then_weighed() {
+        let burst = |agents| {
+            let mut s = Slack::new(1000, 200);
+            s.report(3000, true, agents, 12_500);
+            assert_eq!(s.current_us(), 3750, "past the overrun, a quarter to spare");
+            s.report(100, true, agents, 12_500);
+            assert_eq!(s.current_us(), 3750, "a smaller miss does not widen it");
+            s.report(100_000, true, agents, 12_500);
+            assert_eq!(s.current_us(), MAX_SLACK_US);
+            // The first choice, after 16 reports: 2 of them overran 200 us.
+            for _ in 0..FIRST - 3 {
+                s.report(100, false, agents, 12_500);
+            }
+            s.current_us()
+        };
+        // 2 agents: retaking (2 * 12.5 ms, 3 chances in 17) costs 4.6 ms a
+        // frame, covering 3 ms of overrun 5.9 ms. 16 agents: 35.5 ms against
+        // 26.5 ms, and 50 ms is never worth it.
+        assert_eq!(burst(2), 200);
+        assert_eq!(burst(16), 3000);
     }
 }
