@@ -820,15 +820,16 @@ enum Payload {
 // ---------------------------------------------------------------------------
 // The session
 
-/// A frame on its way: shown, waiting for the agents' reports.
 /// A level's files being written on a thread of their own; the level is
 /// recorded (with its progress entry) and acknowledged when they are durable.
 struct Storing {
     job: std::thread::JoinHandle<(StagedLevels, Result<(), StoreError>, f64)>,
     progress: Option<LevelProgress>,
+    /// (agent, level, camera) to acknowledge.
     acks: Vec<(String, u32, u32)>,
 }
 
+/// A frame on its way: shown, waiting for the agents' reports.
 struct InFlight {
     schedule: FrameSchedule,
     waiting: HashSet<String>,
