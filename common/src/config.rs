@@ -242,11 +242,13 @@ impl Default for TimingConfig {
 }
 
 impl TimingConfig {
-    /// The display window of a frame exposed at `exposures_us`, with `slack_us`
-    /// of spare time (the coordinator's current choice). `real_cameras`: some camera takes its exposure
-    /// time for real (a device, not the simulated shutter), so the window
-    /// holds the whole bracket whatever `simulate_exposure_time` says.
-    pub fn window_ns(&self, exposures_us: &[u32], slack_us: u64, real_cameras: bool) -> u64 {
+    /// The part of a frame's display window before its slack (a window is
+    /// this plus the coordinator's current slack): the pattern settling and,
+    /// when cameras take real time, the bracket `exposures_us` and its
+    /// readouts. `real_cameras`: some camera takes its exposure time for real
+    /// (a device, not the simulated shutter), so the window holds the whole
+    /// bracket whatever `simulate_exposure_time` says.
+    pub fn busy_ns(&self, exposures_us: &[u32], real_cameras: bool) -> u64 {
         let exposure: u64 = exposures_us.iter().map(|&e| e as u64).sum();
         let readout = self.readout_us * exposures_us.len() as u64;
         let cameras = if self.simulate_exposure_time || real_cameras {
@@ -254,7 +256,7 @@ impl TimingConfig {
         } else {
             0
         };
-        (self.settle_us + cameras + slack_us) * 1000
+        (self.settle_us + cameras) * 1000
     }
 }
 

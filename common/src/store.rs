@@ -63,7 +63,12 @@ pub struct StagedLevels {
 impl StagedLevels {
     /// Writes and fsyncs every file (each by temp file and rename).
     pub fn write(&self) -> Result<(), StoreError> {
-        self.backend.put_many(&self.files)
+        let files: Vec<(&str, &[u8])> = self
+            .files
+            .iter()
+            .map(|(k, v)| (k.as_str(), v.as_slice()))
+            .collect();
+        self.backend.put_many(&files)
     }
 
     /// Bytes of the files.
@@ -814,11 +819,6 @@ fn read_npy<T, const N: usize>(
     Ok(data.chunks_exact(N).map(f).collect())
 }
 
-/// Writes a file by temp file, fsync and rename.
-fn write_durable(path: &Path, bytes: &[u8]) -> Result<(), StoreError> {
-    write_all_durable(&[(path.to_path_buf(), bytes)])
-}
-
 /// Writes files by temp file, fsync and rename: every temp file is written,
 /// then all are fsynced (in parallel: concurrent fsyncs share the file
 /// system's journal commits, about ten times fewer waits than one at a time
@@ -931,28 +931,18 @@ impl Backend {
     /// Writes a file durably and atomically: temp file, fsync, rename, fsync of
     /// the directory (a PUT, on object storage, is atomic by itself).
     fn put(&self, key: &str, bytes: &[u8]) -> Result<(), StoreError> {
-        match self {
-            Backend::Local(d) => {
-                let path = d.join(key);
-                let parent = path.parent().expect("a store file has a directory");
-                std::fs::create_dir_all(parent).map_err(|e| serr(parent, e.to_string()))?;
-                write_durable(&path, bytes)?;
-                sync_dir(parent)
-            }
-            #[cfg(feature = "s3")]
-            Backend::S3(b) => b.put(key, bytes).map_err(|e| serr(&self.name(key), e)),
-        }
+        self.put_many(&[(key, bytes)])
     }
 
     /// [`Self::put`] of several files, durable together: each is whole and
     /// in place when this returns, and their directories are fsynced (each
     /// once, and the parent of each, which holds a new directory's entry).
-    fn put_many(&self, files: &[File]) -> Result<(), StoreError> {
+    fn put_many(&self, files: &[(&str, &[u8])]) -> Result<(), StoreError> {
         match self {
             Backend::Local(d) => {
                 let mut dirs = std::collections::BTreeSet::new();
                 let mut paths = Vec::with_capacity(files.len());
-                for (key, bytes) in files {
+                for &(key, bytes) in files {
                     let path = d.join(key);
                     let parent = path.parent().expect("a store file has a directory");
                     if dirs.insert(parent.to_path_buf()) {
@@ -961,14 +951,16 @@ impl Backend {
                             dirs.insert(up.to_path_buf());
                         }
                     }
-                    paths.push((path, bytes.as_slice()));
+                    paths.push((path, bytes));
                 }
                 write_all_durable(&paths)?;
                 let dirs: Vec<PathBuf> = dirs.into_iter().collect();
                 in_parallel(&dirs, |dir| sync_dir(dir))
             }
             #[cfg(feature = "s3")]
-            Backend::S3(_) => files.iter().try_for_each(|(k, v)| self.put(k, v)),
+            Backend::S3(b) => files
+                .iter()
+                .try_for_each(|&(k, v)| b.put(k, v).map_err(|e| serr(&self.name(k), e))),
         }
     }
 

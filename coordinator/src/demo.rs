@@ -424,7 +424,7 @@ fn capture_networked(cfg: &RigConfig, out: &Path) -> Result<Captured> {
         wall_over_camera_bound: outcome.stats.wall_s / outcome.camera_bound_s.max(1e-9),
         overhead: Overhead::of(
             &outcome.frames,
-            |e| cfg.timing.window_ns(e, 0, false),
+            |e| cfg.timing.busy_ns(e, false),
             outcome.stats.wall_s,
         ),
         frame_showings: outcome.frames.len(),

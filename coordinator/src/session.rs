@@ -1356,8 +1356,8 @@ impl Session {
         to: &[String],
     ) -> InFlight {
         let timing = &self.shared.cfg.timing;
-        let slack_ns = self.slack.current_us() * 1000;
-        let window_ns = timing.window_ns(exposures_us, self.slack.current_us(), self.real_cameras);
+        let busy_ns = timing.busy_ns(exposures_us, self.real_cameras);
+        let window_ns = busy_ns + self.slack.current_us() * 1000;
         // A retake gets a longer lead: a late schedule is the usual cause of a miss.
         let attempt_lead = timing.schedule_lead_us << lead_shift.min(6);
         let lead = net::now_ns() + attempt_lead * 1000;
@@ -1410,7 +1410,7 @@ impl Session {
             schedule,
             waiting: to.iter().cloned().collect(),
             timing: self.frames.len() - 1,
-            planned_end_ns: display_start_ns + window_ns - slack_ns,
+            planned_end_ns: display_start_ns + busy_ns,
         }
     }
 

@@ -38,6 +38,10 @@ impl Slack {
         }
     }
 
+    fn max_us(&self) -> u64 {
+        MAX_SLACK_US.max(self.min_us)
+    }
+
     pub fn current_us(&self) -> u64 {
         self.slack_us
     }
@@ -59,7 +63,7 @@ impl Slack {
             self.slack_us = self
                 .slack_us
                 .max(overrun_us + overrun_us / 4)
-                .clamp(self.min_us, MAX_SLACK_US.max(self.min_us));
+                .clamp(self.min_us, self.max_us());
         }
         self.since_choice += 1;
         let due = if self.chosen { EVERY } else { FIRST };
@@ -78,7 +82,7 @@ impl Slack {
         v.sort_unstable();
         let n = v.len() as f64;
         let retake = agents as f64 * window_us as f64;
-        let max = MAX_SLACK_US.max(self.min_us);
+        let max = self.max_us();
         let mut best = (f64::INFINITY, max);
         // Candidates: the floor and every overrun seen (k of them are no larger).
         let candidates = std::iter::once((self.min_us, v.partition_point(|&o| o <= self.min_us)))

@@ -70,8 +70,6 @@ pub struct Processor {
     /// again (taken again with every exposure after another camera
     /// saturated) is used only by the cameras that did not use it yet.
     used: HashSet<(u64, usize)>,
-    /// Per camera, how many of the level's frames it has used.
-    used_frames: Vec<usize>,
     /// The level whose results were sent as soon as every camera had used
     /// every frame of it (the coordinator's end of it then asks for nothing).
     ended: Option<u32>,
@@ -156,7 +154,6 @@ impl Processor {
             seed: rig.scene.seed,
             plan: None,
             used: HashSet::new(),
-            used_frames: Vec::new(),
             ended: None,
             raster: vec![0; projector.pixels()],
         })
@@ -207,7 +204,6 @@ impl Processor {
         }
         self.plan = Some(plan);
         self.used.clear();
-        self.used_frames = vec![0; self.cameras.len()];
         self.ended = None;
         Ok(())
     }
@@ -263,8 +259,8 @@ impl Processor {
             .collect::<Result<_, String>>()?;
         if let FrameKind::Level { .. } = kind {
             for (i, s) in saturated.iter().enumerate() {
-                if !s && self.used.insert((id, i)) {
-                    self.used_frames[i] += 1;
+                if !s {
+                    self.used.insert((id, i));
                 }
             }
         }
@@ -277,14 +273,15 @@ impl Processor {
             missed: false,
             cameras: exposures,
         })));
-        // Every camera has used every frame of the level: nothing more of it
+        // Every camera has used every frame of the level (`used` holds one
+        // entry per frame and camera, of this level only): nothing more of it
         // can come to this agent (a frame is shown again only to an agent
         // that missed it or saturated in it), so its results go now, while
         // the other agents finish, instead of after the coordinator's end of
         // the level.
         if let (FrameKind::Level { level, .. }, Some(plan)) = (kind, &self.plan) {
             let n = plan.frames.len();
-            if self.ended.is_none() && self.used_frames.iter().all(|&u| u == n) {
+            if self.ended.is_none() && self.used.len() == n * self.cameras.len() {
                 self.end_level(level, out)?;
                 self.ended = Some(level);
             }
