@@ -23,11 +23,13 @@
 //! - [`npz`]: export of one camera's full-resolution T for scipy.
 //! - [`logging`]: tracing set-up of both binaries.
 //! - [`lightfield`]: 4D light fields (one pattern per virtual projector) for relighting.
+//! - [`benchdata`]: the kernel benchmarks' inputs (`coordinator bench`, `cargo bench`).
 
 // Pixel loops index several parallel arrays by the same index on purpose.
 #![allow(clippy::needless_range_loop)]
 
 pub mod acquisition;
+pub mod benchdata;
 pub mod brackets;
 pub mod capture;
 pub mod colouring;

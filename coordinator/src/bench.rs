@@ -5,13 +5,12 @@
 
 use crate::demo;
 use anyhow::{Context, Result};
-use common::acquisition::{LevelSummary, Scheme, TransportEntry};
+use common::acquisition::{Scheme, TransportEntry};
+use common::benchdata;
 use common::capture::{capture_in_process, evaluate, CaptureSettings};
 use common::colouring::Colouring;
 use common::column::{self, DecodeLimits, EncodeOptions};
 use common::config::RigConfig;
-use common::geometry::{BlockGrid, ProjectorSize};
-use common::hdr::{merge, DarkReference, MergeParams, RawFrame};
 use common::relight::{self, Reconstruction};
 use common::sim::{SceneKind, SimCamera, SimScene};
 use rayon::prelude::*;
@@ -353,53 +352,22 @@ fn frames(a: &BenchArgs, b: &mut Bench) {
 /// Colouring one level of 1M candidate blocks with the candidate sets of four
 /// 640x480 cameras.
 fn planner() -> PlannerRow {
-    let p = ProjectorSize::new(1024, 1024);
-    let parent_level = 9u8; // 512 x 512 parents, 1M children
-    let n = 1u32 << parent_level;
-    let all: Vec<u32> = (0..n * n).collect();
-    // Each camera pixel sees a 2x2 neighbourhood of parent blocks, offset per camera.
-    let summaries: Vec<LevelSummary> = (0..4u32)
-        .map(|cam| {
-            let mut sets: Vec<Vec<u32>> = (0..640u32 * 480)
-                .map(|k| {
-                    let (x, y) = (k % 640, k / 640);
-                    let bx = ((x * (n - 1)) / 639 + cam) % (n - 1);
-                    let by = ((y * (n - 1)) / 479 + cam / 2) % (n - 1);
-                    vec![
-                        by * n + bx,
-                        by * n + bx + 1,
-                        (by + 1) * n + bx,
-                        (by + 1) * n + bx + 1,
-                    ]
-                })
-                .collect();
-            sets.sort_unstable();
-            sets.dedup();
-            LevelSummary {
-                grid: Some(BlockGrid::Quad {
-                    level: parent_level,
-                }),
-                subdivided: all.clone(),
-                conflict_sets: sets,
-                ..Default::default()
-            }
-        })
-        .collect();
-    let sets: usize = summaries.iter().map(|s| s.conflict_sets.len()).sum();
+    let input = benchdata::planner_input();
+    let sets = input.conflict_sets();
     reset_peak_rss();
     let base = peak_rss_mb();
     let t = Instant::now();
-    let mut planner = common::acquisition::AdaptivePlanner::new(p, Colouring::Dsatur);
-    let frames = planner.plan_children(parent_level, &summaries);
+    let mut planner = common::acquisition::AdaptivePlanner::new(input.projector, Colouring::Dsatur);
+    let frames = planner.plan_children(input.parent_level, &input.summaries);
     let seconds = t.elapsed().as_secs_f64();
     let peak = peak_rss_mb() - base;
     eprintln!(
         "  planner: {} blocks, {sets} conflict sets -> {} frames in {seconds:.2} s, +{peak:.0} MB",
-        all.len() * 4,
+        input.candidate_blocks(),
         frames.len()
     );
     PlannerRow {
-        candidate_blocks: all.len() * 4,
+        candidate_blocks: input.candidate_blocks(),
         conflict_sets: sets,
         frames: frames.len(),
         seconds,
@@ -410,72 +378,20 @@ fn planner() -> PlannerRow {
 /// One frame on an agent: the HDR merge of a 4-exposure bracket and the
 /// hierarchical tracker, against one pass over the bracket's bytes.
 fn agent(w: u32, h: u32) -> AgentRow {
-    let pixels = (w * h) as usize;
-    let exposures = [1000u32, 4000, 16000, 64000];
-    let sensor = common::sim::SensorModel::default();
-    let response = sensor.response();
-    let mut rng = common::sim::Rng::new(7);
-    let raw: Vec<RawFrame> = exposures
-        .iter()
-        .map(|&e| RawFrame {
-            exposure_us: e,
-            gain: 1.0,
-            data: (0..pixels)
-                .map(|_| {
-                    let v = (64.0 + rng.uniform() * 3000.0) as u16;
-                    [v, v / 2 + 64, v / 3 + 64]
-                })
-                .collect(),
-        })
-        .collect();
-    let dark_frames: Vec<Vec<RawFrame>> = (0..2)
-        .map(|_| {
-            exposures
-                .iter()
-                .map(|&e| RawFrame {
-                    exposure_us: e,
-                    gain: 1.0,
-                    data: vec![[64, 64, 64]; pixels],
-                })
-                .collect()
-        })
-        .collect();
-    let dark = DarkReference::from_frames(&dark_frames, &response);
-    let params = MergeParams {
-        floor_dn: 5.0,
-        headroom_dn: 16.0,
-    };
-    // A hierarchical tracker at quad level 3 of a 1024x768 projector.
-    let p = ProjectorSize::new(1024, 768);
-    let scheme = Scheme::from_name("hierarchical").unwrap();
-    let mut tracker = scheme.tracker(p, pixels, 1e-4);
-    let flood = merge(&raw, &dark, &response, &params);
-    let out = tracker.calibrate(&flood);
-    let mut planner = scheme.planner(p);
-    let mut plan = planner.next_level(&[out.summary]).expect("a first level");
-    for _ in 0..2 {
-        tracker.begin_level(&plan);
-        for f in 0..plan.frames.len() {
-            tracker.observe(f, &flood);
-        }
-        let s = tracker.end_level().summary;
-        match planner.next_level(&[s]) {
-            Some(next) => plan = next,
-            None => break,
-        }
-    }
-    tracker.begin_level(&plan);
+    let mut input = benchdata::agent_input(w, h);
     let (mut m, mut tr, mut mem) = (Vec::new(), Vec::new(), Vec::new());
     for i in 0..5 {
         let t = Instant::now();
-        let img = merge(&raw, &dark, &response, &params);
+        let img = input.merge();
         m.push(t.elapsed().as_secs_f64() * 1e3);
         let t = Instant::now();
-        tracker.observe(i % plan.frames.len(), &img);
+        let frame = i % input.plan.frames.len();
+        input.tracker.observe(frame, &img);
         tr.push(t.elapsed().as_secs_f64() * 1e3);
         // The reference: one pass over the bracket's bytes (all cores).
         let t = Instant::now();
-        let s: u64 = raw
+        let s: u64 = input
+            .raw
             .iter()
             .map(|f| {
                 f.data
@@ -505,39 +421,9 @@ fn agent(w: u32, h: u32) -> AgentRow {
 /// The column codec on a captured T (plane, one camera): bytes per entry and
 /// throughput over the entries' 16 bytes (pixel, RGB f32), against memcpy.
 fn codec() -> CodecRow {
-    let mut cfg = RigConfig::demo();
-    cfg.scene.kind = SceneKind::Plane;
-    cfg.set_cameras(1, 160, 120);
-    let scene = Arc::new(SimScene::build(cfg.scene_params()).unwrap());
-    let mut cams = vec![SimCamera::for_rig(scene, 0, 0, cfg.sensor.clone(), 1)];
-    let c = capture_in_process(&mut cams, &cfg.capture, &mut |_| {});
-    let levels: Vec<Vec<TransportEntry>> = c.transport.cameras[0]
-        .levels
-        .iter()
-        .map(|l| {
-            let mut v = Vec::new();
-            for i in 0..l.blocks.len() {
-                let (pix, vals) = l.column(i);
-                for (&pixel, &rgb) in pix.iter().zip(vals) {
-                    v.push(TransportEntry {
-                        block: l.blocks[i],
-                        pixel,
-                        rgb,
-                    });
-                }
-            }
-            v
-        })
-        .collect();
+    let benchdata::CodecInput { levels, opts } = benchdata::codec_input();
     let entries: usize = levels.iter().map(|l| l.len()).sum();
-    // What an agent sends: values rounded to `quantise_sigmas` of the noise
-    // and to `value_bits` mantissa bits.
-    let quantum = c.stats.noise_floor[0] * cfg.capture.quantise_sigmas / cfg.capture.noise_sigmas;
-    let opts = EncodeOptions {
-        quantum,
-        mantissa_bits: cfg.capture.value_bits,
-        ..Default::default()
-    };
+    let quantum = opts.quantum;
     let mut enc_exact = Vec::new();
     let mut exact = 0;
     for _ in 0..5 {
@@ -623,22 +509,9 @@ fn orchestration(a: &BenchArgs, n: usize) -> Result<OrchestrationRow> {
 /// A dual image from a 16-camera T (a 4x4 mirror array), against a read of
 /// the same number of bytes.
 fn relight_bench() -> RelightRow {
-    let mut cfg = RigConfig::demo();
-    cfg.projector.width = 128;
-    cfg.projector.height = 96;
-    cfg.set_cameras(16, 80, 60);
-    let scene = Arc::new(SimScene::build(cfg.scene_params()).unwrap());
-    let mut cams: Vec<SimCamera> = (0..16)
-        .map(|i| SimCamera::for_rig(scene.clone(), i, i, cfg.sensor.clone(), 1))
-        .collect();
-    let t = capture_in_process(&mut cams, &cfg.capture, &mut |_| {}).transport;
+    let t = benchdata::relight_input(16);
     let nnz = t.nnz();
-    let bytes_read: u64 = t
-        .cameras
-        .iter()
-        .flat_map(|c| &c.levels)
-        .map(|l| (l.pixels.len() * 16 + l.indptr.len() * 8 + l.blocks.len() * 4) as u64)
-        .sum();
+    let bytes_read = benchdata::transport_bytes(&t);
     let buf: Vec<f32> = vec![1.0; (bytes_read / 4) as usize];
     let (mut tr, mut tm) = (Vec::new(), Vec::new());
     for _ in 0..7 {

@@ -1,0 +1,246 @@
+//! The inputs of the kernel benchmarks, built in one place for both of their
+//! users: `coordinator bench` (one table of figures against references taken in
+//! the same run, `docs/performance.md`) and the criterion benches in
+//! `common/benches/kernels.rs` (`cargo bench -p common`), which time the same
+//! kernels on the same inputs with criterion's statistics.
+//!
+//! Every builder is deterministic (fixed seeds), so two runs time the same work.
+
+use crate::acquisition::{LevelPlan, LevelSummary, PixelTracker, Rgb, Scheme, TransportEntry};
+use crate::capture::capture_in_process;
+use crate::column::EncodeOptions;
+use crate::config::RigConfig;
+use crate::geometry::{BlockGrid, ProjectorSize};
+use crate::hdr::{merge, DarkReference, MergeParams, RawFrame, SensorResponse};
+use crate::sim::{SceneKind, SensorModel, SimCamera, SimScene};
+use crate::transport::Transport;
+use std::sync::Arc;
+
+/// The planner's input: one level of `4 * 512 * 512` (1M) candidate blocks
+/// under a 1024 x 1024 projector, with the conflict sets of four 640 x 480
+/// cameras, each of whose pixels sees a 2 x 2 neighbourhood of parent blocks
+/// (offset per camera, so the cameras' sets differ).
+pub struct PlannerInput {
+    pub projector: ProjectorSize,
+    /// The quad level of the parents whose children are coloured.
+    pub parent_level: u8,
+    /// One summary per camera.
+    pub summaries: Vec<LevelSummary>,
+}
+
+impl PlannerInput {
+    /// Candidate blocks of the level (four children per parent).
+    pub fn candidate_blocks(&self) -> usize {
+        self.summaries[0].subdivided.len() * 4
+    }
+
+    /// Conflict sets over all cameras.
+    pub fn conflict_sets(&self) -> usize {
+        self.summaries.iter().map(|s| s.conflict_sets.len()).sum()
+    }
+}
+
+pub fn planner_input() -> PlannerInput {
+    let parent_level = 9u8; // 512 x 512 parents, 1M children
+    let n = 1u32 << parent_level;
+    let all: Vec<u32> = (0..n * n).collect();
+    let summaries = (0..4u32)
+        .map(|cam| {
+            let mut sets: Vec<Vec<u32>> = (0..640u32 * 480)
+                .map(|k| {
+                    let (x, y) = (k % 640, k / 640);
+                    let bx = ((x * (n - 1)) / 639 + cam) % (n - 1);
+                    let by = ((y * (n - 1)) / 479 + cam / 2) % (n - 1);
+                    vec![
+                        by * n + bx,
+                        by * n + bx + 1,
+                        (by + 1) * n + bx,
+                        (by + 1) * n + bx + 1,
+                    ]
+                })
+                .collect();
+            sets.sort_unstable();
+            sets.dedup();
+            LevelSummary {
+                grid: Some(BlockGrid::Quad {
+                    level: parent_level,
+                }),
+                subdivided: all.clone(),
+                conflict_sets: sets,
+                ..Default::default()
+            }
+        })
+        .collect();
+    PlannerInput {
+        projector: ProjectorSize::new(1024, 1024),
+        parent_level,
+        summaries,
+    }
+}
+
+/// One frame's work on an agent: a bracket of four exposures (1, 4, 16, 64
+/// ms) of noise-like raw values, its dark reference, and a hierarchical
+/// tracker at quad level 3 of a 1024 x 768 projector, ready for its frames
+/// (every frame lights every pixel: each pixel has 64 candidates, the worst
+/// case for the tracker's writes).
+pub struct AgentInput {
+    pub raw: Vec<RawFrame>,
+    pub dark: DarkReference,
+    pub response: SensorResponse,
+    pub params: MergeParams,
+    pub tracker: Box<dyn PixelTracker>,
+    /// The level the tracker has begun.
+    pub plan: LevelPlan,
+}
+
+impl AgentInput {
+    /// The HDR merge of the bracket.
+    pub fn merge(&self) -> Vec<Rgb> {
+        merge(&self.raw, &self.dark, &self.response, &self.params)
+    }
+
+    /// Bytes of the bracket's raw frames: what one memory pass reads.
+    pub fn bracket_bytes(&self) -> usize {
+        self.raw.iter().map(|f| f.data.len() * 6).sum()
+    }
+}
+
+pub fn agent_input(w: u32, h: u32) -> AgentInput {
+    let pixels = (w * h) as usize;
+    let exposures = [1000u32, 4000, 16000, 64000];
+    let sensor = SensorModel::default();
+    let response = sensor.response();
+    let mut rng = crate::sim::Rng::new(7);
+    let raw: Vec<RawFrame> = exposures
+        .iter()
+        .map(|&e| RawFrame {
+            exposure_us: e,
+            gain: 1.0,
+            data: (0..pixels)
+                .map(|_| {
+                    let v = (64.0 + rng.uniform() * 3000.0) as u16;
+                    [v, v / 2 + 64, v / 3 + 64]
+                })
+                .collect(),
+        })
+        .collect();
+    let dark_frames: Vec<Vec<RawFrame>> = (0..2)
+        .map(|_| {
+            exposures
+                .iter()
+                .map(|&e| RawFrame {
+                    exposure_us: e,
+                    gain: 1.0,
+                    data: vec![[64, 64, 64]; pixels],
+                })
+                .collect()
+        })
+        .collect();
+    let dark = DarkReference::from_frames(&dark_frames, &response);
+    let params = MergeParams {
+        floor_dn: 5.0,
+        headroom_dn: 16.0,
+    };
+    let p = ProjectorSize::new(1024, 768);
+    let scheme = Scheme::from_name("hierarchical").expect("a built-in scheme");
+    let mut tracker = scheme.tracker(p, pixels, 1e-4);
+    let flood = merge(&raw, &dark, &response, &params);
+    let out = tracker.calibrate(&flood);
+    let mut planner = scheme.planner(p);
+    let mut plan = planner.next_level(&[out.summary]).expect("a first level");
+    for _ in 0..2 {
+        tracker.begin_level(&plan);
+        for f in 0..plan.frames.len() {
+            tracker.observe(f, &flood);
+        }
+        let s = tracker.end_level().summary;
+        match planner.next_level(&[s]) {
+            Some(next) => plan = next,
+            None => break,
+        }
+    }
+    tracker.begin_level(&plan);
+    AgentInput {
+        raw,
+        dark,
+        response,
+        params,
+        tracker,
+        plan,
+    }
+}
+
+/// The codec's input: the T of a captured plane (one 160 x 120 camera, the
+/// demo projector), one entry list per level, and the options an agent
+/// encodes them with (values rounded to `capture.quantise_sigmas` of the
+/// noise and to `capture.value_bits` mantissa bits).
+pub struct CodecInput {
+    pub levels: Vec<Vec<TransportEntry>>,
+    pub opts: EncodeOptions,
+}
+
+impl CodecInput {
+    pub fn entries(&self) -> usize {
+        self.levels.iter().map(|l| l.len()).sum()
+    }
+}
+
+pub fn codec_input() -> CodecInput {
+    let mut cfg = RigConfig::demo();
+    cfg.scene.kind = SceneKind::Plane;
+    cfg.set_cameras(1, 160, 120);
+    let scene = Arc::new(SimScene::build(cfg.scene_params()).expect("the demo scene builds"));
+    let mut cams = vec![SimCamera::for_rig(scene, 0, 0, cfg.sensor.clone(), 1)];
+    let c = capture_in_process(&mut cams, &cfg.capture, &mut |_| {});
+    let levels = c.transport.cameras[0]
+        .levels
+        .iter()
+        .map(|l| {
+            let mut v = Vec::new();
+            for i in 0..l.blocks.len() {
+                let (pix, vals) = l.column(i);
+                for (&pixel, &rgb) in pix.iter().zip(vals) {
+                    v.push(TransportEntry {
+                        block: l.blocks[i],
+                        pixel,
+                        rgb,
+                    });
+                }
+            }
+            v
+        })
+        .collect();
+    let quantum = c.stats.noise_floor[0] * cfg.capture.quantise_sigmas / cfg.capture.noise_sigmas;
+    CodecInput {
+        levels,
+        opts: EncodeOptions {
+            quantum,
+            mantissa_bits: cfg.capture.value_bits,
+            ..Default::default()
+        },
+    }
+}
+
+/// The relighting input: the T captured by `cameras` cameras of 80 x 60 (a
+/// mirror array's sub-views) of the demo scene under a 128 x 96 projector.
+pub fn relight_input(cameras: usize) -> Transport {
+    let mut cfg = RigConfig::demo();
+    cfg.projector.width = 128;
+    cfg.projector.height = 96;
+    cfg.set_cameras(cameras, 80, 60);
+    let scene = Arc::new(SimScene::build(cfg.scene_params()).expect("the demo scene builds"));
+    let mut cams: Vec<SimCamera> = (0..cameras)
+        .map(|i| SimCamera::for_rig(scene.clone(), i, i, cfg.sensor.clone(), 1))
+        .collect();
+    capture_in_process(&mut cams, &cfg.capture, &mut |_| {}).transport
+}
+
+/// Bytes a dual image reads from `t`: every entry's pixel id and RGB, the
+/// column pointers and block ids.
+pub fn transport_bytes(t: &Transport) -> u64 {
+    t.cameras
+        .iter()
+        .flat_map(|c| &c.levels)
+        .map(|l| (l.pixels.len() * 16 + l.indptr.len() * 8 + l.blocks.len() * 4) as u64)
+        .sum()
+}
