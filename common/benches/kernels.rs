@@ -1,27 +1,28 @@
 //! Criterion benches of the kernels behind `coordinator bench`'s figures, on the
 //! same inputs (`common::benchdata`): `cargo bench -p common --bench kernels`
-//! (a group alone: `cargo bench -p common --bench kernels -- codec`). Each
-//! group states its throughput, so criterion prints bytes per second next to
-//! the time, and the memory-bound kernels have their reference beside them:
-//! `agent/memory-pass-*` reads the bracket once, `relight/read` reads as many
-//! bytes as a dual image does. The targets and the latest figures are in
-//! `docs/performance.md`.
+//! (a group alone: `cargo bench -p common --bench kernels -- codec`; inputs
+//! are built only for the benches the filter selects). Each group states its
+//! throughput, so criterion prints bytes per second next to the time, and the
+//! memory-bound kernels have their reference beside them: `agent/memory-pass`
+//! reads the bracket once, `codec/memcpy` copies the entries, `relight/read`
+//! reads as many bytes as a dual image does. The targets and the latest
+//! figures are in `docs/performance.md`.
 
-use common::benchdata;
+use common::benchdata::{self, AgentInput};
 use common::colouring::Colouring;
 use common::column::{self, DecodeLimits};
 use common::relight::{self, Reconstruction};
-use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use rayon::prelude::*;
 use std::hint::black_box;
 use std::time::Duration;
 
 fn planner(c: &mut Criterion) {
-    let input = benchdata::planner_input();
     let mut g = c.benchmark_group("planner");
     g.sample_size(10).measurement_time(Duration::from_secs(10));
-    g.throughput(Throughput::Elements(input.candidate_blocks() as u64));
+    let mut input = None;
     g.bench_function("dsatur-1M-blocks-4x640x480", |b| {
+        let input = input.get_or_insert_with(benchdata::planner_input);
         b.iter(|| {
             let mut p =
                 common::acquisition::AdaptivePlanner::new(input.projector, Colouring::Dsatur);
@@ -32,29 +33,34 @@ fn planner(c: &mut Criterion) {
 }
 
 fn agent(c: &mut Criterion) {
-    let mut g = c.benchmark_group("agent");
-    g.sample_size(10);
     for (w, h) in [(640u32, 480u32), (2048, 2048)] {
-        let mut input = benchdata::agent_input(w, h);
-        let size = format!("{w}x{h}");
-        g.throughput(Throughput::Bytes(input.bracket_bytes() as u64));
-        g.bench_function(BenchmarkId::new("merge", &size), |b| {
-            b.iter(|| black_box(input.merge()))
+        let mut g = c.benchmark_group(format!("agent-{w}x{h}"));
+        g.sample_size(10);
+        // Throughput over the bracket's raw bytes (four exposures of 6 B a pixel).
+        g.throughput(Throughput::Bytes(w as u64 * h as u64 * 24));
+        let mut input: Option<(AgentInput, Vec<common::acquisition::Rgb>, usize)> = None;
+        let mut made = || {
+            let i = benchdata::agent_input(w, h);
+            let img = i.merge();
+            (i, img, 0)
+        };
+        g.bench_function("merge", |b| {
+            let (i, _, _) = input.get_or_insert_with(&mut made);
+            b.iter(|| black_box(i.merge()))
         });
-        let img = input.merge();
-        let frames = input.plan.frames.len();
-        let mut f = 0;
-        g.bench_function(BenchmarkId::new("track", &size), |b| {
+        g.bench_function("track", |b| {
+            let (i, img, f) = input.get_or_insert_with(&mut made);
+            let frames = i.plan.frames.len();
             b.iter(|| {
-                input.tracker.observe(f % frames, &img);
-                f += 1;
+                i.tracker.observe(*f % frames, img);
+                *f += 1;
             })
         });
         // The reference: one pass over the bracket's bytes, on all cores.
-        g.bench_function(BenchmarkId::new("memory-pass", &size), |b| {
+        g.bench_function("memory-pass", |b| {
+            let (i, _, _) = input.get_or_insert_with(&mut made);
             b.iter(|| {
-                input
-                    .raw
+                i.raw
                     .iter()
                     .map(|f| {
                         f.data
@@ -65,13 +71,13 @@ fn agent(c: &mut Criterion) {
                     .sum::<u64>()
             })
         });
+        g.finish();
     }
-    g.finish();
 }
 
 fn codec(c: &mut Criterion) {
+    // Built whatever the filter (a few seconds): the throughput needs its size.
     let input = benchdata::codec_input();
-    let entries = input.entries();
     let blobs: Vec<Vec<u8>> = input
         .levels
         .iter()
@@ -80,11 +86,11 @@ fn codec(c: &mut Criterion) {
     let limits = DecodeLimits {
         blocks: u32::MAX,
         pixels: u32::MAX,
-        max_entries: entries,
+        max_entries: input.entries(),
     };
     let mut g = c.benchmark_group("codec");
     // Throughput over the entries' 16 bytes (pixel, RGB f32), as the bench's table.
-    g.throughput(Throughput::Bytes(entries as u64 * 16));
+    g.throughput(Throughput::Bytes(16 * input.entries() as u64));
     g.bench_function("encode", |b| {
         b.iter(|| {
             for l in &input.levels {
@@ -104,16 +110,19 @@ fn codec(c: &mut Criterion) {
 }
 
 fn relight(c: &mut Criterion) {
-    let t = benchdata::relight_input(16);
-    let bytes = benchdata::transport_bytes(&t);
-    let buf: Vec<f32> = vec![1.0; (bytes / 4) as usize];
+    // The 16-camera capture takes a minute or more here: built only when
+    // selected, so there is no throughput line; `read` reads the same bytes,
+    // so the two times compare directly.
     let mut g = c.benchmark_group("relight");
-    g.throughput(Throughput::Bytes(bytes));
+    let mut t = None;
     g.bench_function("dual-16-cameras-bicubic", |b| {
-        b.iter(|| black_box(relight::dual_of_ones(&t, Reconstruction::Bicubic)))
+        let t = t.get_or_insert_with(|| benchdata::relight_input(16));
+        b.iter(|| black_box(relight::dual_of_ones(t, Reconstruction::Bicubic)))
     });
-    // The reference: a parallel read of as many bytes.
+    // The reference: a parallel read of as many bytes as the dual image reads.
     g.bench_function("read", |b| {
+        let t = t.get_or_insert_with(|| benchdata::relight_input(16));
+        let buf: Vec<f32> = vec![1.0; (benchdata::transport_bytes(t) / 4) as usize];
         b.iter(|| black_box(buf.par_iter().sum::<f32>()))
     });
     g.finish();
