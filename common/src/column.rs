@@ -17,6 +17,7 @@ use crate::acquisition::TransportEntry;
 use half::f16;
 use half::slice::{HalfBitsSliceExt, HalfFloatSliceExt};
 use serde::{Deserialize, Serialize};
+use std::cell::RefCell;
 
 /// The first four bytes of every blob.
 pub const MAGIC: [u8; 4] = *b"DPTC";
@@ -232,8 +233,7 @@ pub fn encode(entries: &[TransportEntry], opts: &EncodeOptions) -> Vec<u8> {
     };
     payload.extend_from_slice(&value_bytes);
 
-    let frame = zstd::bulk::compress(&payload, opts.zstd_level)
-        .expect("zstd compresses an in-memory buffer");
+    let frame = compress(&payload, opts.zstd_level);
     let mut out = Vec::with_capacity(HEADER_LEN + frame.len());
     out.extend_from_slice(&MAGIC);
     out.push(VERSION);
@@ -244,6 +244,26 @@ pub fn encode(entries: &[TransportEntry], opts: &EncodeOptions) -> Vec<u8> {
     out.extend_from_slice(&count_u32(payload.len()).to_le_bytes());
     out.extend_from_slice(&frame);
     out
+}
+
+/// `payload` as one zstd frame at `level`, with a compression context kept per
+/// thread: making one per blob (its tables allocated and zeroed) took about a
+/// third of zstd's time on the blobs agents send (0.1-2 MB).
+fn compress(payload: &[u8], level: i32) -> Vec<u8> {
+    thread_local! {
+        static CONTEXT: RefCell<Option<(i32, zstd::bulk::Compressor<'static>)>> =
+            const { RefCell::new(None) };
+    }
+    CONTEXT.with(|c| {
+        let mut c = c.borrow_mut();
+        if !matches!(&*c, Some((l, _)) if *l == level) {
+            let z = zstd::bulk::Compressor::new(level).expect("zstd makes a context");
+            *c = Some((level, z));
+        }
+        let (_, z) = c.as_mut().expect("set above");
+        z.compress(payload)
+            .expect("zstd compresses an in-memory buffer")
+    })
 }
 
 /// Entries from which [`encode`] builds its two sections on two threads.
@@ -307,15 +327,19 @@ fn value_section(entries: &[TransportEntry], opts: &EncodeOptions) -> (Vec<u8>, 
                 .zip(high.chunks_mut(3 * RUN))
             {
                 let m = 3 * run.len();
-                for (s, v) in scaled.iter_mut().zip(run.iter().flat_map(|e| e.rgb)) {
-                    *s = v * factor;
+                for (s, e) in scaled.chunks_exact_mut(3).zip(run) {
+                    s[0] = e.rgb[0] * factor;
+                    s[1] = e.rgb[1] * factor;
+                    s[2] = e.rgb[2] * factor;
+                }
+                if let Some(r) = &rounding {
+                    r.apply(&mut scaled[..m]);
                 }
                 // Eight at a time with F16C where the CPU has it.
                 bits[..m]
                     .reinterpret_cast_mut::<f16>()
                     .convert_from_f32_slice(&scaled[..m]);
                 for ((&b, l), h) in bits[..m].iter().zip(low).zip(high) {
-                    let b = rounding.apply(b);
                     *l = b as u8;
                     *h = (b >> 8) as u8;
                 }
@@ -352,47 +376,45 @@ fn max_magnitude(entries: &[TransportEntry]) -> f32 {
     f32::from_bits(max_bits.into_iter().max().unwrap_or(0))
 }
 
-/// f16 bits rounded to the nearest multiple of `2^step` or to `keep`
-/// mantissa bits, whichever is coarser, dropping at most the 10 mantissa bits
-/// (a carry into the exponent is the next binade's value). What to add and
-/// what to mask depend only on the exponent, so they are tabled per blob and
-/// [`Rounding::apply`] has no branch but the final select.
+/// Scaled values rounded, before their conversion to f16, to the nearest
+/// multiple (ties to even) of `2^step` or of their own `2^(exponent - keep)`
+/// (`keep` mantissa bits), whichever is coarser. Both grids are powers of two
+/// no finer than f16's own at the value's magnitude (f16 normals), so the
+/// conversion after it is exact there: one rounding. The per-value grid comes
+/// from the value's exponent bits with integer arithmetic and the rounding is
+/// an add and a subtract of `1.5 * 2^23` grids, so the loop vectorises. (The
+/// f16 bits were rounded after the conversion until 2026-12: twice as slow.)
 struct Rounding {
-    add: [u16; 32],
-    mask: [u16; 32],
+    /// f32 bits of `2^step` (at least the smallest normal, at most `2^30`:
+    /// coarser than any scaled value, which is at most 32768).
+    step_bits: i32,
+    /// `keep << 23`: subtracted from a value's exponent bits, its grid's.
+    keep_bits: i32,
 }
 
 impl Rounding {
-    fn new(step: i32, keep: u8) -> Rounding {
-        let mut r = Rounding {
-            add: [0; 32],
-            mask: [!0; 32],
-        };
-        // Exponent 31 is infinity and NaN (never encoded): left as they are.
-        for exp in 0..31 {
-            // One unit in the last place is 2^(exponent - 25) (subnormals: exponent 1).
-            let ulp = exp.max(1) - 25;
-            let drop = step
-                .saturating_sub(ulp)
-                .max(10 - i32::from(keep))
-                .clamp(0, 10) as u32;
-            if drop > 0 {
-                r.add[exp as usize] = 1 << (drop - 1);
-                r.mask[exp as usize] = !((1u16 << drop) - 1);
-            }
+    /// `None` when nothing is dropped (no quantum, all 10 mantissa bits):
+    /// the f16 conversion alone rounds.
+    fn new(step: i32, keep: u8) -> Option<Rounding> {
+        if step == i32::MIN && keep >= 10 {
+            return None;
         }
-        r
+        Some(Rounding {
+            step_bits: (step.clamp(-126, 30) + 127) << 23,
+            keep_bits: i32::from(keep.min(10)) << 23,
+        })
     }
 
-    fn apply(&self, bits: u16) -> u16 {
-        let mag = bits & 0x7fff;
-        let exp = usize::from(mag >> 10);
-        let rounded = (mag + self.add[exp]) & self.mask[exp];
-        // Rounding the largest finite values up would give infinity: keep them.
-        if rounded >= 0x7c00 {
-            bits
-        } else {
-            (bits & 0x8000) | rounded
+    fn apply(&self, values: &mut [f32]) {
+        for v in values {
+            let exp_bits = (v.to_bits() & 0x7f80_0000) as i32;
+            let grid = (exp_bits - self.keep_bits).max(self.step_bits);
+            // 1.5 * 2^23 grids: adding it leaves no bits below the grid
+            // (|v| < 2^(keep + 1) grids, far below 2^22 of them).
+            let magic = f32::from_bits((grid + (23 << 23)) as u32 | 0x0040_0000);
+            let r = (*v + magic) - magic;
+            // A value that rounds to zero keeps its sign (-0.0 stays -0.0).
+            *v = f32::from_bits(r.to_bits() | (v.to_bits() & 0x8000_0000));
         }
     }
 }
