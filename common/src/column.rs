@@ -22,7 +22,7 @@ use std::cell::RefCell;
 /// The first four bytes of every blob.
 pub const MAGIC: [u8; 4] = *b"DPTC";
 /// The format version this module writes and reads.
-pub const VERSION: u8 = 1;
+pub const VERSION: u8 = 2;
 /// Bytes of the uncompressed header before the zstd frame.
 pub const HEADER_LEN: usize = 19;
 /// f16 values are scaled by `2^e` so that the largest magnitude is at most this.
@@ -32,6 +32,9 @@ const MAX_VARINT_LEN: u64 = 5;
 /// zstd's largest block, and so the most one compressed block can regenerate.
 const ZSTD_BLOCK_MAX: u64 = 128 * 1024;
 const ZSTD_MAGIC: [u8; 4] = [0x28, 0xb5, 0x2f, 0xfd];
+/// The least bytes of a zstd frame: magic, descriptor, a window descriptor or
+/// a one-byte content size, one block header.
+const MIN_FRAME_LEN: usize = 9;
 
 /// How the RGB values are stored.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -146,15 +149,15 @@ pub enum CodecError {
         entries: u32,
         columns: u32,
     },
-    #[error("truncated payload: the zstd frame needs at least {expected} bytes of the blob, {present} present")]
+    #[error("truncated payload: the zstd frames need at least {expected} bytes of the blob, {present} present")]
     TruncatedFrame { expected: usize, present: usize },
     #[error("corrupt zstd frame at blob offset {offset}: {reason}")]
     BadFrame { offset: usize, reason: &'static str },
-    #[error("{extra} trailing bytes after the zstd frame, which ends at blob offset {frame_end}")]
+    #[error("{extra} trailing bytes after the last zstd frame, which ends at blob offset {frame_end}")]
     TrailingBytes { extra: usize, frame_end: usize },
-    #[error("payload length mismatch: the header declares {declared} bytes, the zstd frame holds {frame}")]
+    #[error("payload length mismatch: the header declares {declared} bytes, the zstd frames hold {frame} (a frame is missing or altered, or the header is)")]
     PayloadLengthMismatch { declared: u32, frame: u64 },
-    #[error("payload length mismatch: the header declares {declared} bytes, the zstd frame can hold at most {bound}")]
+    #[error("payload length mismatch: the header declares {declared} bytes, the zstd frames can hold at most {bound}")]
     FrameTooSmall { declared: u32, bound: u64 },
     #[error("zstd decompression failed: {0}")]
     Decompress(String),
@@ -204,7 +207,6 @@ pub fn encode(entries: &[TransportEntry], opts: &EncodeOptions) -> Vec<u8> {
         entries.iter().all(|e| e.rgb.iter().all(|v| v.is_finite())),
         "column::encode: non-finite value in the entries"
     );
-    let values = opts.values;
     // Agents give entries sorted: then they are used as they are.
     let key = |e: &TransportEntry| u64::from(e.block) << 32 | u64::from(e.pixel);
     let sorted;
@@ -225,25 +227,55 @@ pub fn encode(entries: &[TransportEntry], opts: &EncodeOptions) -> Vec<u8> {
         &sorted
     };
     let n = order.len();
-    // The two sections are independent: side by side where that pays.
-    let ((mut payload, columns), (value_bytes, scale)) = if n >= PARALLEL_ENTRIES {
-        rayon::join(|| index_section(order), || value_section(order, opts))
+    let level = opts.zstd_level;
+    // Three zstd frames: the index section, then each half of the value
+    // section (f16: the low-byte plane, the high-byte plane). The index is
+    // built and compressed beside the values, the halves side by side: zstd
+    // was two thirds of encoding on one core. The frames are the same
+    // whether or not threads build them.
+    let two = n >= PARALLEL_ENTRIES;
+    let ((index_len, columns, index_frame), (values, scale)) = both(
+        two,
+        || {
+            let (index, columns) = index_section(order);
+            (index.len(), columns, compress(&index, level))
+        },
+        || value_section(order, opts),
+    );
+    let (first, second) = values.split_at(values.len() / 2);
+    let (first, second) = both(two, || compress(first, level), || compress(second, level));
+    let payload_len = index_len + values.len();
+    // An empty blob is its header alone.
+    let frames = if n == 0 {
+        vec![]
     } else {
-        (index_section(order), value_section(order, opts))
+        vec![index_frame, first, second]
     };
-    payload.extend_from_slice(&value_bytes);
-
-    let frame = compress(&payload, opts.zstd_level);
-    let mut out = Vec::with_capacity(HEADER_LEN + frame.len());
+    let mut out = Vec::with_capacity(HEADER_LEN + frames.iter().map(Vec::len).sum::<usize>());
     out.extend_from_slice(&MAGIC);
     out.push(VERSION);
-    out.push(values.code());
+    out.push(opts.values.code());
     out.push(scale as u8);
     out.extend_from_slice(&count_u32(n).to_le_bytes());
     out.extend_from_slice(&columns.to_le_bytes());
-    out.extend_from_slice(&count_u32(payload.len()).to_le_bytes());
-    out.extend_from_slice(&frame);
+    out.extend_from_slice(&count_u32(payload_len).to_le_bytes());
+    for f in &frames {
+        out.extend_from_slice(f);
+    }
     out
+}
+
+/// `(a(), b())`, on two threads when `two`.
+fn both<A: Send, B: Send>(
+    two: bool,
+    a: impl FnOnce() -> A + Send,
+    b: impl FnOnce() -> B + Send,
+) -> (A, B) {
+    if two {
+        rayon::join(a, b)
+    } else {
+        (a(), b())
+    }
 }
 
 /// `payload` as one zstd frame at `level`, with a compression context kept per
@@ -272,8 +304,8 @@ const PARALLEL_ENTRIES: usize = 1 << 15;
 /// The index section of sorted `entries` (per column the block delta, the
 /// entry count, the pixel deltas) and the number of columns.
 fn index_section(entries: &[TransportEntry]) -> (Vec<u8>, u32) {
-    // About two bytes an entry; room for the value section after it.
-    let mut out = Vec::with_capacity(entries.len() * 8 + 16);
+    // About two bytes an entry.
+    let mut out = Vec::with_capacity(entries.len() * 2 + 16);
     let n = entries.len();
     let mut columns: u32 = 0;
     let mut prev_block = 0u32;
@@ -424,15 +456,48 @@ impl Rounding {
 /// payload (itself bounded by `limits.max_entries`) and the output.
 pub fn decode(bytes: &[u8], limits: &DecodeLimits) -> Result<Vec<TransportEntry>, CodecError> {
     let header = Header::parse(bytes, limits)?;
-    let frame = &bytes[HEADER_LEN..];
-    let info = walk_frame(frame, HEADER_LEN)?;
-    if info.len < frame.len() {
-        return Err(CodecError::TrailingBytes {
-            extra: frame.len() - info.len,
-            frame_end: HEADER_LEN + info.len,
+    let frames = &bytes[HEADER_LEN..];
+    if frames.is_empty() {
+        // An empty payload has no frame; any other needs one at least.
+        if header.payload_len == 0 {
+            return parse_payload(&[], &header, limits);
+        }
+        return Err(CodecError::TruncatedFrame {
+            expected: HEADER_LEN + MIN_FRAME_LEN,
+            present: HEADER_LEN,
         });
     }
-    if let Some(size) = info.content_size {
+    // What follows the header or a frame is a frame (or, cut short, the
+    // start of one's magic); anything else is trailing bytes.
+    let frame_starts =
+        |rest: &[u8]| rest.starts_with(&ZSTD_MAGIC) || (rest.len() < 4 && ZSTD_MAGIC.starts_with(rest));
+    if header.payload_len == 0 && !frame_starts(frames) {
+        return Err(CodecError::TrailingBytes {
+            extra: frames.len(),
+            frame_end: HEADER_LEN,
+        });
+    }
+    // Walk every frame (they run to the end of the blob) before decompressing
+    // any: their content sizes, where recorded, must add up to the declared
+    // length, and their blocks must be able to hold it.
+    let (mut content_size, mut max_content, mut pos) = (Some(0u64), 0u64, 0usize);
+    loop {
+        let info = walk_frame(&frames[pos..], HEADER_LEN + pos)?;
+        content_size = content_size.zip(info.content_size).map(|(a, b)| a + b);
+        max_content += info.max_content;
+        pos += info.len;
+        let rest = &frames[pos..];
+        if rest.is_empty() {
+            break;
+        }
+        if !frame_starts(rest) {
+            return Err(CodecError::TrailingBytes {
+                extra: rest.len(),
+                frame_end: HEADER_LEN + pos,
+            });
+        }
+    }
+    if let Some(size) = content_size {
         if size != u64::from(header.payload_len) {
             return Err(CodecError::PayloadLengthMismatch {
                 declared: header.payload_len,
@@ -440,21 +505,22 @@ pub fn decode(bytes: &[u8], limits: &DecodeLimits) -> Result<Vec<TransportEntry>
             });
         }
     }
-    if u64::from(header.payload_len) > info.max_content {
+    if u64::from(header.payload_len) > max_content {
         return Err(CodecError::FrameTooSmall {
             declared: header.payload_len,
-            bound: info.max_content,
+            bound: max_content,
         });
     }
 
-    // The declared length is within the limits and within what the frame can
-    // regenerate: allocate exactly that, and let zstd write no further.
+    // The declared length is within the limits and within what the frames can
+    // regenerate: allocate exactly that, and let zstd write no further (it
+    // decompresses concatenated frames one after the other).
     let mut payload: Vec<u8> = Vec::new();
     payload
         .try_reserve_exact(header.payload_len as usize)
         .map_err(|e| CodecError::Decompress(format!("cannot allocate the payload: {e}")))?;
     let written = zstd::bulk::Decompressor::new()
-        .and_then(|mut d| d.decompress_to_buffer(frame, &mut payload))
+        .and_then(|mut d| d.decompress_to_buffer(frames, &mut payload))
         .map_err(|e| CodecError::Decompress(e.to_string()))?;
     if written != header.payload_len as usize || payload.len() != written {
         return Err(CodecError::PayloadLengthMismatch {
@@ -1140,8 +1206,12 @@ mod tests {
                         }
                     );
                 } else {
+                    // Inside a frame, or (cut where a frame ends) short of
+                    // the declared payload.
                     assert!(
-                        matches!(err, CodecError::TruncatedFrame { present, .. } if present == len),
+                        matches!(err, CodecError::TruncatedFrame { present, .. } if present == len)
+                            || matches!(err, CodecError::PayloadLengthMismatch { declared, frame }
+                                if frame < u64::from(declared)),
                         "prefix {len}: {err}"
                     );
                 }
@@ -1184,10 +1254,10 @@ mod tests {
             CodecError::BadMagic { found: *b"DPTX" }
         );
         assert_eq!(
-            err(with(&blob, 4, &[2])),
+            err(with(&blob, 4, &[1])),
             CodecError::UnsupportedVersion {
-                found: 2,
-                supported: 1
+                found: 1,
+                supported: 2
             }
         );
         assert_eq!(
@@ -1506,8 +1576,9 @@ mod tests {
                 columns: 1
             }
         );
-        // Garbage where the frame should be.
-        let mut b = raw_blob(ValueFormat::F16, 0, 0, 0, &[]);
+        // Garbage where the frame should be (after an empty payload's header
+        // it would be trailing bytes).
+        let mut b = raw_blob(ValueFormat::F16, 0, 1, 1, &[7, 1, 9, 0, 0, 0, 0, 0, 0]);
         b[HEADER_LEN] ^= 0xff;
         assert!(matches!(
             decode(&b, &lim).unwrap_err(),
@@ -1563,6 +1634,40 @@ mod tests {
         }
     }
 
+    /// The payload may be split into frames anywhere: one frame, the
+    /// encoder's three, or many cut at odd places all decode to the same
+    /// entries; a frame too many or too few is a length mismatch.
+    #[test]
+    fn any_split_of_the_payload_into_frames_decodes_the_same() {
+        let (entries, blob) = small_blob(&F16);
+        let lim = limits(64 * 48, 640 * 480);
+        let want = decode(&blob, &lim).unwrap();
+        assert_eq!(want.len(), entries.len());
+        let payload = zstd::bulk::decompress(&blob[HEADER_LEN..], 1 << 20).unwrap();
+        let framed = |cuts: &[usize]| {
+            let mut b = blob[..HEADER_LEN].to_vec();
+            let mut at = 0;
+            for &c in cuts.iter().chain([&payload.len()]) {
+                b.extend_from_slice(&zstd::bulk::compress(&payload[at..c], 1).unwrap());
+                at = c;
+            }
+            b
+        };
+        let n = payload.len();
+        for cuts in [vec![], vec![n / 2], vec![1, 2, 3, n / 3, n - 1], vec![0, 0, n]] {
+            assert_eq!(decode(&framed(&cuts), &lim).unwrap(), want, "cut at {cuts:?}");
+        }
+        let mut extra = framed(&[]);
+        extra.extend_from_slice(&zstd::bulk::compress(&payload[..1], 1).unwrap());
+        assert_eq!(
+            decode(&extra, &lim).unwrap_err(),
+            CodecError::PayloadLengthMismatch {
+                declared: n as u32,
+                frame: n as u64 + 1
+            }
+        );
+    }
+
     /// The worked example of `docs/column-encoding.md`.
     #[test]
     fn documented_example() {
@@ -1583,7 +1688,7 @@ mod tests {
         println!("payload {}", hex(&payload));
         assert_eq!(
             hex(&blob[..HEADER_LEN]),
-            "44 50 54 43 01 00 0d 03 00 00 00 02 00 00 00 19 00 00 00"
+            "44 50 54 43 02 00 0d 03 00 00 00 02 00 00 00 19 00 00 00"
         );
         assert_eq!(
             hex(&payload),
