@@ -153,7 +153,9 @@ pub enum CodecError {
     TruncatedFrame { expected: usize, present: usize },
     #[error("corrupt zstd frame at blob offset {offset}: {reason}")]
     BadFrame { offset: usize, reason: &'static str },
-    #[error("{extra} trailing bytes after the last zstd frame, which ends at blob offset {frame_end}")]
+    #[error(
+        "{extra} trailing bytes after the last zstd frame, which ends at blob offset {frame_end}"
+    )]
     TrailingBytes { extra: usize, frame_end: usize },
     #[error("payload length mismatch: the header declares {declared} bytes, the zstd frames hold {frame} (a frame is missing or altered, or the header is)")]
     PayloadLengthMismatch { declared: u32, frame: u64 },
@@ -238,12 +240,16 @@ pub fn encode(entries: &[TransportEntry], opts: &EncodeOptions) -> Vec<u8> {
         two,
         || {
             let (index, columns) = index_section(order);
-            (index.len(), columns, compress(&index, level))
+            (index.len(), columns, compress(&index, level, Part::Plain))
         },
         || value_section(order, opts),
     );
     let (first, second) = values.split_at(values.len() / 2);
-    let (first, second) = both(two, || compress(first, level), || compress(second, level));
+    let (first, second) = both(
+        two,
+        || compress(first, level, Part::Plain),
+        || compress(second, level, Part::HighBytes),
+    );
     let payload_len = index_len + values.len();
     // An empty blob is its header alone.
     let frames = if n == 0 {
@@ -278,22 +284,47 @@ fn both<A: Send, B: Send>(
     }
 }
 
-/// `payload` as one zstd frame at `level`, with a compression context kept per
-/// thread: making one per blob (its tables allocated and zeroed) took about a
-/// third of zstd's time on the blobs agents send (0.1-2 MB).
-fn compress(payload: &[u8], level: i32) -> Vec<u8> {
+/// How a part of the payload is compressed.
+#[derive(Clone, Copy, PartialEq)]
+enum Part {
+    /// The index section and the low half of the values: zstd's `level` as it is.
+    Plain,
+    /// The high half of the values (f16: the sign, exponent and top mantissa
+    /// bits), which repeat in short runs: at level 1 zstd found matches of 5-6
+    /// bytes all over it, and coding that many sequences took as long as the
+    /// rest of the blob. A minimum match of 7 and a 1024-entry hash table
+    /// keep the long runs: on the bench's captured T this plane came out 5%
+    /// larger (about 2% of the blob) in half the time.
+    HighBytes,
+}
+
+/// `payload` as one zstd frame at `level`, with a compression context per
+/// thread and part, kept (a blob takes three frames; a context's tables are
+/// allocated and zeroed when it is made).
+fn compress(payload: &[u8], level: i32, part: Part) -> Vec<u8> {
+    type Contexts = Vec<(i32, Part, zstd::bulk::Compressor<'static>)>;
     thread_local! {
-        static CONTEXT: RefCell<Option<(i32, zstd::bulk::Compressor<'static>)>> =
-            const { RefCell::new(None) };
+        static CONTEXTS: RefCell<Contexts> = const { RefCell::new(Vec::new()) };
     }
-    CONTEXT.with(|c| {
+    CONTEXTS.with(|c| {
         let mut c = c.borrow_mut();
-        if !matches!(&*c, Some((l, _)) if *l == level) {
-            let z = zstd::bulk::Compressor::new(level).expect("zstd makes a context");
-            *c = Some((level, z));
-        }
-        let (_, z) = c.as_mut().expect("set above");
-        z.compress(payload)
+        let at = match c.iter().position(|(l, p, _)| *l == level && *p == part) {
+            Some(at) => at,
+            None => {
+                let mut z = zstd::bulk::Compressor::new(level).expect("zstd makes a context");
+                if part == Part::HighBytes {
+                    use zstd::zstd_safe::CParameter;
+                    z.set_parameter(CParameter::MinMatch(7))
+                        .and_then(|_| z.set_parameter(CParameter::HashLog(10)))
+                        .expect("zstd takes a minimum match and a hash size");
+                }
+                c.push((level, part, z));
+                c.len() - 1
+            }
+        };
+        c[at]
+            .2
+            .compress(payload)
             .expect("zstd compresses an in-memory buffer")
     })
 }
@@ -469,8 +500,9 @@ pub fn decode(bytes: &[u8], limits: &DecodeLimits) -> Result<Vec<TransportEntry>
     }
     // What follows the header or a frame is a frame (or, cut short, the
     // start of one's magic); anything else is trailing bytes.
-    let frame_starts =
-        |rest: &[u8]| rest.starts_with(&ZSTD_MAGIC) || (rest.len() < 4 && ZSTD_MAGIC.starts_with(rest));
+    let frame_starts = |rest: &[u8]| {
+        rest.starts_with(&ZSTD_MAGIC) || (rest.len() < 4 && ZSTD_MAGIC.starts_with(rest))
+    };
     if header.payload_len == 0 && !frame_starts(frames) {
         return Err(CodecError::TrailingBytes {
             extra: frames.len(),
@@ -1654,8 +1686,17 @@ mod tests {
             b
         };
         let n = payload.len();
-        for cuts in [vec![], vec![n / 2], vec![1, 2, 3, n / 3, n - 1], vec![0, 0, n]] {
-            assert_eq!(decode(&framed(&cuts), &lim).unwrap(), want, "cut at {cuts:?}");
+        for cuts in [
+            vec![],
+            vec![n / 2],
+            vec![1, 2, 3, n / 3, n - 1],
+            vec![0, 0, n],
+        ] {
+            assert_eq!(
+                decode(&framed(&cuts), &lim).unwrap(),
+                want,
+                "cut at {cuts:?}"
+            );
         }
         let mut extra = framed(&[]);
         extra.extend_from_slice(&zstd::bulk::compress(&payload[..1], 1).unwrap());
