@@ -59,17 +59,7 @@ fn agent(c: &mut Criterion) {
         // The reference: one pass over the bracket's bytes, on all cores.
         g.bench_function("memory-pass", |b| {
             let (i, _, _) = input.get_or_insert_with(&mut made);
-            b.iter(|| {
-                i.raw
-                    .iter()
-                    .map(|f| {
-                        f.data
-                            .par_iter()
-                            .map(|v| v[0] as u64 + v[1] as u64 + v[2] as u64)
-                            .sum::<u64>()
-                    })
-                    .sum::<u64>()
-            })
+            b.iter(|| black_box(i.memory_pass()))
         });
         g.finish();
     }

@@ -14,6 +14,7 @@ use crate::geometry::{BlockGrid, ProjectorSize};
 use crate::hdr::{merge, DarkReference, MergeParams, RawFrame, SensorResponse};
 use crate::sim::{SceneKind, SensorModel, SimCamera, SimScene};
 use crate::transport::Transport;
+use rayon::prelude::*;
 use std::sync::Arc;
 
 /// The planner's input: one level of `4 * 512 * 512` (1M) candidate blocks
@@ -97,6 +98,20 @@ impl AgentInput {
     /// The HDR merge of the bracket.
     pub fn merge(&self) -> Vec<Rgb> {
         merge(&self.raw, &self.dark, &self.response, &self.params)
+    }
+
+    /// The reference: one pass over the bracket's bytes, on all cores (a sum
+    /// of every sample).
+    pub fn memory_pass(&self) -> u64 {
+        self.raw
+            .iter()
+            .map(|f| {
+                f.data
+                    .par_iter()
+                    .map(|v| v[0] as u64 + v[1] as u64 + v[2] as u64)
+                    .sum::<u64>()
+            })
+            .sum()
     }
 
     /// Bytes of the bracket's raw frames: what one memory pass reads.

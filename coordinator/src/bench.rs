@@ -390,16 +390,7 @@ fn agent(w: u32, h: u32) -> AgentRow {
         tr.push(t.elapsed().as_secs_f64() * 1e3);
         // The reference: one pass over the bracket's bytes (all cores).
         let t = Instant::now();
-        let s: u64 = input
-            .raw
-            .iter()
-            .map(|f| {
-                f.data
-                    .par_iter()
-                    .map(|v| v[0] as u64 + v[1] as u64 + v[2] as u64)
-                    .sum::<u64>()
-            })
-            .sum();
+        let s = input.memory_pass();
         std::hint::black_box(s);
         mem.push(t.elapsed().as_secs_f64() * 1e3);
     }
