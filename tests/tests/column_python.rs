@@ -149,14 +149,9 @@ json.dump(out, open(sys.argv[2], "w"))
                 "{name}: entry {i}"
             );
             let rgb = v[i].as_array().unwrap();
-            for c in 0..3 {
-                // Both decoders compute the value exactly in f64 and round it to f32.
-                assert_eq!(
-                    rgb[c].as_f64().unwrap() as f32,
-                    e.rgb[c],
-                    "{name}: entry {i} channel {c}"
-                );
-            }
+            // Both decoders compute the value exactly in f64 and round it to f32.
+            let got: Vec<f32> = rgb.iter().map(|x| x.as_f64().unwrap() as f32).collect();
+            assert_eq!(got, e.rgb, "{name}: entry {i}");
         }
         println!("{name}: {} entries, equal", want.len());
     }
