@@ -233,14 +233,107 @@ pub fn merge(
         .par_chunks_mut(3 * MERGE_CHUNK)
         .enumerate()
         .for_each(|(i, out)| {
-            let mut acc = Accumulator::new(out.len());
             let at = i * 3 * MERGE_CHUNK;
+            // Brackets of up to 8 exposures in one pass over each sample, the
+            // sums in registers; longer ones through sums kept per sample.
+            macro_rules! fused {
+                ($($n:literal)+) => {
+                    match inputs.len() {
+                        $($n => {
+                            let runs: [Run; $n] =
+                                std::array::from_fn(|e| inputs[e].at(at, out.len()));
+                            return merge_fused(&runs, response, out);
+                        })+
+                        _ => {}
+                    }
+                };
+            }
+            fused!(1 2 3 4 5 6 7 8);
+            let mut acc = Accumulator::new(out.len());
             for e in &inputs {
                 acc.add(e, at, response);
             }
             acc.finish(out);
         });
     out
+}
+
+/// The merge of `N` exposures' runs of samples into `out`, each sample's
+/// exposures one after the other with its sums in registers (so a sample's
+/// bytes are read once and nothing else is), eight samples at a time with
+/// AVX2 where the CPU has it. The arithmetic is [`accumulate`]'s, in the same
+/// order, followed by [`Accumulator::finish`]'s: the same bits.
+fn merge_fused<const N: usize>(runs: &[Run; N], response: &SensorResponse, out: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2, checked just above.
+        return unsafe { merge_fused_avx2(runs, response, out) };
+    }
+    merge_fused_any(runs, response, out)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn merge_fused_avx2<const N: usize>(
+    runs: &[Run; N],
+    response: &SensorResponse,
+    out: &mut [f32],
+) {
+    merge_fused_any(runs, response, out)
+}
+
+#[inline(always)]
+fn merge_fused_any<const N: usize>(runs: &[Run; N], response: &SensorResponse, out: &mut [f32]) {
+    if response.linearise.is_empty() {
+        fused_samples(runs, f32::from, out)
+    } else {
+        fused_samples(runs, |z| response.lin(z), out)
+    }
+}
+
+#[inline(always)]
+fn fused_samples<const N: usize>(runs: &[Run; N], lin: impl Fn(u16) -> f32, out: &mut [f32]) {
+    let len = out.len();
+    let raw: [&[u16]; N] = std::array::from_fn(|e| &runs[e].raw[..len]);
+    let dark: [&[f32]; N] = std::array::from_fn(|e| &runs[e].dark[..len]);
+    for j in 0..len {
+        let (mut num, mut den) = (0.0f32, 0.0f32);
+        let (mut low_v, mut has_low) = (0.0f32, false);
+        let (mut high_v, mut has_high) = (0.0f32, false);
+        for e in 0..N {
+            let Run {
+                scale,
+                top,
+                floor_dn,
+                ..
+            } = runs[e];
+            let z = lin(raw[e][j]);
+            let d = dark[e][j];
+            let lo = d + floor_dn;
+            let signal = z - d;
+            let saturated = z >= top;
+            let low = !saturated & (z <= lo);
+            let mid = (lo + top) * 0.5;
+            let w = 1.0 - ((z - mid) / (top - mid)).abs();
+            let used = !saturated & !low;
+            num += if used { w * signal } else { 0.0 };
+            den += if used { w * scale } else { 0.0 };
+            let value = signal / scale;
+            low_v = if low { value } else { low_v };
+            has_low |= low;
+            let first_high = saturated & !has_high;
+            high_v = if first_high { value } else { high_v };
+            has_high |= saturated;
+        }
+        let fallback = if has_low {
+            low_v
+        } else if has_high {
+            high_v
+        } else {
+            0.0
+        };
+        out[j] = if den > 0.0 { num / den } else { fallback };
+    }
 }
 
 /// An [`Accumulator`]'s arrays, borrowed apart: as arguments of
@@ -267,6 +360,17 @@ struct Run<'a> {
     top: f32,
     /// Samples this many DN above the dark level or less get no weight.
     floor_dn: f32,
+}
+
+impl<'a> Run<'a> {
+    /// Samples `at..at + len` of this run.
+    fn at(&self, at: usize, len: usize) -> Run<'a> {
+        Run {
+            raw: &self.raw[at..at + len],
+            dark: &self.dark[at..at + len],
+            ..*self
+        }
+    }
 }
 
 /// Adds one exposure's samples to the sums, without a branch: eight at a
@@ -358,12 +462,7 @@ impl Accumulator {
 
     /// Adds samples `at..` of exposure `e` (as long as this accumulator).
     fn add(&mut self, e: &Run, at: usize, response: &SensorResponse) {
-        let len = self.num.len();
-        let run = Run {
-            raw: &e.raw[at..at + len],
-            dark: &e.dark[at..at + len],
-            ..*e
-        };
+        let run = e.at(at, self.num.len());
         let sums = Sums {
             num: &mut self.num,
             den: &mut self.den,
@@ -498,9 +597,17 @@ mod tests {
     /// and over more pixels than one task takes.
     #[test]
     fn merge_equals_its_definition_sample_by_sample() {
+        // Brackets of 1 to 8 exposures take the fused pass, longer ones the
+        // per-sample sums.
+        for count in [1, 3, 4, 8, 9] {
+            merge_of_a_bracket_equals_its_definition(count);
+        }
+    }
+
+    fn merge_of_a_bracket_equals_its_definition(count: usize) {
         let mut rng = crate::sim::Rng::new(11);
         let n = 3 * MERGE_CHUNK + 17;
-        let exposures = [4000u32, 250, 1000, 16000];
+        let exposures = &[4000u32, 250, 1000, 16000, 500, 64000, 2000, 8000, 125][..count];
         let dark = DarkReference {
             exposures_us: exposures.to_vec(),
             mean: exposures
@@ -513,15 +620,25 @@ mod tests {
                 .collect(),
             noise_dn: 2.0,
         };
+        // Per sample: half uniform over the whole range in every exposure
+        // (some saturate, some sit at the floor), a quarter saturated in
+        // every exposure, a quarter at the floor in every one (where only the
+        // fallback decides the value: the shortest saturated exposure's, the
+        // longest low one's).
+        let modes: Vec<u32> = (0..3 * n).map(|_| (rng.uniform() * 4.0) as u32).collect();
         let frames: Vec<RawFrame> = exposures
             .iter()
             .map(|&exposure_us| RawFrame {
                 exposure_us,
                 gain: 1.5,
-                // Uniform over the whole range: a quarter of the samples
-                // saturate at the longest exposure, some sit at the floor.
                 data: (0..n)
-                    .map(|_| [0; 3].map(|_: u8| (rng.uniform() * 4096.0).min(4095.0) as u16))
+                    .map(|k| {
+                        [0, 1, 2].map(|c| match modes[3 * k + c] {
+                            2 => 4085 + (rng.uniform() * 10.0) as u16,
+                            3 => 50 + (rng.uniform() * 10.0) as u16,
+                            _ => (rng.uniform() * 4096.0).min(4095.0) as u16,
+                        })
+                    })
                     .collect(),
             })
             .collect();
@@ -549,7 +666,7 @@ mod tests {
                 .zip(slow.iter().flatten())
                 .filter(|(a, b)| a.to_bits() != b.to_bits())
                 .count();
-            assert_eq!(mismatches, 0, "of {} samples", 3 * n);
+            assert_eq!(mismatches, 0, "of {} samples, {count} exposures", 3 * n);
             // Every branch of the definition was taken.
             let top = response.lin(4095) - params.headroom_dn;
             let all = frames.iter().flat_map(|f| f.data.iter().flatten());
