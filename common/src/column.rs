@@ -7,7 +7,7 @@
 //! [`decode`] reads bytes that come from the network. It must never panic and
 //! never allocate beyond what the caller's [`DecodeLimits`] allow, whatever the
 //! input: every count and length is checked against the limits (and against what
-//! the zstd frame can possibly hold) before anything is allocated, zstd
+//! the zstd frames can possibly hold) before anything is allocated, zstd
 //! decompresses into a buffer of exactly the declared size and no further, and
 //! every varint, id and value is checked before it is used. [`encode`] trusts its
 //! caller (duplicates and non-finite values are caller bugs, caught by
@@ -23,7 +23,7 @@ use std::cell::RefCell;
 pub const MAGIC: [u8; 4] = *b"DPTC";
 /// The format version this module writes and reads.
 pub const VERSION: u8 = 2;
-/// Bytes of the uncompressed header before the zstd frame.
+/// Bytes of the uncompressed header before the zstd frames.
 pub const HEADER_LEN: usize = 19;
 /// f16 values are scaled by `2^e` so that the largest magnitude is at most this.
 const F16_TARGET: f64 = 32768.0;
