@@ -45,6 +45,11 @@ pub struct BenchArgs {
     /// count by up to 3x).
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
     pub seeds: u64,
+    /// Only the frame-count rows whose scheme name contains one of these
+    /// (e.g. `--schemes paper,2x` for the paper's row and the best; at the
+    /// issue's 1024x768 the other rows take hours).
+    #[arg(long, value_delimiter = ',')]
+    pub schemes: Vec<String>,
     /// Agent counts of the orchestration figure.
     #[arg(long, value_delimiter = ',', default_value = "1,4,8,16")]
     pub agents: Vec<usize>,
@@ -287,6 +292,9 @@ fn frames(a: &BenchArgs, b: &mut Bench) {
             cfg.set_cameras(cameras, a.camera.0, a.camera.1);
             let scene = Arc::new(SimScene::build(cfg.scene_params()).expect("built-in scene"));
             for (name, scheme, plan_brackets, noise_sigmas) in &schemes {
+                if !a.schemes.is_empty() && !a.schemes.iter().any(|s| name.contains(s.as_str())) {
+                    continue;
+                }
                 let t = Instant::now();
                 let settings = CaptureSettings {
                     scheme: scheme.clone(),
