@@ -234,8 +234,8 @@ pub fn merge(
         .enumerate()
         .for_each(|(i, out)| {
             let at = i * 3 * MERGE_CHUNK;
-            // Brackets of up to 8 exposures in one pass over each sample, the
-            // sums in registers; longer ones through sums kept per sample.
+            // Brackets of up to 8 exposures with the count known to the
+            // compiler (vectorised); longer ones, rare, sample by sample.
             macro_rules! fused {
                 ($($n:literal)+) => {
                     match inputs.len() {
@@ -249,11 +249,14 @@ pub fn merge(
                 };
             }
             fused!(1 2 3 4 5 6 7 8);
-            let mut acc = Accumulator::new(out.len());
-            for e in &inputs {
-                acc.add(e, at, response);
+            let runs: Vec<Run> = inputs.iter().map(|e| e.at(at, out.len())).collect();
+            for (j, o) in out.iter_mut().enumerate() {
+                let mut sums = SampleSums::default();
+                for r in &runs {
+                    sums.add(r, response.lin(r.raw[j]), r.dark[j]);
+                }
+                *o = sums.value();
             }
-            acc.finish(out);
         });
     out
 }
@@ -261,8 +264,7 @@ pub fn merge(
 /// The merge of `N` exposures' runs of samples into `out`, each sample's
 /// exposures one after the other with its sums in registers (so a sample's
 /// bytes are read once and nothing else is), eight samples at a time with
-/// AVX2 where the CPU has it. The arithmetic is [`accumulate`]'s, in the same
-/// order, followed by [`Accumulator::finish`]'s: the same bits.
+/// AVX2 where the CPU has it; [`SampleSums`] is the arithmetic.
 fn merge_fused<const N: usize>(runs: &[Run; N], response: &SensorResponse, out: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
@@ -297,55 +299,78 @@ fn fused_samples<const N: usize>(runs: &[Run; N], lin: impl Fn(u16) -> f32, out:
     let raw: [&[u16]; N] = std::array::from_fn(|e| &runs[e].raw[..len]);
     let dark: [&[f32]; N] = std::array::from_fn(|e| &runs[e].dark[..len]);
     for j in 0..len {
-        let (mut num, mut den) = (0.0f32, 0.0f32);
-        let (mut low_v, mut has_low) = (0.0f32, false);
-        let (mut high_v, mut has_high) = (0.0f32, false);
+        let mut sums = SampleSums::default();
         for e in 0..N {
-            let Run {
-                scale,
-                top,
-                floor_dn,
-                ..
-            } = runs[e];
-            let z = lin(raw[e][j]);
-            let d = dark[e][j];
-            let lo = d + floor_dn;
-            let signal = z - d;
-            let saturated = z >= top;
-            let low = !saturated & (z <= lo);
-            let mid = (lo + top) * 0.5;
-            let w = 1.0 - ((z - mid) / (top - mid)).abs();
-            let used = !saturated & !low;
-            num += if used { w * signal } else { 0.0 };
-            den += if used { w * scale } else { 0.0 };
-            let value = signal / scale;
-            low_v = if low { value } else { low_v };
-            has_low |= low;
-            let first_high = saturated & !has_high;
-            high_v = if first_high { value } else { high_v };
-            has_high |= saturated;
+            sums.add(&runs[e], lin(raw[e][j]), dark[e][j]);
         }
-        let fallback = if has_low {
-            low_v
-        } else if has_high {
-            high_v
-        } else {
-            0.0
-        };
-        out[j] = if den > 0.0 { num / den } else { fallback };
+        out[j] = sums.value();
     }
 }
 
-/// An [`Accumulator`]'s arrays, borrowed apart: as arguments of
-/// [`accumulate`] the compiler knows they do not overlap and vectorises its
-/// loop (as fields of one struct it would have to check at run time).
-struct Sums<'a> {
-    num: &'a mut [f32],
-    den: &'a mut [f32],
-    low: &'a mut [f32],
-    has_low: &'a mut [u32],
-    high: &'a mut [f32],
-    has_high: &'a mut [u32],
+/// One sample's running sums over the exposures of its bracket, shortest
+/// exposure first, without a branch (the loops over samples vectorise).
+#[derive(Clone, Copy, Default)]
+struct SampleSums {
+    num: f32,
+    den: f32,
+    /// The longest exposure's value where the sample was at or below the floor.
+    low: f32,
+    has_low: bool,
+    /// The shortest exposure's value where the sample was saturated.
+    high: f32,
+    has_high: bool,
+}
+
+impl SampleSums {
+    /// Adds the exposure `run`'s sample, `z` linear DN over the dark level `d`.
+    /// Rust never fuses a multiply and an add, so vector and scalar code give
+    /// the same bits.
+    #[inline(always)]
+    fn add(&mut self, run: &Run, z: f32, d: f32) {
+        let Run {
+            scale,
+            top,
+            floor_dn,
+            ..
+        } = *run;
+        let lo = d + floor_dn;
+        let signal = z - d;
+        let saturated = z >= top;
+        // `&`, not `&&`: no branch.
+        let low = !saturated & (z <= lo);
+        // Hat weight, zero at the floor and at saturation, times exposure:
+        // longer exposures of the same value carry less relative noise.
+        let mid = (lo + top) * 0.5;
+        let w = 1.0 - ((z - mid) / (top - mid)).abs();
+        let used = !saturated & !low;
+        self.num += if used { w * signal } else { 0.0 };
+        self.den += if used { w * scale } else { 0.0 };
+        let value = signal / scale;
+        // The last low one is the longest, the first saturated one the shortest.
+        self.low = if low { value } else { self.low };
+        self.has_low |= low;
+        let first_high = saturated & !self.has_high;
+        self.high = if first_high { value } else { self.high };
+        self.has_high |= saturated;
+    }
+
+    /// The weighted mean; where no exposure had weight, the longest low or
+    /// the shortest saturated exposure's value (0 if neither).
+    #[inline(always)]
+    fn value(&self) -> f32 {
+        let fallback = if self.has_low {
+            self.low
+        } else if self.has_high {
+            self.high
+        } else {
+            0.0
+        };
+        if self.den > 0.0 {
+            self.num / self.den
+        } else {
+            fallback
+        }
+    }
 }
 
 /// One exposure's samples (R, G, B of each pixel, of the frame or of a run
@@ -373,128 +398,8 @@ impl<'a> Run<'a> {
     }
 }
 
-/// Adds one exposure's samples to the sums, without a branch: eight at a
-/// time with AVX2 where the CPU has it (the compiler finds SSE2's four not
-/// worth it). Both give the same bits: Rust never fuses a multiply and an add.
-fn accumulate(run: Run, lin: impl Fn(u16) -> f32, s: Sums) {
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
-        // SAFETY: the CPU has AVX2, checked just above.
-        return unsafe { accumulate_avx2(run, lin, s) };
-    }
-    accumulate_any(run, lin, s)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn accumulate_avx2(run: Run, lin: impl Fn(u16) -> f32, s: Sums) {
-    accumulate_any(run, lin, s)
-}
-
-#[inline(always)]
-fn accumulate_any(run: Run, lin: impl Fn(u16) -> f32, s: Sums) {
-    let Run {
-        raw,
-        dark,
-        scale,
-        top,
-        floor_dn,
-    } = run;
-    let len = raw.len();
-    let dark = &dark[..len];
-    let (num, den) = (&mut s.num[..len], &mut s.den[..len]);
-    let (low_v, has_low) = (&mut s.low[..len], &mut s.has_low[..len]);
-    let (high_v, has_high) = (&mut s.high[..len], &mut s.has_high[..len]);
-    for j in 0..len {
-        let z = lin(raw[j]);
-        let d = dark[j];
-        let lo = d + floor_dn;
-        let signal = z - d;
-        let saturated = z >= top;
-        // `&`, not `&&`: no branch.
-        let low = !saturated & (z <= lo);
-        // Hat weight, zero at the floor and at saturation, times exposure:
-        // longer exposures of the same value carry less relative noise.
-        let mid = (lo + top) * 0.5;
-        let w = 1.0 - ((z - mid) / (top - mid)).abs();
-        let used = !saturated & !low;
-        num[j] += if used { w * signal } else { 0.0 };
-        den[j] += if used { w * scale } else { 0.0 };
-        let value = signal / scale;
-        // Exposures come shortest first: the last low one is the longest,
-        // the first saturated one the shortest.
-        low_v[j] = if low { value } else { low_v[j] };
-        has_low[j] |= u32::from(low);
-        let first_high = saturated & (has_high[j] == 0);
-        high_v[j] = if first_high { value } else { high_v[j] };
-        has_high[j] |= u32::from(saturated);
-    }
-}
-
 /// Samples per channel a merge task takes (a few per core's L1).
 const MERGE_CHUNK: usize = 1024;
-
-/// The merge's running sums over the exposures of a run of samples, kept per
-/// sample in arrays so that the loops over them have no branches (they
-/// vectorise).
-struct Accumulator {
-    num: Vec<f32>,
-    den: Vec<f32>,
-    /// The longest exposure's value where a sample was at or below the floor.
-    low: Vec<f32>,
-    has_low: Vec<u32>,
-    /// The shortest exposure's value where a sample was saturated.
-    high: Vec<f32>,
-    has_high: Vec<u32>,
-}
-
-impl Accumulator {
-    fn new(len: usize) -> Self {
-        Accumulator {
-            num: vec![0.0; len],
-            den: vec![0.0; len],
-            low: vec![0.0; len],
-            has_low: vec![0; len],
-            high: vec![0.0; len],
-            has_high: vec![0; len],
-        }
-    }
-
-    /// Adds samples `at..` of exposure `e` (as long as this accumulator).
-    fn add(&mut self, e: &Run, at: usize, response: &SensorResponse) {
-        let run = e.at(at, self.num.len());
-        let sums = Sums {
-            num: &mut self.num,
-            den: &mut self.den,
-            low: &mut self.low,
-            has_low: &mut self.has_low,
-            high: &mut self.high,
-            has_high: &mut self.has_high,
-        };
-        if response.linearise.is_empty() {
-            accumulate(run, f32::from, sums);
-        } else {
-            accumulate(run, |z| response.lin(z), sums);
-        }
-    }
-
-    fn finish(&self, out: &mut [f32]) {
-        for (j, o) in out.iter_mut().enumerate() {
-            let fallback = if self.has_low[j] != 0 {
-                self.low[j]
-            } else if self.has_high[j] != 0 {
-                self.high[j]
-            } else {
-                0.0
-            };
-            *o = if self.den[j] > 0.0 {
-                self.num[j] / self.den[j]
-            } else {
-                fallback
-            };
-        }
-    }
-}
 
 #[cfg(test)]
 mod tests {
