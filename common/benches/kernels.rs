@@ -48,14 +48,26 @@ fn agent(c: &mut Criterion) {
             let (i, _, _) = input.get_or_insert_with(&mut made);
             b.iter(|| black_box(i.merge()))
         });
-        g.bench_function("track", |b| {
-            let (i, img, f) = input.get_or_insert_with(&mut made);
-            let frames = i.plan.frames.len();
-            b.iter(|| {
-                i.tracker.observe(*f % frames, img);
-                *f += 1;
-            })
-        });
+        // Each observation is given its own copy of the image (made outside
+        // the timed part): the tracker may keep it.
+        for (name, every) in [("track-every-pixel", true), ("track-7-of-16", false)] {
+            g.bench_function(name, |b| {
+                let (i, img, f) = input.get_or_insert_with(&mut made);
+                b.iter_batched(
+                    || img.clone(),
+                    |copy| {
+                        let at = if every {
+                            &mut i.every_pixel
+                        } else {
+                            &mut i.some_pixels
+                        };
+                        at.observe(*f, copy);
+                        *f += 1;
+                    },
+                    criterion::BatchSize::LargeInput,
+                )
+            });
+        }
         // The reference: one pass over the bracket's bytes, on all cores.
         g.bench_function("memory-pass", |b| {
             let (i, _, _) = input.get_or_insert_with(&mut made);

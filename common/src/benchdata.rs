@@ -80,18 +80,33 @@ pub fn planner_input() -> PlannerInput {
 }
 
 /// One frame's work on an agent: a bracket of four exposures (1, 4, 16, 64
-/// ms) of noise-like raw values, its dark reference, and a hierarchical
-/// tracker at quad level 3 of a 1024 x 768 projector, ready for its frames
-/// (every frame lights every pixel: each pixel has 64 candidates, the worst
-/// case for the tracker's writes).
+/// ms) of noise-like raw values, its dark reference, and two hierarchical
+/// trackers at quad level 3 of a 1024 x 768 projector, ready for their
+/// frames. Each lit pixel has 64 candidates, one per frame. In `every_pixel`
+/// each frame lights every pixel (the tracker keeps the frame's image); in
+/// `some_pixels` it lights 7 pixels of every 16, the most that the tracker
+/// still gathers value by value (its worst case per frame).
 pub struct AgentInput {
     pub raw: Vec<RawFrame>,
     pub dark: DarkReference,
     pub response: SensorResponse,
     pub params: MergeParams,
+    pub every_pixel: AtLevel,
+    pub some_pixels: AtLevel,
+}
+
+/// A tracker and the level it has begun.
+pub struct AtLevel {
     pub tracker: Box<dyn PixelTracker>,
-    /// The level the tracker has begun.
     pub plan: LevelPlan,
+}
+
+impl AtLevel {
+    /// Observes `image` as the level's next frame (cycling).
+    pub fn observe(&mut self, frame: usize, image: Vec<Rgb>) {
+        let frames = self.plan.frames.len();
+        self.tracker.observe(frame % frames, image);
+    }
 }
 
 impl AgentInput {
@@ -156,17 +171,38 @@ pub fn agent_input(w: u32, h: u32) -> AgentInput {
         floor_dn: 5.0,
         headroom_dn: 16.0,
     };
+    let flood = merge(&raw, &dark, &response, &params);
+    let every_pixel = at_level_3(&flood);
+    let mut some = flood;
+    for (k, v) in some.iter_mut().enumerate() {
+        if k % 16 >= 7 {
+            *v = [0.0; 3];
+        }
+    }
+    let some_pixels = at_level_3(&some);
+    AgentInput {
+        raw,
+        dark,
+        response,
+        params,
+        every_pixel,
+        some_pixels,
+    }
+}
+
+/// A hierarchical tracker calibrated on `flood` and taken to quad level 3,
+/// every frame of the levels before showing `flood` again.
+fn at_level_3(flood: &[Rgb]) -> AtLevel {
     let p = ProjectorSize::new(1024, 768);
     let scheme = Scheme::from_name("hierarchical").expect("a built-in scheme");
-    let mut tracker = scheme.tracker(p, pixels, 1e-4);
-    let flood = merge(&raw, &dark, &response, &params);
-    let out = tracker.calibrate(&flood);
+    let mut tracker = scheme.tracker(p, flood.len(), 1e-4);
+    let out = tracker.calibrate(flood);
     let mut planner = scheme.planner(p);
     let mut plan = planner.next_level(&[out.summary]).expect("a first level");
     for _ in 0..2 {
         tracker.begin_level(&plan);
         for f in 0..plan.frames.len() {
-            tracker.observe(f, &flood);
+            tracker.observe(f, flood.to_vec());
         }
         let s = tracker.end_level().summary;
         match planner.next_level(&[s]) {
@@ -175,14 +211,7 @@ pub fn agent_input(w: u32, h: u32) -> AgentInput {
         }
     }
     tracker.begin_level(&plan);
-    AgentInput {
-        raw,
-        dark,
-        response,
-        params,
-        tracker,
-        plan,
-    }
+    AtLevel { tracker, plan }
 }
 
 /// The codec's input: the T of a captured plane (one 160 x 120 camera, the

@@ -392,7 +392,7 @@ pub fn capture_in_process(
                     camera: i,
                     image: &mut image,
                 });
-                pipelines[i].observe(f, &image).expect("calibrated");
+                pipelines[i].observe(f, image).expect("calibrated");
             }
             observer(CaptureEvent::Progress {
                 level: plan.index,

@@ -38,7 +38,7 @@ struct Checkpoint {
     tracker: Vec<u8>,
 }
 
-const CHECKPOINT_VERSION: u32 = 1;
+const CHECKPOINT_VERSION: u32 = 2;
 
 /// One camera's frame pipeline.
 pub struct CameraPipeline {
@@ -231,7 +231,7 @@ impl CameraPipeline {
     }
 
     /// The tracker's view of frame `frame`'s HDR image.
-    pub fn observe(&mut self, frame: usize, image: &[Rgb]) -> Result<(), String> {
+    pub fn observe(&mut self, frame: usize, image: Vec<Rgb>) -> Result<(), String> {
         self.tracker()?.observe(frame, image);
         Ok(())
     }

@@ -102,7 +102,13 @@ struct PlannerRow {
 struct AgentRow {
     camera: String,
     merge_ms: f64,
+    /// The slower of the two trackers' observations.
     track_ms: f64,
+    track_every_pixel_ms: f64,
+    track_some_pixels_ms: f64,
+    /// The end of a level (7 of 16 pixels lit, 64 candidates each).
+    level_end_ms: Option<f64>,
+    level_frames: Option<usize>,
     total_ms: f64,
     memory_pass_ms: f64,
     over_memory_pass: f64,
@@ -384,33 +390,60 @@ fn planner() -> PlannerRow {
 }
 
 /// One frame on an agent: the HDR merge of a 4-exposure bracket and the
-/// hierarchical tracker, against one pass over the bracket's bytes.
+/// hierarchical tracker (frames lighting every pixel, and 7 of 16), against
+/// one pass over the bracket's bytes; at 640 x 480 also the end of the
+/// level, where the tracker reads back what its frames measured.
 fn agent(w: u32, h: u32) -> AgentRow {
     let mut input = benchdata::agent_input(w, h);
-    let (mut m, mut tr, mut mem) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut m, mut every, mut some, mut mem) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for i in 0..5 {
         let t = Instant::now();
         let img = input.merge();
         m.push(t.elapsed().as_secs_f64() * 1e3);
+        let copy = img.clone();
         let t = Instant::now();
-        let frame = i % input.plan.frames.len();
-        input.tracker.observe(frame, &img);
-        tr.push(t.elapsed().as_secs_f64() * 1e3);
+        input.every_pixel.observe(i, img);
+        every.push(t.elapsed().as_secs_f64() * 1e3);
+        let t = Instant::now();
+        input.some_pixels.observe(i, copy);
+        some.push(t.elapsed().as_secs_f64() * 1e3);
         // The reference: one pass over the bracket's bytes (all cores).
         let t = Instant::now();
         let s = input.memory_pass();
         std::hint::black_box(s);
         mem.push(t.elapsed().as_secs_f64() * 1e3);
     }
-    let (merge_ms, track_ms, memory_pass_ms) = (median(m), median(tr), median(mem));
+    let (merge_ms, memory_pass_ms) = (median(m), median(mem));
+    let (every_ms, some_ms) = (median(every), median(some));
+    let track_ms = every_ms.max(some_ms);
+    let level_end = (w * h <= 640 * 480).then(|| {
+        let img = input.merge();
+        let at = &mut input.some_pixels;
+        let frames = at.plan.frames.len();
+        for f in 0..frames {
+            at.tracker.observe(f, img.clone());
+        }
+        let t = Instant::now();
+        let out = at.tracker.end_level();
+        let ms = t.elapsed().as_secs_f64() * 1e3;
+        std::hint::black_box(out);
+        (ms, frames)
+    });
     let total = merge_ms + track_ms;
     eprintln!(
-        "  agent {w}x{h}: merge {merge_ms:.1} ms + track {track_ms:.1} ms, memory pass {memory_pass_ms:.1} ms"
+        "  agent {w}x{h}: merge {merge_ms:.1} ms + track {every_ms:.2} ms (every pixel lit) / {some_ms:.2} ms (7 of 16), memory pass {memory_pass_ms:.1} ms"
     );
+    if let Some((ms, frames)) = level_end {
+        eprintln!("  agent {w}x{h}: end of a {frames}-frame level {ms:.0} ms (7 of 16 pixels)");
+    }
     AgentRow {
         camera: format!("{w}x{h}"),
         merge_ms,
         track_ms,
+        track_every_pixel_ms: every_ms,
+        track_some_pixels_ms: some_ms,
+        level_end_ms: level_end.map(|x| x.0),
+        level_frames: level_end.map(|x| x.1),
         total_ms: total,
         memory_pass_ms,
         over_memory_pass: total / memory_pass_ms,

@@ -251,7 +251,7 @@ impl Processor {
                     FrameKind::Level { .. } if c.pipeline.needs_shorter(&raw) => Ok(true),
                     FrameKind::Level { index, .. } => {
                         let image = c.pipeline.merge(&raw)?;
-                        c.pipeline.observe(index as usize, &image)?;
+                        c.pipeline.observe(index as usize, image)?;
                         Ok(false)
                     }
                 }

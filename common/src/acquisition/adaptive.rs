@@ -10,11 +10,11 @@
 //! lights. This keeps the energy of dense inter-reflection from being counted twice.
 
 use super::{
-    peak, split_at_bounds, LevelEntries, LevelOutput, LevelPlan, LevelSummary, PixelTracker,
-    Planner, Rgb, TransportEntry, CHUNK,
+    peak, LevelEntries, LevelOutput, LevelPlan, LevelSummary, PixelTracker, Planner, Rgb,
+    TransportEntry, CHUNK,
 };
 use crate::colouring::{split_dense, Colouring, ConflictGraph, CLIQUE_WORK_BUDGET};
-use crate::geometry::{quad, BlockGrid, ProjectorSize, Rect};
+use crate::geometry::{quad, BlockGrid, ProjectorSize};
 use crate::pattern::Pattern;
 use rayon::prelude::*;
 use std::collections::HashSet;
@@ -173,16 +173,28 @@ pub struct AdaptiveTracker {
     level: u8,
     cand_offsets: Vec<u32>,
     cand: Vec<u32>,
-    meas: Vec<Rgb>,
     frame_of_block: Vec<u16>,
-    /// Per frame of the level, the candidates it lights as (slot, pixel) in
-    /// slot order, frame `f`'s at `lit_offsets[f]..lit_offsets[f + 1]`: an
-    /// observation costs the candidates its frame lights, not all of them.
-    /// Rebuilt by `begin_level`, so not part of the saved state.
+    /// The level's frame-by-frame bookkeeping, rebuilt by `begin_level` (so
+    /// not part of the saved state, which is taken between levels): per frame,
+    /// the pixels of the candidates it lights in candidate order, frame `f`'s
+    /// at `lit_offsets[f]..lit_offsets[f + 1]`...
     #[serde(skip)]
     lit_offsets: Vec<u32>,
     #[serde(skip)]
-    lit_slots: Vec<(u32, u32)>,
+    lit_pixels: Vec<u32>,
+    /// ...per candidate, its position among its frame's (`u32::MAX`: unlit)...
+    #[serde(skip)]
+    slot_of: Vec<u32>,
+    /// ...per frame, the light to subtract from its measurements (position
+    /// among its lit pixels, leak; see the module comment)...
+    #[serde(skip)]
+    leaks: Vec<Vec<(u32, Rgb)>>,
+    /// ...and what each frame measured. An observation keeps the frame's
+    /// values as they come instead of writing them to a per-candidate array:
+    /// one candidate of a pixel per frame, so that array would be written a
+    /// cache line per lit pixel, frame after frame. `decide` reads them back.
+    #[serde(skip)]
+    values: Vec<FrameValues>,
     frames: Vec<Pattern>,
     last: bool,
     /// Coarse entries stored per pixel (level, block, value), for leak correction.
@@ -209,10 +221,12 @@ impl AdaptiveTracker {
             level: 0,
             cand_offsets: vec![0; pixels + 1],
             cand: Vec::new(),
-            meas: Vec::new(),
             frame_of_block: Vec::new(),
             lit_offsets: Vec::new(),
-            lit_slots: Vec::new(),
+            lit_pixels: Vec::new(),
+            slot_of: Vec::new(),
+            leaks: Vec::new(),
+            values: Vec::new(),
             frames: Vec::new(),
             last: false,
             stored_offsets: vec![0; pixels + 1],
@@ -221,8 +235,9 @@ impl AdaptiveTracker {
         }
     }
 
-    /// Builds `lit_offsets` and `lit_slots` from `frame_of_block`: a counting
-    /// sort of the candidates by the frame that lights them.
+    /// Builds the level's frame-by-frame bookkeeping from `frame_of_block`:
+    /// a counting sort of the candidates by the frame that lights them, and
+    /// the frames' leaks.
     fn index_frames(&mut self) {
         let frames = self.frames.len();
         // Between levels (a restored checkpoint) the candidates are the next
@@ -241,17 +256,106 @@ impl AdaptiveTracker {
             offsets[f + 1] += offsets[f];
         }
         let mut next = offsets.clone();
-        let mut slots = vec![(0u32, 0u32); offsets[frames] as usize];
+        let mut pixels = vec![0u32; offsets[frames] as usize];
+        let mut slot_of = vec![u32::MAX; self.cand.len()];
         for k in 0..self.pixels {
             for c in self.cand_offsets[k]..self.cand_offsets[k + 1] {
                 if let Some(f) = frame_of(c as usize) {
-                    slots[next[f] as usize] = (c, k as u32);
+                    pixels[next[f] as usize] = k as u32;
+                    slot_of[c as usize] = next[f] - offsets[f];
                     next[f] += 1;
                 }
             }
         }
         self.lit_offsets = offsets;
-        self.lit_slots = slots;
+        self.lit_pixels = pixels;
+        self.slot_of = slot_of;
+        self.leaks = self.leaks();
+        self.values = (0..frames).map(|_| FrameValues::Missing).collect();
+    }
+
+    /// Per frame of the level, what its lit blocks send to the pixels it
+    /// measures through coarse blocks those pixels stored: (position among
+    /// the frame's lit pixels, light to subtract). The quad tree nests, so
+    /// the share of a stored block that a frame lights is the area of its lit
+    /// descendants over its own.
+    fn leaks(&self) -> Vec<Vec<(u32, Rgb)>> {
+        let frames = self.frames.len();
+        if !self.leak_correction || self.stored.is_empty() {
+            return vec![Vec::new(); frames];
+        }
+        let p = self.projector;
+        // The stored blocks, level by level, sorted.
+        let mut keys: Vec<(u8, u32)> = self.stored.iter().map(|&(l, id, _)| (l, id)).collect();
+        keys.par_sort_unstable();
+        keys.dedup();
+        let mut by_level: Vec<(u8, Vec<u32>)> = Vec::new();
+        for (l, id) in keys {
+            match by_level.last_mut() {
+                Some((at, ids)) if *at == l => ids.push(id),
+                _ => by_level.push((l, vec![id])),
+            }
+        }
+        (0..frames)
+            .into_par_iter()
+            .map(|f| {
+                let Pattern::Blocks {
+                    grid: grid @ BlockGrid::Quad { level },
+                    ids,
+                } = &self.frames[f]
+                else {
+                    return Vec::new();
+                };
+                // Lit area per stored block this frame lights part of.
+                let mut lit: Vec<((u8, u32), u64)> = Vec::new();
+                for &b in ids {
+                    let area = grid.rect(b, p).area();
+                    for (l, stored) in by_level.iter().filter(|(l, _)| l <= level) {
+                        let a = quad::ancestor(*level, b, *l);
+                        if stored.binary_search(&a).is_ok() {
+                            lit.push(((*l, a), area));
+                        }
+                    }
+                }
+                if lit.is_empty() {
+                    return Vec::new();
+                }
+                lit.sort_unstable_by_key(|x| x.0);
+                lit.dedup_by(|next, kept| {
+                    let same = next.0 == kept.0;
+                    if same {
+                        kept.1 += next.1;
+                    }
+                    same
+                });
+                let (from, to) = (
+                    self.lit_offsets[f] as usize,
+                    self.lit_offsets[f + 1] as usize,
+                );
+                let mut out = Vec::new();
+                for (pos, &k) in self.lit_pixels[from..to].iter().enumerate() {
+                    let k = k as usize;
+                    let stored = &self.stored
+                        [self.stored_offsets[k] as usize..self.stored_offsets[k + 1] as usize];
+                    let mut leak = [0.0f32; 3];
+                    let mut any = false;
+                    for &(l, id, v) in stored {
+                        if let Ok(i) = lit.binary_search_by_key(&(l, id), |x| x.0) {
+                            let r = BlockGrid::Quad { level: l }.rect(id, p);
+                            let share = lit[i].1 as f32 / r.area() as f32;
+                            for ch in 0..3 {
+                                leak[ch] += v[ch] * share;
+                            }
+                            any = true;
+                        }
+                    }
+                    if any {
+                        out.push((pos as u32, leak));
+                    }
+                }
+                out
+            })
+            .collect()
     }
 
     /// The candidate blocks of camera pixel `k` at the current level.
@@ -266,8 +370,13 @@ impl AdaptiveTracker {
             .collect()
     }
 
-    /// Decides every candidate of every pixel: cull, store, or subdivide.
-    fn decide(&mut self, last: bool) -> LevelOutput {
+    /// Decides every candidate of every pixel: cull, store, or subdivide;
+    /// `measured(c, k, block)` is what candidate `c` (of pixel `k`, lighting
+    /// `block`) measured.
+    fn decide<M>(&mut self, last: bool, measured: M) -> LevelOutput
+    where
+        M: Fn(usize, usize, u32) -> Rgb + Sync,
+    {
         let p = self.projector;
         let level = self.level;
         let grid = BlockGrid::Quad { level };
@@ -310,7 +419,7 @@ impl AdaptiveTracker {
                         self.cand_offsets[k + 1] as usize,
                     );
                     for c in a..b {
-                        let m = self.meas[c];
+                        let m = measured(c, k, self.cand[c]);
                         let v = peak(m);
                         if v < floor {
                             continue;
@@ -399,7 +508,6 @@ impl AdaptiveTracker {
         self.cand_offsets = offsets;
         self.cand = cand;
         self.parent_density = parent_density;
-        self.meas = vec![[0.0; 3]; self.cand.len()];
         LevelOutput {
             entries: Some(LevelEntries { grid, entries }),
             summary: LevelSummary {
@@ -456,32 +564,13 @@ fn brightest_of(subdivided: &[u32], mut seen: Vec<(u32, f32)>) -> Vec<f32> {
     out
 }
 
-/// Summed-area table of a binary pattern: lit pixels in any rectangle in O(1).
-struct LitTable {
-    w: usize,
-    sums: Vec<u32>,
-}
-
-impl LitTable {
-    fn new(pattern: &Pattern, p: ProjectorSize) -> Self {
-        let (w, h) = (p.width as usize, p.height as usize);
-        let mut raster = vec![0u8; w * h];
-        pattern.rasterize(p, &mut raster);
-        let mut sums = vec![0u32; (w + 1) * (h + 1)];
-        for y in 0..h {
-            let mut row = 0u32;
-            for x in 0..w {
-                row += raster[y * w + x] as u32;
-                sums[(y + 1) * (w + 1) + x + 1] = sums[y * (w + 1) + x + 1] + row;
-            }
-        }
-        LitTable { w: w + 1, sums }
-    }
-
-    fn lit(&self, r: Rect) -> u32 {
-        let s = |x: u32, y: u32| self.sums[y as usize * self.w + x as usize];
-        s(r.x1, r.y1) + s(r.x0, r.y0) - s(r.x0, r.y1) - s(r.x1, r.y0)
-    }
+/// What one frame measured: its whole image when it lights most pixels
+/// (kept as the merge made it, no copy), else the values of the pixels it
+/// lights, in its slot order.
+enum FrameValues {
+    Missing,
+    Image(Vec<Rgb>),
+    Lit(Vec<Rgb>),
 }
 
 impl PixelTracker for AdaptiveTracker {
@@ -499,11 +588,10 @@ impl PixelTracker for AdaptiveTracker {
         self.level = 0;
         self.cand_offsets = (0..=self.pixels as u32).collect();
         self.cand = vec![0; self.pixels];
-        self.meas = flood.to_vec();
         self.flood_peak = flood.iter().map(|&v| peak(v)).collect();
         self.parent_density = vec![0.0; self.pixels];
         let last = self.projector.finest_level() == 0;
-        self.decide(last)
+        self.decide(last, |_, k, _| flood[k])
     }
 
     fn begin_level(&mut self, plan: &LevelPlan) {
@@ -531,53 +619,154 @@ impl PixelTracker for AdaptiveTracker {
         self.index_frames();
     }
 
-    fn observe(&mut self, frame: usize, image: &[Rgb]) {
+    fn observe(&mut self, frame: usize, mut image: Vec<Rgb>) {
         assert_eq!(image.len(), self.pixels);
         let Some(&[from, to]) = self.lit_offsets.get(frame..frame + 2) else {
             return; // not a frame of this level: it lights no candidate
         };
-        let p = self.projector;
-        let lit = (self.leak_correction && !self.stored.is_empty())
-            .then(|| LitTable::new(&self.frames[frame], p));
-        let slots = &self.lit_slots[from as usize..to as usize];
-        // Slots ascend, so chunks of them write disjoint ranges of `meas`.
-        let mut bounds: Vec<usize> = vec![0];
-        bounds.extend(slots.iter().step_by(CHUNK).skip(1).map(|s| s.0 as usize));
-        bounds.push(self.meas.len());
-        let mut meas = std::mem::take(&mut self.meas);
-        let pieces = split_at_bounds(&mut meas, &bounds);
-        let this = &*self;
-        pieces
-            .into_par_iter()
-            .zip(bounds.par_iter())
-            .zip(slots.par_chunks(CHUNK))
-            .for_each(|((piece, &base), chunk)| {
-                for &(c, k) in chunk {
-                    let k = k as usize;
-                    let mut m = image[k];
-                    if let Some(lit) = &lit {
-                        let (sa, sb) = (
-                            this.stored_offsets[k] as usize,
-                            this.stored_offsets[k + 1] as usize,
-                        );
-                        for &(l, id, v) in &this.stored[sa..sb] {
-                            let r = BlockGrid::Quad { level: l }.rect(id, p);
-                            let f = lit.lit(r) as f32 / r.area() as f32;
-                            if f > 0.0 {
-                                for ch in 0..3 {
-                                    m[ch] -= v[ch] * f;
-                                }
-                            }
-                        }
-                    }
-                    piece[c as usize - base] = m;
+        let lit = &self.lit_pixels[from as usize..to as usize];
+        let leaks = &self.leaks[frame];
+        // Keeping the image costs at most twice the lit values' memory.
+        self.values[frame] = if 2 * lit.len() >= self.pixels {
+            for &(pos, leak) in leaks {
+                let m = &mut image[lit[pos as usize] as usize];
+                for ch in 0..3 {
+                    m[ch] -= leak[ch];
                 }
-            });
-        self.meas = meas;
+            }
+            FrameValues::Image(image)
+        } else {
+            let mut values: Vec<Rgb> = lit
+                .par_iter()
+                .with_min_len(CHUNK)
+                .map(|&k| image[k as usize])
+                .collect();
+            for &(pos, leak) in leaks {
+                let m = &mut values[pos as usize];
+                for ch in 0..3 {
+                    m[ch] -= leak[ch];
+                }
+            }
+            FrameValues::Lit(values)
+        };
     }
 
     fn end_level(&mut self) -> LevelOutput {
-        let last = self.last;
-        self.decide(last)
+        let values = std::mem::take(&mut self.values);
+        let slot_of = std::mem::take(&mut self.slot_of);
+        let frame_of_block = std::mem::take(&mut self.frame_of_block);
+        let out = self.decide(self.last, |c, k, block| {
+            let f = frame_of_block
+                .get(block as usize)
+                .copied()
+                .unwrap_or(u16::MAX);
+            match values.get(f as usize) {
+                Some(FrameValues::Image(v)) => v[k],
+                Some(FrameValues::Lit(v)) => v[slot_of[c] as usize],
+                _ => [0.0; 3], // unlit, or its frame never observed
+            }
+        });
+        self.frame_of_block = frame_of_block;
+        // Until the next level begins, no frame lights a candidate.
+        self.lit_offsets.clear();
+        self.lit_pixels.clear();
+        self.leaks.clear();
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sim::Rng;
+
+    /// Lit pixels of a pattern in a rectangle, counted on its raster: the
+    /// reference the nested-quad leaks are checked against.
+    fn lit_in(raster: &[u8], p: ProjectorSize, r: crate::geometry::Rect) -> u32 {
+        (r.y0..r.y1)
+            .flat_map(|y| (r.x0..r.x1).map(move |x| (y * p.width + x) as usize))
+            .map(|j| raster[j] as u32)
+            .sum()
+    }
+
+    /// Every frame's leak, for every pixel it measures, is what its raster
+    /// lights of the blocks that pixel stored, times their values; on a
+    /// projector whose sides are not powers of two (uneven blocks), over a
+    /// whole capture of random light with faint glow (blocks stored at every
+    /// level).
+    #[test]
+    fn leaks_are_the_lit_share_of_the_stored_blocks_on_the_raster() {
+        let p = ProjectorSize::new(13, 7);
+        let mut rng = Rng::new(3);
+        let pixels = 40;
+        let rows: Vec<Vec<f32>> = (0..pixels)
+            .map(|_| {
+                let glow = 0.002 * rng.uniform();
+                let mut row = vec![glow; p.pixels()];
+                for _ in 0..3 {
+                    let j = (rng.next_u64() % p.pixels() as u64) as usize;
+                    row[j] += rng.uniform();
+                }
+                row
+            })
+            .collect();
+        let render = |raster: &[u8]| -> Vec<Rgb> {
+            rows.iter()
+                .map(|r| {
+                    let v: f32 = r.iter().zip(raster).map(|(t, &on)| t * on as f32).sum();
+                    [v, 0.5 * v, 0.25 * v]
+                })
+                .collect()
+        };
+        let floor = 0.01;
+        let rule = StoreRule::threshold(8.0 * floor);
+        let mut tracker = AdaptiveTracker::new(p, pixels, floor, Some(rule));
+        let mut planner = AdaptivePlanner::new(p, Colouring::Dsatur);
+        let mut raster = vec![1u8; p.pixels()];
+        let mut summary = tracker.calibrate(&render(&raster)).summary;
+        let (mut checked, mut leaking) = (0, 0);
+        while let Some(plan) = planner.next_level(std::slice::from_ref(&summary)) {
+            tracker.begin_level(&plan);
+            for (f, pattern) in plan.frames.iter().enumerate() {
+                pattern.rasterize(p, &mut raster);
+                let (from, to) = (tracker.lit_offsets[f], tracker.lit_offsets[f + 1]);
+                let got: std::collections::HashMap<u32, Rgb> =
+                    tracker.leaks[f].iter().copied().collect();
+                for (pos, &k) in tracker.lit_pixels[from as usize..to as usize]
+                    .iter()
+                    .enumerate()
+                {
+                    let k = k as usize;
+                    let (a, b) = (
+                        tracker.stored_offsets[k] as usize,
+                        tracker.stored_offsets[k + 1] as usize,
+                    );
+                    let mut want = [0.0f32; 3];
+                    for &(l, id, v) in &tracker.stored[a..b] {
+                        let r = BlockGrid::Quad { level: l }.rect(id, p);
+                        let share = lit_in(&raster, p, r) as f32 / r.area() as f32;
+                        for ch in 0..3 {
+                            want[ch] += v[ch] * share;
+                        }
+                    }
+                    let have = got.get(&(pos as u32)).copied().unwrap_or([0.0; 3]);
+                    for ch in 0..3 {
+                        assert!(
+                            (have[ch] - want[ch]).abs() <= 1e-6 * (1.0 + want[ch].abs()),
+                            "level {} frame {f} pixel {k}: leak {have:?}, raster says {want:?}",
+                            plan.index
+                        );
+                    }
+                    checked += 1;
+                    leaking += (want[0] > 0.0) as usize;
+                }
+                tracker.observe(f, render(&raster));
+            }
+            summary = tracker.end_level().summary;
+        }
+        assert!(
+            leaking > 20 && checked > 2 * leaking,
+            "{leaking} of {checked} measurements leak: the capture does not exercise the check"
+        );
     }
 }

@@ -97,7 +97,7 @@ impl PixelTracker for BruteForceTracker {
             .collect();
     }
 
-    fn observe(&mut self, frame: usize, image: &[Rgb]) {
+    fn observe(&mut self, frame: usize, image: Vec<Rgb>) {
         let block = self.frame_block[frame];
         let floor = self.noise_floor;
         let found: Vec<TransportEntry> = image

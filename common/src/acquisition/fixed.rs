@@ -133,7 +133,7 @@ impl PixelTracker for FixedBlockTracker {
         self.scan.clear();
     }
 
-    fn observe(&mut self, frame: usize, image: &[Rgb]) {
+    fn observe(&mut self, frame: usize, image: Vec<Rgb>) {
         let grid = self.grid.expect("observe before begin_level");
         let code_bits = grid.code(self.projector).code_bits() as usize;
         if frame < code_bits {

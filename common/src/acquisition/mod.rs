@@ -14,7 +14,7 @@
 //!   summaries = [tracker.calibrate(flood).summary for each camera]
 //!   while let Some(plan) = planner.next_level(&summaries) {
 //!       for tracker: tracker.begin_level(&plan)
-//!       for (i, frame) in plan.frames: show frame; tracker.observe(i, &hdr_image)
+//!       for (i, frame) in plan.frames: show frame; tracker.observe(i, hdr_image)
 //!       summaries = [tracker.end_level().summary ...]   // entries go to the store
 //!   }
 //! ```
@@ -112,8 +112,9 @@ pub trait PixelTracker: Send {
     /// The floodlit measurement, dark frame subtracted.
     fn calibrate(&mut self, flood: &[Rgb]) -> LevelOutput;
     fn begin_level(&mut self, plan: &LevelPlan);
-    /// The HDR measurement of frame `frame` of the current level.
-    fn observe(&mut self, frame: usize, image: &[Rgb]);
+    /// The HDR measurement of frame `frame` of the current level (the
+    /// tracker may keep the image rather than copy what it needs).
+    fn observe(&mut self, frame: usize, image: Vec<Rgb>);
     fn end_level(&mut self) -> LevelOutput;
     /// The tracker's whole state (between levels), to resume a capture: an
     /// opaque postcard blob that [`PixelTracker::load_state`] of the same
@@ -286,19 +287,6 @@ impl Scheme {
             )),
         }
     }
-}
-
-/// Splits `data` into consecutive mutable pieces at the given boundaries
-/// (`bounds[0] = 0`, last = `data.len()`), for handing chunks of a CSR array to
-/// parallel workers.
-pub(crate) fn split_at_bounds<'a, T>(mut data: &'a mut [T], bounds: &[usize]) -> Vec<&'a mut [T]> {
-    let mut out = Vec::with_capacity(bounds.len().saturating_sub(1));
-    for w in bounds.windows(2) {
-        let (head, tail) = data.split_at_mut(w[1] - w[0]);
-        out.push(head);
-        data = tail;
-    }
-    out
 }
 
 /// Pixel chunk size of the trackers' parallel loops.

@@ -132,7 +132,7 @@ fn run_exact(
         for (f, pat) in plan.frames.iter().enumerate() {
             pat.rasterize(p, &mut raster);
             for (i, t) in trackers.iter_mut().enumerate() {
-                t.observe(f, &render(&cams[i], &raster));
+                t.observe(f, render(&cams[i], &raster));
             }
         }
         summaries.clear();
@@ -245,5 +245,44 @@ fn fixed_blocks_recover_local_transport() {
         let (j, t) = row[0];
         assert!((got[0][k][j as usize] - t).abs() < 1e-6, "pixel {k}");
         assert!((got[0][k].iter().sum::<f32>() - t).abs() < 1e-6);
+    }
+}
+
+/// A pixel that stored a faint coarse block measures, at finer levels, the
+/// light of that block's descendants whenever another pixel has them lit in
+/// the same frame; the tracker subtracts it, so the pixel's energy comes out
+/// exact: here pixel A stores three quadrants of a uniform glow at level 1
+/// and pixel B's spot lies in one of them, lit beside A's candidates in every
+/// frame of levels 2 and 3.
+#[test]
+fn hierarchical_subtracts_the_light_of_stored_blocks_lit_for_other_pixels() {
+    let p = ProjectorSize::new(8, 8);
+    let glow = 0.004f32;
+    let mut a: Vec<(u32, f32)> = (0..64).map(|j| (j, glow)).collect();
+    a[27].1 += 1.0; // top-left quadrant
+    let b = vec![(62u32, 1.0f32)]; // bottom-right quadrant, stored by A
+    let floor = 0.01; // one pixel's glow is below it, a 2 x 2 block's above
+    let got = run_exact(
+        p,
+        &Scheme::Hierarchical {
+            colouring: Colouring::Dsatur,
+            subdivide_above: 8.0,
+            min_share: 0.0,
+            concentration: 0.0,
+        },
+        &[vec![a.clone(), b.clone()]],
+        floor,
+    );
+    let total: f32 = a.iter().map(|x| x.1).sum();
+    // All of A but the spot's three pixel-level siblings (each below the floor).
+    let energy: f32 = got[0][0].iter().sum();
+    assert!(
+        (energy - (total - 3.0 * glow)).abs() < 1e-5,
+        "pixel A: {energy} of {total}"
+    );
+    // B exactly: its spot and nothing of A's glow.
+    for (j, &v) in got[0][1].iter().enumerate() {
+        let want = if j == 62 { 1.0 } else { 0.0 };
+        assert!((v - want).abs() < 1e-6, "pixel B, projector pixel {j}: {v}");
     }
 }
