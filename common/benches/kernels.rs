@@ -44,7 +44,14 @@ fn agent(c: &mut Criterion) {
             let img = i.merge();
             (i, img, 0)
         };
+        // Into a buffer used before, as the agent's pipeline merges (the
+        // tracker hands buffers back), and into fresh memory.
         g.bench_function("merge", |b| {
+            let (i, img, _) = input.get_or_insert_with(&mut made);
+            let mut out = img.clone();
+            b.iter(|| i.merge_into(black_box(&mut out)))
+        });
+        g.bench_function("merge-fresh", |b| {
             let (i, _, _) = input.get_or_insert_with(&mut made);
             b.iter(|| black_box(i.merge()))
         });

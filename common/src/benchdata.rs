@@ -11,7 +11,7 @@ use crate::capture::capture_in_process;
 use crate::column::EncodeOptions;
 use crate::config::RigConfig;
 use crate::geometry::{BlockGrid, ProjectorSize};
-use crate::hdr::{merge, DarkReference, MergeParams, RawFrame, SensorResponse};
+use crate::hdr::{merge, merge_into, DarkReference, MergeParams, RawFrame, SensorResponse};
 use crate::sim::{SceneKind, SensorModel, SimCamera, SimScene};
 use crate::transport::Transport;
 use rayon::prelude::*;
@@ -110,9 +110,14 @@ impl AtLevel {
 }
 
 impl AgentInput {
-    /// The HDR merge of the bracket.
+    /// The HDR merge of the bracket, into fresh memory.
     pub fn merge(&self) -> Vec<Rgb> {
         merge(&self.raw, &self.dark, &self.response, &self.params)
+    }
+
+    /// The HDR merge of the bracket into `out` (a buffer used before).
+    pub fn merge_into(&self, out: &mut [Rgb]) {
+        merge_into(&self.raw, &self.dark, &self.response, &self.params, out)
     }
 
     /// The reference: one pass over the bracket's bytes, on all cores (a sum

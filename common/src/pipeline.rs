@@ -10,7 +10,7 @@ use crate::acquisition::{LevelOutput, LevelPlan, PixelTracker, Rgb};
 use crate::capture::{CaptureSettings, ResponseMode};
 use crate::geometry::ProjectorSize;
 use crate::hdr::{
-    merge, recover_response, saturates, DarkReference, MergeParams, RawFrame, SensorResponse,
+    merge_into, recover_response, saturates, DarkReference, MergeParams, RawFrame, SensorResponse,
 };
 use serde::{Deserialize, Serialize};
 
@@ -147,7 +147,10 @@ impl CameraPipeline {
         );
         let dark_noise_dn = dark.noise_dn;
         self.dark = Some(dark);
-        let flood = self.merge(&self.flood_raw)?;
+        let flood_raw = std::mem::take(&mut self.flood_raw);
+        let flood = self.merge(&flood_raw);
+        self.flood_raw = flood_raw;
+        let flood = flood?;
         let mut tracker = self
             .settings
             .scheme
@@ -169,8 +172,10 @@ impl CameraPipeline {
         })
     }
 
-    /// Merges one bracket into an HDR image (after calibration).
-    pub fn merge(&self, frames: &[RawFrame]) -> Result<Vec<Rgb>, String> {
+    /// Merges one bracket into an HDR image (after calibration), into a
+    /// buffer the tracker has done with where it has one (fresh memory
+    /// costs a page fault per 4 KiB).
+    pub fn merge(&mut self, frames: &[RawFrame]) -> Result<Vec<Rgb>, String> {
         let dark = self.dark.as_ref().ok_or("merge before calibration")?;
         if let Some(f) = frames
             .iter()
@@ -184,7 +189,12 @@ impl CameraPipeline {
                 dark.exposures_us
             ));
         }
-        Ok(merge(frames, dark, &self.response, &self.params))
+        let mut out = match self.tracker.as_mut().and_then(|t| t.spare_image()) {
+            Some(buffer) if buffer.len() == self.pixels => buffer,
+            _ => vec![[0.0; 3]; self.pixels],
+        };
+        merge_into(frames, dark, &self.response, &self.params, &mut out);
+        Ok(out)
     }
 
     /// Whether a level frame taken at `frames` must be taken again with every

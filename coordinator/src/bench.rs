@@ -101,10 +101,14 @@ struct PlannerRow {
 #[derive(Serialize)]
 struct AgentRow {
     camera: String,
+    /// The slower kind of frame's merge and observation: every pixel lit
+    /// (the image kept, so merged into fresh memory) or 7 of 16 (merged into
+    /// a recycled buffer, values gathered).
     merge_ms: f64,
-    /// The slower of the two trackers' observations.
     track_ms: f64,
+    merge_fresh_ms: f64,
     track_every_pixel_ms: f64,
+    merge_recycled_ms: f64,
     track_some_pixels_ms: f64,
     /// The end of a level (7 of 16 pixels lit, 64 candidates each).
     level_end_ms: Option<f64>,
@@ -395,17 +399,29 @@ fn planner() -> PlannerRow {
 /// level, where the tracker reads back what its frames measured.
 fn agent(w: u32, h: u32) -> AgentRow {
     let mut input = benchdata::agent_input(w, h);
-    let (mut m, mut every, mut some, mut mem) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let (mut fresh, mut recycled, mut every, mut some, mut mem) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for i in 0..5 {
+        // Into fresh memory: a frame's merge where the tracker keeps every
+        // image (frames lighting most pixels).
         let t = Instant::now();
         let img = input.merge();
-        m.push(t.elapsed().as_secs_f64() * 1e3);
-        let copy = img.clone();
+        fresh.push(t.elapsed().as_secs_f64() * 1e3);
         let t = Instant::now();
         input.every_pixel.observe(i, img);
         every.push(t.elapsed().as_secs_f64() * 1e3);
+        // Into a buffer the tracker handed back (it gathers from each image
+        // and returns it), as the agent's pipeline merges.
+        let mut buffer = input
+            .some_pixels
+            .tracker
+            .spare_image()
+            .unwrap_or_else(|| vec![[0.0; 3]; (w * h) as usize]);
         let t = Instant::now();
-        input.some_pixels.observe(i, copy);
+        input.merge_into(&mut buffer);
+        recycled.push(t.elapsed().as_secs_f64() * 1e3);
+        let t = Instant::now();
+        input.some_pixels.observe(i, buffer);
         some.push(t.elapsed().as_secs_f64() * 1e3);
         // The reference: one pass over the bracket's bytes (all cores).
         let t = Instant::now();
@@ -413,9 +429,14 @@ fn agent(w: u32, h: u32) -> AgentRow {
         std::hint::black_box(s);
         mem.push(t.elapsed().as_secs_f64() * 1e3);
     }
-    let (merge_ms, memory_pass_ms) = (median(m), median(mem));
+    let (fresh_ms, recycled_ms, memory_pass_ms) = (median(fresh), median(recycled), median(mem));
     let (every_ms, some_ms) = (median(every), median(some));
-    let track_ms = every_ms.max(some_ms);
+    // The slower of the two kinds of frame.
+    let (merge_ms, track_ms) = if fresh_ms + every_ms >= recycled_ms + some_ms {
+        (fresh_ms, every_ms)
+    } else {
+        (recycled_ms, some_ms)
+    };
     let level_end = (w * h <= 640 * 480).then(|| {
         let img = input.merge();
         let at = &mut input.some_pixels;
@@ -431,7 +452,7 @@ fn agent(w: u32, h: u32) -> AgentRow {
     });
     let total = merge_ms + track_ms;
     eprintln!(
-        "  agent {w}x{h}: merge {merge_ms:.1} ms + track {every_ms:.2} ms (every pixel lit) / {some_ms:.2} ms (7 of 16), memory pass {memory_pass_ms:.1} ms"
+        "  agent {w}x{h}: every pixel lit: merge {fresh_ms:.2} ms (fresh memory) + track {every_ms:.2} ms; 7 of 16 lit: merge {recycled_ms:.2} ms (recycled buffer) + track {some_ms:.2} ms; memory pass {memory_pass_ms:.2} ms"
     );
     if let Some((ms, frames)) = level_end {
         eprintln!("  agent {w}x{h}: end of a {frames}-frame level {ms:.0} ms (7 of 16 pixels)");
@@ -440,7 +461,9 @@ fn agent(w: u32, h: u32) -> AgentRow {
         camera: format!("{w}x{h}"),
         merge_ms,
         track_ms,
+        merge_fresh_ms: fresh_ms,
         track_every_pixel_ms: every_ms,
+        merge_recycled_ms: recycled_ms,
         track_some_pixels_ms: some_ms,
         level_end_ms: level_end.map(|x| x.0),
         level_frames: level_end.map(|x| x.1),

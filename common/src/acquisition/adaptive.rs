@@ -195,6 +195,10 @@ pub struct AdaptiveTracker {
     /// cache line per lit pixel, frame after frame. `decide` reads them back.
     #[serde(skip)]
     values: Vec<FrameValues>,
+    /// Buffers done with: images observed, values read back. Merges and
+    /// gathers take them instead of fresh memory.
+    #[serde(skip)]
+    spare: Vec<Vec<Rgb>>,
     frames: Vec<Pattern>,
     last: bool,
     /// Coarse entries stored per pixel (level, block, value), for leak correction.
@@ -227,6 +231,7 @@ impl AdaptiveTracker {
             slot_of: Vec::new(),
             leaks: Vec::new(),
             values: Vec::new(),
+            spare: Vec::new(),
             frames: Vec::new(),
             last: false,
             stored_offsets: vec![0; pixels + 1],
@@ -601,6 +606,8 @@ impl PixelTracker for AdaptiveTracker {
         self.level = level;
         self.last = plan.last;
         self.frames = plan.frames.clone();
+        // What a level of these frames can use (the rest is memory held).
+        self.spare.truncate(plan.frames.len() + 1);
         let ids = plan.grid.id_count(self.projector) as usize;
         self.frame_of_block.clear();
         self.frame_of_block.resize(ids, u16::MAX);
@@ -636,11 +643,20 @@ impl PixelTracker for AdaptiveTracker {
             }
             FrameValues::Image(image)
         } else {
-            let mut values: Vec<Rgb> = lit
-                .par_iter()
-                .with_min_len(CHUNK)
-                .map(|&k| image[k as usize])
-                .collect();
+            // A spare buffer of about the size (at most twice: a level of
+            // many sparse frames keeps all of them), else fresh memory.
+            let fits = |b: &Vec<Rgb>| (lit.len()..=2 * lit.len()).contains(&b.capacity());
+            let mut values = match self.spare.iter().rposition(fits) {
+                Some(i) => self.spare.swap_remove(i),
+                None => Vec::with_capacity(lit.len()),
+            };
+            values.clear();
+            values.par_extend(
+                lit.par_iter()
+                    .with_min_len(CHUNK)
+                    .map(|&k| image[k as usize]),
+            );
+            self.spare.push(image);
             for &(pos, leak) in leaks {
                 let m = &mut values[pos as usize];
                 for ch in 0..3 {
@@ -649,6 +665,11 @@ impl PixelTracker for AdaptiveTracker {
             }
             FrameValues::Lit(values)
         };
+    }
+
+    fn spare_image(&mut self) -> Option<Vec<Rgb>> {
+        let i = self.spare.iter().rposition(|b| b.len() == self.pixels)?;
+        Some(self.spare.swap_remove(i))
     }
 
     fn end_level(&mut self) -> LevelOutput {
@@ -667,6 +688,11 @@ impl PixelTracker for AdaptiveTracker {
             }
         });
         self.frame_of_block = frame_of_block;
+        for v in values {
+            if let FrameValues::Image(b) | FrameValues::Lit(b) = v {
+                self.spare.push(b);
+            }
+        }
         // Until the next level begins, no frame lights a candidate.
         self.lit_offsets.clear();
         self.lit_pixels.clear();

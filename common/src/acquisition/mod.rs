@@ -116,6 +116,11 @@ pub trait PixelTracker: Send {
     /// tracker may keep the image rather than copy what it needs).
     fn observe(&mut self, frame: usize, image: Vec<Rgb>);
     fn end_level(&mut self) -> LevelOutput;
+    /// A buffer of one image (one value per pixel) that the tracker no
+    /// longer needs, for the next merge to write into.
+    fn spare_image(&mut self) -> Option<Vec<Rgb>> {
+        None
+    }
     /// The tracker's whole state (between levels), to resume a capture: an
     /// opaque postcard blob that [`PixelTracker::load_state`] of the same
     /// scheme and software version reads back.
