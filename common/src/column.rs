@@ -378,35 +378,10 @@ fn value_section(entries: &[TransportEntry], opts: &EncodeOptions) -> (Vec<u8>, 
                 i32::MIN
             };
             let rounding = Rounding::new(step, opts.mantissa_bits.min(10));
-            // Low bytes, then high bytes; a run of entries at a time, in cache.
+            // Low bytes, then high bytes.
             let mut out = vec![0u8; 6 * n];
             let (low, high) = out.split_at_mut(3 * n);
-            const RUN: usize = 512;
-            let mut scaled = [0.0f32; 3 * RUN];
-            let mut bits = [0u16; 3 * RUN];
-            for ((run, low), high) in entries
-                .chunks(RUN)
-                .zip(low.chunks_mut(3 * RUN))
-                .zip(high.chunks_mut(3 * RUN))
-            {
-                let m = 3 * run.len();
-                for (s, e) in scaled.chunks_exact_mut(3).zip(run) {
-                    s[0] = e.rgb[0] * factor;
-                    s[1] = e.rgb[1] * factor;
-                    s[2] = e.rgb[2] * factor;
-                }
-                if let Some(r) = &rounding {
-                    r.apply(&mut scaled[..m]);
-                }
-                // Eight at a time with F16C where the CPU has it.
-                bits[..m]
-                    .reinterpret_cast_mut::<f16>()
-                    .convert_from_f32_slice(&scaled[..m]);
-                for ((&b, l), h) in bits[..m].iter().zip(low).zip(high) {
-                    *l = b as u8;
-                    *h = (b >> 8) as u8;
-                }
-            }
+            f16_planes(entries, factor, rounding.as_ref(), low, high);
             (out, e)
         }
         ValueFormat::F32 => {
@@ -420,6 +395,71 @@ fn value_section(entries: &[TransportEntry], opts: &EncodeOptions) -> (Vec<u8>, 
                 out.extend(bits.iter().map(|b| (b >> (8 * plane)) as u8));
             }
             (out, 0)
+        }
+    }
+}
+
+/// The values of `entries` times `factor`, rounded, as f16 split into
+/// their low and high bytes; compiled for AVX2 as well, used where the CPU
+/// has it (the scaling and rounding take 8 values at a time).
+fn f16_planes(
+    entries: &[TransportEntry],
+    factor: f32,
+    rounding: Option<&Rounding>,
+    low: &mut [u8],
+    high: &mut [u8],
+) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        #[target_feature(enable = "avx2")]
+        unsafe fn avx2(
+            entries: &[TransportEntry],
+            factor: f32,
+            rounding: Option<&Rounding>,
+            low: &mut [u8],
+            high: &mut [u8],
+        ) {
+            f16_planes_any(entries, factor, rounding, low, high)
+        }
+        // SAFETY: the CPU has AVX2, checked just above.
+        return unsafe { avx2(entries, factor, rounding, low, high) };
+    }
+    f16_planes_any(entries, factor, rounding, low, high)
+}
+
+#[inline(always)]
+fn f16_planes_any(
+    entries: &[TransportEntry],
+    factor: f32,
+    rounding: Option<&Rounding>,
+    low: &mut [u8],
+    high: &mut [u8],
+) {
+    // A run of entries at a time, in cache.
+    const RUN: usize = 512;
+    let mut scaled = [0.0f32; 3 * RUN];
+    let mut bits = [0u16; 3 * RUN];
+    for ((run, low), high) in entries
+        .chunks(RUN)
+        .zip(low.chunks_mut(3 * RUN))
+        .zip(high.chunks_mut(3 * RUN))
+    {
+        let m = 3 * run.len();
+        for (s, e) in scaled.chunks_exact_mut(3).zip(run) {
+            s[0] = e.rgb[0] * factor;
+            s[1] = e.rgb[1] * factor;
+            s[2] = e.rgb[2] * factor;
+        }
+        if let Some(r) = rounding {
+            r.apply(&mut scaled[..m]);
+        }
+        // Eight at a time with F16C where the CPU has it.
+        bits[..m]
+            .reinterpret_cast_mut::<f16>()
+            .convert_from_f32_slice(&scaled[..m]);
+        for ((&b, l), h) in bits[..m].iter().zip(low).zip(high) {
+            *l = b as u8;
+            *h = (b >> 8) as u8;
         }
     }
 }
@@ -468,6 +508,7 @@ impl Rounding {
         })
     }
 
+    #[inline(always)]
     fn apply(&self, values: &mut [f32]) {
         for v in values {
             let exp_bits = (v.to_bits() & 0x7f80_0000) as i32;
