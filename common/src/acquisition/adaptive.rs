@@ -656,7 +656,10 @@ impl PixelTracker for AdaptiveTracker {
                     .with_min_len(CHUNK)
                     .map(|&k| image[k as usize]),
             );
-            self.spare.push(image);
+            // Kept for the next merge, unless nothing takes them back.
+            if self.spare.len() <= self.frames.len() {
+                self.spare.push(image);
+            }
             for &(pos, leak) in leaks {
                 let m = &mut values[pos as usize];
                 for ch in 0..3 {
