@@ -556,8 +556,12 @@ pub fn decode(bytes: &[u8], limits: &DecodeLimits) -> Result<Vec<TransportEntry>
     let (mut content_size, mut max_content, mut pos) = (Some(0u64), 0u64, 0usize);
     loop {
         let info = walk_frame(&frames[pos..], HEADER_LEN + pos)?;
-        content_size = content_size.zip(info.content_size).map(|(a, b)| a + b);
-        max_content += info.max_content;
+        // Frame headers declare up to 2^64 - 1 bytes each: the sums saturate
+        // (a saturated sum is a mismatch with any u32 length below).
+        content_size = content_size
+            .zip(info.content_size)
+            .map(|(a, b)| a.saturating_add(b));
+        max_content = max_content.saturating_add(info.max_content);
         pos += info.len;
         let rest = &frames[pos..];
         if rest.is_empty() {
@@ -1710,6 +1714,30 @@ mod tests {
     /// The payload may be split into frames anywhere: one frame, the
     /// encoder's three, or many cut at odd places all decode to the same
     /// entries; a frame too many or too few is a length mismatch.
+    /// Found by `.ci/fuzz column`: frames whose headers declare content
+    /// sizes that add up past 2^64 (the sum overflowed: a panic where
+    /// overflow is checked, as in the fuzz build, which replays this input
+    /// from its corpus; a wrapped sum in release builds). The sums saturate;
+    /// this blob then ends in bytes that are not a frame.
+    #[test]
+    fn frame_sizes_adding_past_u64_are_an_error() {
+        let input = include_bytes!("../tests/fuzz-regressions/column-frame-sizes-overflow.bin");
+        // The fuzz input starts with 5 bytes of limits (`fuzz/src/lib.rs`).
+        let blob = &input[5..];
+        let limits = DecodeLimits {
+            blocks: u32::MAX,
+            pixels: u32::MAX,
+            max_entries: usize::MAX,
+        };
+        match decode(blob, &limits) {
+            Err(CodecError::TrailingBytes {
+                extra: 82,
+                frame_end: 132,
+            }) => {}
+            other => panic!("{other:?}"),
+        }
+    }
+
     #[test]
     fn any_split_of_the_payload_into_frames_decodes_the_same() {
         let (entries, blob) = small_blob(&F16);
