@@ -7,7 +7,7 @@ use crate::demo;
 use anyhow::{Context, Result};
 use common::acquisition::{Scheme, TransportEntry};
 use common::benchdata;
-use common::capture::{capture_in_process, evaluate, CaptureSettings};
+use common::capture::{capture_in_process, evaluate, CaptureEvent, CaptureSettings};
 use common::colouring::Colouring;
 use common::column::{self, DecodeLimits, EncodeOptions};
 use common::config::RigConfig;
@@ -53,6 +53,10 @@ pub struct BenchArgs {
     /// Agent counts of the orchestration figure.
     #[arg(long, value_delimiter = ',', default_value = "1,4,8,16")]
     pub agents: Vec<usize>,
+    /// `timing.pipeline_depth` of the orchestration captures (default: the
+    /// configuration's default).
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..))]
+    pub pipeline_depth: Option<u32>,
     /// Only these sections: frames, planner, agent, codec, orchestration, relight.
     #[arg(long, value_delimiter = ',')]
     pub only: Vec<String>,
@@ -319,7 +323,26 @@ fn frames(a: &BenchArgs, b: &mut Bench) {
                                 SimCamera::for_rig(scene.clone(), i, i, cfg.sensor.clone(), seed)
                             })
                             .collect();
-                        let c = capture_in_process(&mut cams, &settings, &mut |_| {});
+                        // A long capture (the paper's row at the size runs
+                        // for tens of minutes) reports each level as it ends, so a
+                        // run cut short still shows how far it got.
+                        let started = Instant::now();
+                        let mut patterns = 0;
+                        let c = capture_in_process(&mut cams, &settings, &mut |e| {
+                            if let CaptureEvent::LevelDone { stats, .. } = e {
+                                patterns += stats.frames;
+                                if started.elapsed().as_secs() >= 30 {
+                                    eprintln!(
+                                        "    {} x{cameras} {name} seed {seed}: level {} ({:?}) done, {} patterns so far, {:.0} s",
+                                        kind.name(),
+                                        stats.index,
+                                        stats.grid,
+                                        patterns,
+                                        started.elapsed().as_secs_f64()
+                                    );
+                                }
+                            }
+                        });
                         let e = evaluate(&scene, &c.transport, Reconstruction::Bicubic, 2, 1);
                         (c.stats, e.dual_rel_rmse)
                     })
@@ -544,6 +567,9 @@ fn orchestration(a: &BenchArgs, n: usize) -> Result<OrchestrationRow> {
     cfg.set_cameras(n, 16, 12);
     cfg.capture.bracket.exposures_us = vec![2500, 10000];
     cfg.timing.simulate_exposure_time = true;
+    if let Some(d) = a.pipeline_depth {
+        cfg.timing.pipeline_depth = d;
+    }
     let out = a.out.join(format!("orchestration-{n}"));
     std::fs::create_dir_all(&out)?;
     let net = demo::capture_networked_figures(&cfg, &out)?;
