@@ -28,17 +28,47 @@ pub struct Calibration {
 }
 
 /// What a pipeline keeps between levels: enough to resume a capture.
+///
+/// The calibration's part (the response, the dark reference: an f32 per
+/// pixel, channel and exposure, 22 MB for a 640x480 camera at six exposures;
+/// the merge parameters) does not change after calibration, so only the
+/// calibration's checkpoint carries it. A level's checkpoint carries the
+/// tracker and the calibration's fingerprint, and is restored together with
+/// the calibration's ([`CameraPipeline::restore`]).
 #[derive(Serialize, Deserialize)]
 struct Checkpoint {
     version: u32,
     pixels: u64,
-    response: SensorResponse,
-    dark: DarkReference,
-    params: MergeParams,
+    /// [`fingerprint`] of the calibration this state continues.
+    calibration_id: u64,
+    /// In the calibration's checkpoint only.
+    calibration: Option<Calibrated>,
     tracker: Vec<u8>,
 }
 
-const CHECKPOINT_VERSION: u32 = 2;
+/// What calibration fixes for the rest of a capture.
+#[derive(Clone, Serialize, Deserialize)]
+struct Calibrated {
+    response: SensorResponse,
+    dark: DarkReference,
+    params: MergeParams,
+}
+
+const CHECKPOINT_VERSION: u32 = 3;
+
+/// A 64-bit fingerprint of a calibration's encoding, to tell one camera's or
+/// capture's from another's (not cryptographic): FNV-1a over 8-byte words.
+fn fingerprint(bytes: &[u8]) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325 ^ bytes.len() as u64;
+    let mut words = bytes.chunks_exact(8);
+    for w in &mut words {
+        h = (h ^ u64::from_le_bytes(w.try_into().expect("8 bytes"))).wrapping_mul(0x100_0000_01b3);
+    }
+    for &b in words.remainder() {
+        h = (h ^ b as u64).wrapping_mul(0x100_0000_01b3);
+    }
+    h
+}
 
 /// One camera's frame pipeline.
 pub struct CameraPipeline {
@@ -51,6 +81,8 @@ pub struct CameraPipeline {
     dark: Option<DarkReference>,
     params: MergeParams,
     tracker: Option<Box<dyn PixelTracker>>,
+    /// [`fingerprint`] of the calibration (0 before it).
+    calibration_id: u64,
 }
 
 impl CameraPipeline {
@@ -74,6 +106,7 @@ impl CameraPipeline {
                 headroom_dn: settings.headroom_dn,
             },
             tracker: None,
+            calibration_id: 0,
         }
     }
 
@@ -164,6 +197,9 @@ impl CameraPipeline {
         self.tracker = Some(tracker);
         self.flood_raw.clear();
         self.darks.clear();
+        let calibrated = self.calibrated().expect("just calibrated");
+        self.calibration_id =
+            fingerprint(&postcard::to_allocvec(&calibrated).expect("calibration serialises"));
         Ok(Calibration {
             dark_noise_dn,
             noise_floor,
@@ -250,43 +286,226 @@ impl CameraPipeline {
         Ok(self.tracker()?.end_level())
     }
 
+    fn calibrated(&self) -> Option<Calibrated> {
+        Some(Calibrated {
+            response: self.response.clone(),
+            dark: self.dark.clone()?,
+            params: self.params,
+        })
+    }
+
     /// The pipeline's state after calibration or a level (opaque bytes).
-    pub fn checkpoint(&self) -> Result<Vec<u8>, String> {
-        let (Some(dark), Some(tracker)) = (&self.dark, &self.tracker) else {
+    /// `with_calibration`: the calibration's checkpoint, which carries what
+    /// calibration fixed (the dark reference above all); the levels' do not,
+    /// and are restored with it.
+    pub fn checkpoint(&self, with_calibration: bool) -> Result<Vec<u8>, String> {
+        let (Some(_), Some(tracker)) = (&self.dark, &self.tracker) else {
             return Err("checkpoint before calibration".into());
         };
         let c = Checkpoint {
             version: CHECKPOINT_VERSION,
             pixels: self.pixels as u64,
-            response: self.response.clone(),
-            dark: dark.clone(),
-            params: self.params,
+            calibration_id: self.calibration_id,
+            calibration: if with_calibration {
+                self.calibrated()
+            } else {
+                None
+            },
             tracker: tracker.save_state(),
         };
         Ok(postcard::to_allocvec(&c).expect("checkpoint serialises"))
     }
 
-    /// Restores a [`Self::checkpoint`] of a pipeline of the same camera and settings.
-    pub fn restore(&mut self, bytes: &[u8]) -> Result<(), String> {
-        let c: Checkpoint =
-            postcard::from_bytes(bytes).map_err(|e| format!("pipeline checkpoint: {e}"))?;
-        if c.version != CHECKPOINT_VERSION || c.pixels != self.pixels as u64 {
-            return Err(format!(
-                "pipeline checkpoint version {} of {} pixels, this camera has {} (version {CHECKPOINT_VERSION})",
-                c.version, c.pixels, self.pixels
-            ));
-        }
+    /// Restores a [`Self::checkpoint`] of a pipeline of the same camera and
+    /// settings: `state`, a level's (or the calibration's), and `calibration`,
+    /// the calibration's checkpoint of the same capture when `state` does not
+    /// carry the calibration itself.
+    pub fn restore(&mut self, state: &[u8], calibration: Option<&[u8]>) -> Result<(), String> {
+        let parse = |bytes: &[u8], what: &str| -> Result<Checkpoint, String> {
+            let c: Checkpoint = postcard::from_bytes(bytes)
+                .map_err(|e| format!("pipeline checkpoint ({what}): {e}"))?;
+            if c.version != CHECKPOINT_VERSION || c.pixels != self.pixels as u64 {
+                return Err(format!(
+                    "pipeline checkpoint ({what}) version {} of {} pixels, this camera has {} (version {CHECKPOINT_VERSION})",
+                    c.version, c.pixels, self.pixels
+                ));
+            }
+            Ok(c)
+        };
+        let c = parse(state, "level")?;
+        let calibrated = match (c.calibration, calibration) {
+            (Some(cal), _) => cal,
+            (None, None) => {
+                return Err(
+                    "pipeline checkpoint of a level without the calibration's checkpoint".into(),
+                )
+            }
+            (None, Some(bytes)) => {
+                let cal = parse(bytes, "calibration")?;
+                if cal.calibration_id != c.calibration_id {
+                    return Err(format!(
+                        "pipeline checkpoint of a level continues calibration {:016x}, the calibration's checkpoint is {:016x}",
+                        c.calibration_id, cal.calibration_id
+                    ));
+                }
+                cal.calibration
+                    .ok_or("the calibration's pipeline checkpoint does not carry the calibration")?
+            }
+        };
         let mut tracker = self
             .settings
             .scheme
             .tracker(self.projector, self.pixels, 0.0);
         tracker.load_state(&c.tracker)?;
-        self.response = c.response;
-        self.dark = Some(c.dark);
-        self.params = c.params;
+        self.response = calibrated.response;
+        self.dark = Some(calibrated.dark);
+        self.params = calibrated.params;
         self.tracker = Some(tracker);
+        self.calibration_id = c.calibration_id;
         self.flood_raw.clear();
         self.darks.clear();
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::RigConfig;
+    use crate::pattern::Pattern;
+    use crate::sim::{SimCamera, SimScene};
+    use std::sync::Arc;
+
+    /// A simulated camera and its pipeline, frames numbered as shown.
+    struct Rig {
+        cam: SimCamera,
+        settings: CaptureSettings,
+        projector: ProjectorSize,
+        frame: u64,
+    }
+
+    impl Rig {
+        fn new(seed: u64) -> Rig {
+            let mut cfg = RigConfig::demo();
+            cfg.projector.width = 16;
+            cfg.projector.height = 12;
+            cfg.set_cameras(1, 8, 6);
+            let scene = Arc::new(SimScene::build(cfg.scene_params()).unwrap());
+            Rig {
+                cam: SimCamera::for_rig(scene.clone(), 0, 0, cfg.sensor.clone(), seed),
+                settings: cfg.capture.clone(),
+                projector: scene.projector(),
+                frame: 0,
+            }
+        }
+
+        fn pipeline(&self) -> CameraPipeline {
+            let pixels = (self.cam.width() * self.cam.height()) as usize;
+            CameraPipeline::new(
+                &self.settings,
+                self.projector,
+                pixels,
+                self.cam.sensor.response(),
+            )
+        }
+
+        fn shoot(&mut self, pattern: &Pattern, exposures: &[u32]) -> Vec<RawFrame> {
+            let mut raster = vec![0u8; self.projector.pixels()];
+            pattern.rasterize(self.projector, &mut raster);
+            let radiance = self.cam.render_emitted(&self.cam.scene.emitted(&raster));
+            self.frame += 1;
+            self.cam
+                .expose_bracket(&radiance, exposures, self.settings.bracket.gain, self.frame)
+        }
+
+        /// A calibrated pipeline and its calibration's summary.
+        fn calibrated(&mut self) -> (CameraPipeline, LevelOutput) {
+            let mut pl = self.pipeline();
+            let mut exposures = self.settings.bracket.exposures_us.clone();
+            while pl.add_flood(self.shoot(&Pattern::Flood, &exposures)) {
+                exposures = vec![(pl.flood_exposures()[0] / 4).max(1)];
+            }
+            let dark = pl.flood_exposures();
+            for _ in 0..self.settings.dark_repeats.max(2) {
+                pl.add_dark(self.shoot(&Pattern::Dark, &dark));
+            }
+            let cal = pl.calibrate().unwrap();
+            (pl, cal.output)
+        }
+
+        /// Shows `plan` to every pipeline, each frame the same exposures.
+        fn level(&mut self, plan: &LevelPlan, pls: &mut [&mut CameraPipeline]) -> Vec<LevelOutput> {
+            let ladder = self.settings.bracket.exposures_us.clone();
+            for pl in pls.iter_mut() {
+                pl.begin_level(plan).unwrap();
+            }
+            for (f, pattern) in plan.frames.iter().enumerate() {
+                let shot = self.shoot(pattern, &ladder);
+                for pl in pls.iter_mut() {
+                    let image = pl.merge(&shot).unwrap();
+                    pl.observe(f, image).unwrap();
+                }
+            }
+            pls.iter_mut().map(|pl| pl.end_level().unwrap()).collect()
+        }
+    }
+
+    #[test]
+    fn a_levels_checkpoint_leaves_the_dark_reference_to_the_calibrations() {
+        let mut rig = Rig::new(1);
+        let (mut a, cal) = rig.calibrated();
+        let calibration = a.checkpoint(true).unwrap();
+        let mut planner = rig.settings.scheme.planner(rig.projector);
+        let plan = planner.next_level(&[cal.summary]).unwrap();
+        let out = rig.level(&plan, &mut [&mut a]).pop().unwrap();
+        let state = a.checkpoint(false).unwrap();
+
+        // What a level's checkpoint leaves out is at least the dark reference:
+        // an f32 per pixel, channel and calibrated exposure.
+        let exposures = a.dark.as_ref().unwrap().exposures_us.len();
+        assert!(exposures >= rig.settings.bracket.exposures_us.len());
+        let dark_bytes = a.pixels() * 3 * 4 * exposures;
+        let with = a.checkpoint(true).unwrap();
+        assert!(
+            with.len() >= state.len() + dark_bytes,
+            "{} bytes with the calibration, {} without, dark reference {dark_bytes}",
+            with.len(),
+            state.len()
+        );
+
+        // Without the calibration's checkpoint a level's cannot be restored.
+        let mut b = rig.pipeline();
+        let e = b.restore(&state, None).unwrap_err();
+        assert!(e.contains("without the calibration"), "{e}");
+        // With another capture's calibration (other noise, other dark
+        // reference) it is refused, naming both fingerprints.
+        let (other, _) = Rig::new(2).calibrated();
+        let e = b
+            .restore(&state, Some(&other.checkpoint(true).unwrap()))
+            .unwrap_err();
+        assert!(e.contains("continues calibration"), "{e}");
+        // A level's checkpoint is not a calibration.
+        let e = b.restore(&state, Some(&state)).unwrap_err();
+        assert!(e.contains("does not carry the calibration"), "{e}");
+
+        // Restored with its own, it goes on exactly as the original does.
+        b.restore(&state, Some(&calibration)).unwrap();
+        assert_eq!(b.checkpoint(false).unwrap(), state);
+        assert_eq!(b.checkpoint(true).unwrap(), with);
+        let Some(next) = planner.next_level(&[out.summary]) else {
+            panic!("a 16x12 projector has more than one level");
+        };
+        let outs = rig.level(&next, &mut [&mut a, &mut b]);
+        assert_eq!(outs[0], outs[1]);
+        assert!(outs[0]
+            .entries
+            .as_ref()
+            .is_some_and(|e| !e.entries.is_empty()));
+        assert_eq!(a.checkpoint(false).unwrap(), b.checkpoint(false).unwrap());
+
+        // The calibration's checkpoint alone restores too.
+        let mut c = rig.pipeline();
+        c.restore(&calibration, None).unwrap();
+        assert_eq!(c.checkpoint(true).unwrap(), calibration);
     }
 }

@@ -18,7 +18,7 @@ use crate::pattern::Pattern;
 use serde::{de::DeserializeOwned, Deserialize, Serialize};
 
 /// Bumped on every incompatible change; checked at join.
-pub const PROTOCOL_VERSION: u32 = 4;
+pub const PROTOCOL_VERSION: u32 = 5;
 
 /// Largest control-stream message (a level plan of a 4K projector at pixel level
 /// fits with room to spare).
@@ -177,11 +177,14 @@ pub enum CoordinatorMessage {
         reason: String,
     },
     /// Resuming a capture: camera `camera`'s pipeline state after `level`
-    /// ([`CALIBRATION_LEVEL`] for the calibration), as the agent sent it.
+    /// ([`CALIBRATION_LEVEL`] for the calibration), as the agent sent it, and
+    /// the calibration's (which alone carries the dark reference; empty when
+    /// `level` is the calibration).
     Restore {
         camera: u32,
         level: u32,
         state: Vec<u8>,
+        calibration: Vec<u8>,
     },
 }
 

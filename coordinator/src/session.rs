@@ -1809,14 +1809,26 @@ impl Session {
             return Ok(());
         };
         for &c in &a.cameras {
-            let (_, state) = self
-                .store
-                .read_checkpoint(self.first_camera + c as usize, last.level)?;
-            debug!(agent = %a.name, camera = c, bytes = state.len(), "restoring");
+            let camera = self.first_camera + c as usize;
+            let (_, state) = self.store.read_checkpoint(camera, last.level)?;
+            // A level's state is restored with the calibration's, which alone
+            // carries the dark reference.
+            let calibration = match last.level {
+                Some(_) => self.store.read_checkpoint(camera, None)?.1,
+                None => Vec::new(),
+            };
+            debug!(
+                agent = %a.name,
+                camera = c,
+                bytes = state.len(),
+                calibration_bytes = calibration.len(),
+                "restoring"
+            );
             let _ = a.tx.send(CoordinatorMessage::Restore {
                 camera: c,
                 level: last.level.unwrap_or(CALIBRATION_LEVEL),
                 state,
+                calibration,
             });
         }
         Ok(())

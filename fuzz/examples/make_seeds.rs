@@ -279,6 +279,7 @@ fn wire_seeds(hier: &Run, fixed: &Run) -> Vec<(String, Vec<u8>)> {
             camera: 0,
             level: 1,
             state: b"opaque pipeline state".to_vec(),
+            calibration: b"opaque calibration state".to_vec(),
         }),
     );
     // Column stream headers.

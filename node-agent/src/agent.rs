@@ -563,14 +563,19 @@ async fn run_capture(
                 camera,
                 level,
                 state,
+                calibration,
             } => {
                 info!(
                     camera,
                     level,
-                    bytes = state.len(),
+                    bytes = state.len() + calibration.len(),
                     "resuming from the stored state"
                 );
-                let _ = stage_tx.send(Stage::Pass(Work::Restore { camera, state }));
+                let _ = stage_tx.send(Stage::Pass(Work::Restore {
+                    camera,
+                    state,
+                    calibration,
+                }));
             }
             CoordinatorMessage::Ack { level, camera } => {
                 debug!(level, camera, "columns durable at the coordinator");

@@ -32,10 +32,12 @@ pub enum Work {
         pixels: Vec<Pixels>,
     },
     EndLevel(u32),
-    /// A resumed capture: camera `camera` continues from this state.
+    /// A resumed capture: camera `camera` continues from this state (and
+    /// the calibration's, empty when `state` is the calibration's).
     Restore {
         camera: u32,
         state: Vec<u8>,
+        calibration: Vec<u8>,
     },
 }
 
@@ -172,7 +174,11 @@ impl Processor {
                 // Sent already, when its last frame was used.
                 Work::EndLevel(level) if self.ended == Some(level) => Ok(()),
                 Work::EndLevel(level) => self.end_level(level, &out),
-                Work::Restore { camera, state } => self.restore(camera, &state),
+                Work::Restore {
+                    camera,
+                    state,
+                    calibration,
+                } => self.restore(camera, &state, &calibration),
             };
             if let Err(e) = r {
                 let _ = out.send(Outgoing::Failed(e));
@@ -181,7 +187,7 @@ impl Processor {
         }
     }
 
-    fn restore(&mut self, camera: u32, state: &[u8]) -> Result<(), String> {
+    fn restore(&mut self, camera: u32, state: &[u8], calibration: &[u8]) -> Result<(), String> {
         let c = self
             .cameras
             .iter_mut()
@@ -190,7 +196,7 @@ impl Processor {
                 format!("restore of camera {camera}, which this agent does not drive")
             })?;
         c.pipeline
-            .restore(state)
+            .restore(state, (!calibration.is_empty()).then_some(calibration))
             .map_err(|e| format!("camera {camera}: {e}"))?;
         self.plan = None;
         self.ended = None;
@@ -454,7 +460,7 @@ impl Processor {
                 .find(|c| c.rig_index == camera)
                 .expect("own camera")
                 .pipeline
-                .checkpoint()?;
+                .checkpoint(level == CALIBRATION_LEVEL)?;
             let _ = out.send(Outgoing::Columns(
                 ColumnHeader {
                     session_id: self.session_id,
