@@ -836,6 +836,11 @@ struct InFlight {
     timing: usize,
     /// When the cameras should be done: the window's end less its slack.
     planned_end_ns: u64,
+    /// Agents that missed this showing's window, and how many times each has
+    /// missed the frame: shown the frame again together once every agent has
+    /// reported this showing (a host stall makes many agents miss the same
+    /// window; one retake each would cost a window each).
+    missed: Vec<(String, u32)>,
 }
 
 /// A frame shown in the current level (or calibration): what a rejoining
@@ -1411,6 +1416,7 @@ impl Session {
             waiting: to.iter().cloned().collect(),
             timing: self.frames.len() - 1,
             planned_end_ns: display_start_ns + busy_ns,
+            missed: Vec::new(),
         }
     }
 
@@ -1565,19 +1571,8 @@ impl Session {
                                     n
                                 );
                             }
-                            let attempt = self.next_attempt(d.frame_id);
-                            warn!(%agent, frame = d.frame_id, attempt, "missed its display window: retaking");
-                            let s = flight[pos].schedule.clone();
-                            let retake = self.schedule(
-                                s.kind,
-                                s.pattern.clone(),
-                                &s.exposures_us,
-                                Some((s.frame_id, attempt)),
-                                n,
-                                std::slice::from_ref(&agent),
-                            );
-                            // The retake stands in for this agent's share of the frame.
-                            flight.push_back(retake);
+                            warn!(%agent, frame = d.frame_id, "missed its display window: retaking");
+                            flight[pos].missed.push((agent.clone(), n));
                         } else if matches!(flight[pos].schedule.kind, FrameKind::Level { .. })
                             && d.cameras.iter().any(|c| c.saturated)
                         {
@@ -1623,9 +1618,29 @@ impl Session {
             // owes a report for any of its showings.
             for f in flight.iter_mut() {
                 f.waiting.retain(|a| self.agents.contains_key(a));
+                f.missed.retain(|(a, _)| self.agents.contains_key(a));
             }
             while let Some(pos) = flight.iter().position(|f| f.waiting.is_empty()) {
-                let id = flight.remove(pos).unwrap().schedule.frame_id;
+                let f = flight.remove(pos).unwrap();
+                let id = f.schedule.frame_id;
+                if !f.missed.is_empty() {
+                    // One showing again for every agent that missed this one;
+                    // it stands in for their share of the frame.
+                    let attempt = self.next_attempt(id);
+                    let misses = f.missed.iter().map(|&(_, n)| n).max().unwrap_or(1);
+                    let agents: Vec<String> = f.missed.into_iter().map(|(a, _)| a).collect();
+                    debug!(frame = id, attempt, ?agents, "showing a missed frame again");
+                    let s = f.schedule;
+                    let retake = self.schedule(
+                        s.kind,
+                        s.pattern,
+                        &s.exposures_us,
+                        Some((id, attempt)),
+                        misses,
+                        &agents,
+                    );
+                    flight.push_back(retake);
+                }
                 if let Some(k) = ours(id) {
                     if !done[k] && !flight.iter().any(|f| f.schedule.frame_id == id) {
                         done[k] = true;

@@ -578,6 +578,49 @@ fn an_agent_killed_mid_level_and_restarted_rejoins_and_the_t_is_the_undisturbed_
     e2e::assert_stored_t_is_undisturbed(&rig);
 }
 
+/// Two agents stalled together (SIGSTOP, as a host's stall does) miss the same
+/// windows: each frame they missed is shown again once, for both, not once
+/// per agent. The stored T is the undisturbed one.
+#[test]
+fn agents_that_miss_the_same_window_are_shown_the_frame_again_together() {
+    let rig = Rig::new("stall", real_time_rig(3));
+    let mut coordinator = rig.start_coordinator();
+    let mut agents: Vec<_> = (0..3)
+        .map(|i| rig.start_agent(&format!("agent-{i}")))
+        .collect();
+    let pids: Vec<String> = agents[..2].iter().map(|a| a.id().to_string()).collect();
+    let signal = |sig: &str| {
+        let s = Command::new("kill").arg(sig).args(&pids).status().unwrap();
+        assert!(s.success(), "kill {sig} {pids:?}");
+    };
+    // Twice, in two levels: once is luck, twice a rule.
+    for levels in [2, 4] {
+        wait_for_levels(&rig, &mut coordinator, levels, Duration::from_millis(20));
+        signal("-STOP");
+        std::thread::sleep(Duration::from_millis(80));
+        signal("-CONT");
+    }
+    let s = wait(&mut coordinator, Duration::from_secs(120));
+    assert!(s.is_some_and(|s| s.success()), "{}", rig.log("coordinator"));
+    for a in &mut agents {
+        assert!(wait(a, Duration::from_secs(10)).is_some_and(|s| s.success()));
+    }
+    let showings = e2e::read_timing(&rig.timing());
+    let retakes: Vec<Vec<&str>> = showings
+        .iter()
+        .filter(|s| s.attempt > 0)
+        .map(|s| s.used.iter().map(|e| e.agent.as_str()).collect())
+        .collect();
+    println!("showings again, by the agents that used them: {retakes:?}");
+    assert!(
+        retakes
+            .iter()
+            .any(|a| a.contains(&"agent-0") && a.contains(&"agent-1")),
+        "no frame was shown again for both stalled agents at once: {retakes:?}"
+    );
+    e2e::assert_stored_t_is_undisturbed(&rig);
+}
+
 /// Brackets planned far too short (a margin far below 1): bright level frames
 /// saturate at their shortest exposure; each is shown again for the agents
 /// whose cameras saturated, with every calibrated exposure, and used only by
