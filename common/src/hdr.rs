@@ -260,8 +260,10 @@ impl Kernel {
         k
     }
 
+    /// The widest kernel this CPU runs (asked once).
     fn best() -> Kernel {
-        *Kernel::available().last().expect("the plain kernel")
+        static BEST: std::sync::OnceLock<Kernel> = std::sync::OnceLock::new();
+        *BEST.get_or_init(|| *Kernel::available().last().expect("the plain kernel"))
     }
 }
 

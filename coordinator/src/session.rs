@@ -841,6 +841,8 @@ struct InFlight {
     /// reported this showing (a host stall makes many agents miss the same
     /// window; one retake each would cost a window each).
     missed: Vec<(String, u32)>,
+    /// The latest of the agents' overruns reported so far (microseconds).
+    overrun_us: u64,
 }
 
 /// A frame shown in the current level (or calibration): what a rejoining
@@ -1417,6 +1419,7 @@ impl Session {
             timing: self.frames.len() - 1,
             planned_end_ns: display_start_ns + busy_ns,
             missed: Vec::new(),
+            overrun_us: 0,
         }
     }
 
@@ -1540,7 +1543,7 @@ impl Session {
                             });
                         }
                         // How late this agent's cameras were done (the slack is
-                        // chosen from these).
+                        // chosen from the latest agent's of each showing).
                         let planned = flight[pos].planned_end_ns;
                         let overrun_us = d
                             .cameras
@@ -1548,15 +1551,16 @@ impl Session {
                             .map(|c| c.end_ns.saturating_sub(planned) / 1000)
                             .max()
                             .unwrap_or(0);
-                        let before = self.slack.current_us();
-                        let window_us = flight[pos].schedule.window_ns / 1000;
-                        self.slack
-                            .report(overrun_us, d.missed, self.agents.len(), window_us);
-                        if self.slack.current_us() > before {
-                            info!(
-                                slack_us = self.slack.current_us(),
-                                overrun_us, "display windows widened after a miss"
-                            );
+                        flight[pos].overrun_us = flight[pos].overrun_us.max(overrun_us);
+                        if d.missed {
+                            let before = self.slack.current_us();
+                            self.slack.missed(overrun_us);
+                            if self.slack.current_us() > before {
+                                info!(
+                                    slack_us = self.slack.current_us(),
+                                    overrun_us, "display windows widened after a miss"
+                                );
+                            }
                         }
                         flight[pos].waiting.remove(&agent);
                         if d.missed {
@@ -1623,6 +1627,8 @@ impl Session {
             while let Some(pos) = flight.iter().position(|f| f.waiting.is_empty()) {
                 let f = flight.remove(pos).unwrap();
                 let id = f.schedule.frame_id;
+                self.slack
+                    .showing(f.overrun_us, f.schedule.window_ns / 1000);
                 if !f.missed.is_empty() {
                     // One showing again for every agent that missed this one;
                     // it stands in for their share of the frame.

@@ -1,19 +1,24 @@
 //! The display window's slack: spare time after a frame's bracket for the
-//! cameras' trigger latency. Too little and agents miss windows (every miss
-//! is a retake: the projector shows the frame again, one whole window, for
-//! that agent alone); too much and every frame pays for it. The coordinator
-//! measures each exposure's overrun (how much later than planned it ended)
-//! and picks the slack that minimises the expected time a frame costs: the
-//! slack itself plus the chance that some agent overruns it times a retake.
+//! cameras' trigger latency. Too little and agents miss windows (a showing
+//! that some agent missed is shown again, one whole window, for every agent
+//! that missed it); too much and every frame pays for it. The coordinator
+//! measures each showing's overrun (how much later than planned its latest
+//! camera ended, over every agent) and picks the slack that minimises the
+//! expected time a showing costs: the slack itself plus the chance that the
+//! showing's overrun exceeds it times a retake. Taking the latest agent of
+//! each showing, rather than every agent's report alone, measures what a
+//! host's stall does: it makes many agents late in the same window, which
+//! costs one retake, not one per agent.
 
 use std::collections::VecDeque;
 
-/// Overruns kept (across agents and cameras): about 130 frames of 16 agents.
-const SAMPLES: usize = 2048;
-/// Reports between two choices of the slack.
-const EVERY: u64 = 64;
-/// Reports before the first choice (until then, the configured slack).
-const FIRST: u64 = 16;
+/// Showings' overruns kept: about 130 frames' worth of 16 agents' reports
+/// before, now one sample per showing.
+const SAMPLES: usize = 1024;
+/// Showings between two choices of the slack.
+const EVERY: u64 = 16;
+/// Showings before the first choice (until then, the configured slack).
+const FIRST: u64 = 8;
 /// The most slack a window gets.
 pub const MAX_SLACK_US: u64 = 50_000;
 
@@ -46,42 +51,43 @@ impl Slack {
         self.slack_us
     }
 
-    /// One agent's report of a frame: how late its cameras ended against the
-    /// bracket's planned end (microseconds, the latest camera), whether it
-    /// missed the window, how many agents share each window and how long a
+    /// An agent missed a window, its cameras `overrun_us` late: the slack
+    /// widens at once, before the next choice (misses come in bursts: a host
+    /// that stalls), only as far as that overrun and a quarter (widening by a
+    /// factor per miss ratchets the slack up through a burst, and the next
+    /// choice weighs the burst against the rest anyway).
+    pub fn missed(&mut self, overrun_us: u64) {
+        self.slack_us = self
+            .slack_us
+            .max(overrun_us + overrun_us / 4)
+            .clamp(self.min_us, self.max_us());
+    }
+
+    /// A showing every agent has reported: the latest of its agents' overruns
+    /// against the bracket's planned end (microseconds), and how long a
     /// window (a retake) is.
-    pub fn report(&mut self, overrun_us: u64, missed: bool, agents: usize, window_us: u64) {
+    pub fn showing(&mut self, overrun_us: u64, window_us: u64) {
         if self.overruns_us.len() == SAMPLES {
             self.overruns_us.pop_front();
         }
         self.overruns_us.push_back(overrun_us);
-        if missed {
-            // At once, before the next choice: misses come in bursts (a host
-            // that stalls). Only as far as the overrun that missed: widening
-            // by a factor per miss ratchets the slack up through a burst, and
-            // the next choice weighs the burst against the rest anyway.
-            self.slack_us = self
-                .slack_us
-                .max(overrun_us + overrun_us / 4)
-                .clamp(self.min_us, self.max_us());
-        }
         self.since_choice += 1;
         let due = if self.chosen { EVERY } else { FIRST };
         if self.since_choice >= due {
             self.chosen = true;
             self.since_choice = 0;
-            self.slack_us = self.best(agents, window_us);
+            self.slack_us = self.best(window_us);
         }
     }
 
-    /// The slack `s` that minimises `s + agents * P(overrun > s) * window`,
-    /// P from the kept overruns with one unseen overrun beyond every slack
-    /// (so the largest one seen is not taken for a sure thing).
-    fn best(&self, agents: usize, window_us: u64) -> u64 {
+    /// The slack `s` that minimises `s + P(overrun > s) * window`, P from the
+    /// kept showings with one unseen overrun beyond every slack (so the
+    /// largest one seen is not taken for a sure thing).
+    fn best(&self, window_us: u64) -> u64 {
         let mut v: Vec<u64> = self.overruns_us.iter().copied().collect();
         v.sort_unstable();
         let n = v.len() as f64;
-        let retake = agents as f64 * window_us as f64;
+        let retake = window_us as f64;
         let max = self.max_us();
         let mut best = (f64::INFINITY, max);
         // Candidates: the floor and every overrun seen (k of them are no larger).
@@ -107,67 +113,68 @@ mod tests {
     fn keeps_the_configured_slack_until_it_has_measured_enough() {
         let mut s = Slack::new(2000, 200);
         for _ in 0..FIRST - 1 {
-            s.report(10, false, 1, 12_500);
+            s.showing(10, 12_500);
         }
         assert_eq!(s.current_us(), 2000);
-        s.report(10, false, 1, 12_500);
+        s.showing(10, 12_500);
         assert_eq!(s.current_us(), 200);
     }
 
     #[test]
     fn narrows_to_what_the_overruns_need_and_no_lower_than_the_floor() {
-        // Every overrun 300 us: a slack of 300 misses nothing; below it every
-        // frame would be retaken.
+        // Every showing overruns by 300 us: a slack of 300 misses nothing;
+        // below it every frame would be retaken.
         let mut s = Slack::new(2000, 200);
         for _ in 0..EVERY * 2 {
-            s.report(300, false, 4, 12_500);
+            s.showing(300, 12_500);
         }
         assert_eq!(s.current_us(), 300);
         let mut s = Slack::new(2000, 500);
         for _ in 0..EVERY * 2 {
-            s.report(300, false, 4, 12_500);
+            s.showing(300, 12_500);
         }
         assert_eq!(s.current_us(), 500);
     }
 
     #[test]
-    fn weighs_a_rare_late_trigger_against_what_covering_it_costs() {
-        // 1 in 128 reports overruns by 5 ms, the rest by 100 us. With one
-        // agent a retake (12.5 ms, 1/128 of the time: ~0.1 ms a frame) is
-        // cheaper than 5 ms of slack on every frame; with 100 agents sharing
-        // each window it is not (~9.8 ms a frame).
-        let feed = |agents| {
+    fn weighs_a_late_showing_against_what_covering_it_costs() {
+        // 1 showing in `every` overruns by 5 ms, the rest by 100 us. A retake
+        // (12.5 ms) 1 time in 128 costs ~0.1 ms a frame, cheaper than 5 ms of
+        // slack on every frame; 1 time in 2 (as when each of 100 agents is
+        // late 1 time in 128, independently: the latest of them is late in
+        // 54% of showings) it costs ~6 ms, and 5 ms of slack is cheaper.
+        let feed = |every| {
             let mut s = Slack::new(2000, 50);
             for i in 0..SAMPLES as u64 {
-                let late = if i % 128 == 127 { 5000 } else { 100 };
-                s.report(late, false, agents, 12_500);
+                let late = if i % every == every - 1 { 5000 } else { 100 };
+                s.showing(late, 12_500);
             }
             s.current_us()
         };
-        assert_eq!(feed(1), 100);
-        assert_eq!(feed(100), 5000);
+        assert_eq!(feed(128), 100);
+        assert_eq!(feed(2), 5000);
     }
 
     #[test]
     fn a_miss_widens_the_slack_at_once_and_a_burst_is_then_weighed() {
-        let burst = |agents| {
+        let burst = |late: u64| {
             let mut s = Slack::new(1000, 200);
-            s.report(3000, true, agents, 12_500);
+            s.missed(3000);
             assert_eq!(s.current_us(), 3750, "past the overrun, a quarter to spare");
-            s.report(100, true, agents, 12_500);
+            s.missed(100);
             assert_eq!(s.current_us(), 3750, "a smaller miss does not widen it");
-            s.report(100_000, true, agents, 12_500);
+            s.missed(100_000);
             assert_eq!(s.current_us(), MAX_SLACK_US);
-            // The first choice, after 16 reports: 2 of them overran 200 us.
-            for _ in 0..FIRST - 3 {
-                s.report(100, false, agents, 12_500);
+            // The first choice, after 8 showings, `late` of them 3 ms late:
+            // retaking costs 12.5 ms x (late + 1) / 9 a showing, covering
+            // them 3 ms (and the unseen one still costs 12.5 / 9).
+            for i in 0..FIRST {
+                s.showing(if i < late { 3000 } else { 100 }, 12_500);
             }
             s.current_us()
         };
-        // 2 agents: retaking (2 * 12.5 ms, 3 chances in 17) costs 4.6 ms a
-        // frame, covering 3 ms of overrun 5.9 ms. 16 agents: 35.5 ms against
-        // 26.5 ms, and 50 ms is never worth it.
-        assert_eq!(burst(2), 200);
-        assert_eq!(burst(16), 3000);
+        // 1 late: 0.2 + 2.8 ms against 3 + 1.4; 4 late: 0.2 + 6.9 against 3 + 1.4.
+        assert_eq!(burst(1), 200);
+        assert_eq!(burst(4), 3000);
     }
 }
