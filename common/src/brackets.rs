@@ -88,31 +88,52 @@ impl BracketPlanner {
             return vec![self.ladder.clone(); plan.frames.len()];
         }
         // Per camera, the index into the ladder each frame can start at.
-        let starts: Vec<Vec<usize>> = parents
-            .par_iter()
-            .zip(&self.ceilings)
-            .map(|(s, ceilings)| {
-                let known = s.grid == Some(BlockGrid::Quad { level: level - 1 })
-                    && s.brightest.len() == s.subdivided.len();
-                if !known {
-                    return whole();
-                }
-                let bright = Brightest::new(s, BlockGrid::Quad { level: level - 1 }.id_count(p));
-                plan.frames
-                    .iter()
-                    .map(|f| match f {
-                        Pattern::Blocks { grid, ids } if *grid == plan.grid => {
-                            let bound = ids
-                                .iter()
-                                .map(|&id| bright.of(quad::parent(level, id)))
-                                .fold(0.0f32, f32::max);
-                            self.start_for(ceilings, bound)
-                        }
-                        _ => 0,
-                    })
-                    .collect()
+        let camera_starts = |(s, ceilings): (&LevelSummary, &Vec<f32>)| {
+            let known = s.grid == Some(BlockGrid::Quad { level: level - 1 })
+                && s.brightest.len() == s.subdivided.len();
+            if !known {
+                return whole();
+            }
+            let bright = Brightest::new(s, BlockGrid::Quad { level: level - 1 }.id_count(p));
+            plan.frames
+                .iter()
+                .map(|f| match f {
+                    Pattern::Blocks { grid, ids } if *grid == plan.grid => {
+                        let bound = ids
+                            .iter()
+                            .map(|&id| bright.of(quad::parent(level, id)))
+                            .fold(0.0f32, f32::max);
+                        self.start_for(ceilings, bound)
+                    }
+                    _ => 0,
+                })
+                .collect()
+        };
+        // In parallel only when there is enough to split: a parallel call from
+        // the coordinator's runtime hands its work to rayon's threads and waits
+        // for them (5-12 ms between levels with 16 agents on 2 cores, for work
+        // of 0.2 ms: 120 frames, 16 cameras).
+        let lit: usize = plan
+            .frames
+            .iter()
+            .map(|f| match f {
+                Pattern::Blocks { ids, .. } => ids.len(),
+                _ => 0,
             })
-            .collect();
+            .sum();
+        let starts: Vec<Vec<usize>> = if lit * parents.len() < 1 << 20 {
+            parents
+                .iter()
+                .zip(&self.ceilings)
+                .map(camera_starts)
+                .collect()
+        } else {
+            parents
+                .par_iter()
+                .zip(&self.ceilings)
+                .map(camera_starts)
+                .collect()
+        };
         (0..plan.frames.len())
             .map(|f| {
                 let start = starts.iter().map(|s| s[f]).min().unwrap_or(0);
