@@ -19,6 +19,10 @@ const SAMPLES: usize = 1024;
 const EVERY: u64 = 16;
 /// Showings before the first choice (until then, the configured slack).
 const FIRST: u64 = 8;
+/// Showings after a miss before the slack is chosen again: the widening a
+/// miss makes lasts that long (a stall is usually over by then; kept for the
+/// next 16 showings, one 16 ms stall cost 0.3 s of slack in a 4 s capture).
+const AFTER_MISS: u64 = 2;
 /// The most slack a window gets.
 pub const MAX_SLACK_US: u64 = 50_000;
 
@@ -26,8 +30,8 @@ pub struct Slack {
     slack_us: u64,
     min_us: u64,
     overruns_us: VecDeque<u64>,
-    since_choice: u64,
-    chosen: bool,
+    /// Showings until the next choice.
+    until_choice: u64,
 }
 
 impl Slack {
@@ -38,8 +42,7 @@ impl Slack {
             slack_us: initial_us.clamp(min_us, MAX_SLACK_US.max(min_us)),
             min_us,
             overruns_us: VecDeque::with_capacity(SAMPLES),
-            since_choice: 0,
-            chosen: false,
+            until_choice: FIRST,
         }
     }
 
@@ -52,15 +55,16 @@ impl Slack {
     }
 
     /// An agent missed a window, its cameras `overrun_us` late: the slack
-    /// widens at once, before the next choice (misses come in bursts: a host
-    /// that stalls), only as far as that overrun and a quarter (widening by a
-    /// factor per miss ratchets the slack up through a burst, and the next
-    /// choice weighs the burst against the rest anyway).
+    /// widens at once (misses come in bursts: a host that stalls), only as
+    /// far as that overrun and a quarter (widening by a factor per miss
+    /// ratchets the slack up through a burst), and is chosen again
+    /// [`AFTER_MISS`] showings later, which weighs the burst against the rest.
     pub fn missed(&mut self, overrun_us: u64) {
         self.slack_us = self
             .slack_us
             .max(overrun_us + overrun_us / 4)
             .clamp(self.min_us, self.max_us());
+        self.until_choice = self.until_choice.min(AFTER_MISS);
     }
 
     /// A showing every agent has reported: the latest of its agents' overruns
@@ -71,11 +75,9 @@ impl Slack {
             self.overruns_us.pop_front();
         }
         self.overruns_us.push_back(overrun_us);
-        self.since_choice += 1;
-        let due = if self.chosen { EVERY } else { FIRST };
-        if self.since_choice >= due {
-            self.chosen = true;
-            self.since_choice = 0;
+        self.until_choice -= 1;
+        if self.until_choice == 0 {
+            self.until_choice = EVERY;
             self.slack_us = self.best(window_us);
         }
     }
@@ -156,25 +158,38 @@ mod tests {
     }
 
     #[test]
-    fn a_miss_widens_the_slack_at_once_and_a_burst_is_then_weighed() {
-        let burst = |late: u64| {
+    fn a_miss_widens_the_slack_at_once_for_a_few_showings_then_the_burst_is_weighed() {
+        let burst = |late: usize| {
             let mut s = Slack::new(1000, 200);
+            for _ in 0..FIRST {
+                s.showing(100, 12_500);
+            }
+            assert_eq!(s.current_us(), 200);
             s.missed(3000);
             assert_eq!(s.current_us(), 3750, "past the overrun, a quarter to spare");
             s.missed(100);
             assert_eq!(s.current_us(), 3750, "a smaller miss does not widen it");
             s.missed(100_000);
             assert_eq!(s.current_us(), MAX_SLACK_US);
-            // The first choice, after 8 showings, `late` of them 3 ms late:
-            // retaking costs 12.5 ms x (late + 1) / 9 a showing, covering
-            // them 3 ms (and the unseen one still costs 12.5 / 9).
-            for i in 0..FIRST {
+            // Chosen again two showings later, from every showing kept: 8 of
+            // 100 us, then the burst's. A retake costs 12.5 ms x (showings
+            // beyond the slack + 1) / (showings + 1).
+            for i in 0..AFTER_MISS as usize {
+                assert_eq!(s.current_us(), MAX_SLACK_US, "widened until then");
                 s.showing(if i < late { 3000 } else { 100 }, 12_500);
             }
             s.current_us()
         };
-        // 1 late: 0.2 + 2.8 ms against 3 + 1.4; 4 late: 0.2 + 6.9 against 3 + 1.4.
-        assert_eq!(burst(1), 200);
-        assert_eq!(burst(4), 3000);
+        // Neither late: 0.2 + 1.1 ms against nothing better. Both 3 ms late:
+        // 0.2 + 3.4 ms against 3 + 1.1 ms, still cheaper to retake; a
+        // burst that goes on is weighed again after its next miss.
+        assert_eq!(burst(0), 200);
+        assert_eq!(burst(2), 200);
+        // Past a few late showings in the sample, covering them pays.
+        let mut s = Slack::new(1000, 200);
+        for i in 0..FIRST + EVERY {
+            s.showing(if i % 3 == 0 { 3000 } else { 100 }, 12_500);
+        }
+        assert_eq!(s.current_us(), 3000);
     }
 }
