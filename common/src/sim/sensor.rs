@@ -97,14 +97,15 @@ impl SensorModel {
             for (i, o) in out.iter_mut().enumerate() {
                 let r = radiance[c * CHUNK + i];
                 for ch in 0..3 {
+                    let (shot, read) = rng.normal_pair();
                     let e = (r[ch].max(0.0) * exposure_us as f32 * self.sensitivity)
                         .min(self.full_well_e * 4.0);
                     let e = if self.shot_noise {
-                        (e + e.sqrt() * rng.normal()).max(0.0)
+                        (e + e.sqrt() * shot).max(0.0)
                     } else {
                         e
                     };
-                    let mut dn = self.black_level_dn + conv * e + self.read_noise_dn * rng.normal();
+                    let mut dn = self.black_level_dn + conv * e + self.read_noise_dn * read;
                     if self.gamma != 1.0 && dn > self.black_level_dn {
                         let range = max - self.black_level_dn;
                         let frac = ((dn - self.black_level_dn) / range).min(1.0);
