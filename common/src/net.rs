@@ -268,6 +268,15 @@ fn transport(l: Liveness) -> Arc<quinn::TransportConfig> {
     // BBR paces by measured bandwidth and round trip instead of halving on
     // every loss: camera networks drop packets that are not congestion.
     t.congestion_controller_factory(Arc::new(quinn::congestion::BbrConfig::default()));
+    // Ask the peer to acknowledge within 1 ms (QUIC's ACK frequency
+    // extension; both ends are quinn). BBR keeps the window near the path's
+    // tiny bandwidth-delay product on a LAN, so a burst of a level's results
+    // waits for acknowledgements, and a flight's last odd packet was
+    // acknowledged only after the default 25 ms delay: agents' results
+    // reached the coordinator 36-68 ms after they were sent, at 16 agents.
+    let mut ack = quinn::AckFrequencyConfig::default();
+    ack.max_ack_delay(Some(Duration::from_millis(1)));
+    t.ack_frequency_config(Some(ack));
     Arc::new(t)
 }
 
