@@ -18,7 +18,7 @@ use crate::pattern::Pattern;
 use serde::{de::DeserializeOwned, Deserialize, Serialize};
 
 /// Bumped on every incompatible change; checked at join.
-pub const PROTOCOL_VERSION: u32 = 5;
+pub const PROTOCOL_VERSION: u32 = 6;
 
 /// Largest control-stream message (a level plan of a 4K projector at pixel level
 /// fits with room to spare).
@@ -254,7 +254,8 @@ pub enum AgentMessage {
     /// projector (`display.driver = "network"`) that shows what the
     /// coordinator schedules. It receives the welcome (camera_indices empty),
     /// then every `Level`, `Frame` (each showing, retakes included), `EndLevel`,
-    /// `Finish`/`Abort` the agents receive, and sends only `ClockPing`.
+    /// `Finish`/`Abort` the agents receive, and sends only `ClockPing` and
+    /// `LevelReady`.
     WatchProjector {
         protocol_version: u32,
         /// Must match its certificate and a name in `display.watchers`.
@@ -267,6 +268,12 @@ pub enum AgentMessage {
         camera: u32,
         available: bool,
         detail: String,
+    },
+    /// The `Level` plan of this index has arrived (sent on receipt, by agents
+    /// and projector hosts): the coordinator schedules a level's first frame
+    /// only once every one of them has the plan.
+    LevelReady {
+        level: u32,
     },
 }
 
@@ -421,6 +428,17 @@ mod tests {
                 decode_framed("control message", &bytes, MAX_CONTROL_MESSAGE).unwrap();
             assert_eq!(back, m);
         }
+    }
+
+    #[test]
+    fn level_ready_is_variant_seven_as_documented() {
+        // docs/protocol.md: `LevelReady` [7] { level }, postcard: the variant
+        // index then the level, both varints, behind the u32 length.
+        let m = AgentMessage::LevelReady { level: 300 };
+        let bytes = encode(&m);
+        assert_eq!(bytes, [3, 0, 0, 0, 7, 0xAC, 0x02]);
+        let back: AgentMessage = decode_framed("control message", &bytes, 64).unwrap();
+        assert!(matches!(back, AgentMessage::LevelReady { level: 300 }));
     }
 
     #[test]

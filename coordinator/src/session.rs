@@ -648,7 +648,7 @@ async fn serve(
             Ok(Some(AgentMessage::Join(_) | AgentMessage::WatchProjector { .. })) => {
                 break "a second join on the same connection".into()
             }
-            Ok(Some(msg)) if watcher => {
+            Ok(Some(msg)) if watcher && !matches!(msg, AgentMessage::LevelReady { .. }) => {
                 break format!("a projector host sent {msg:?}, which only agents send")
             }
             Ok(Some(msg)) => {
@@ -948,6 +948,8 @@ struct Session {
     level_log: Vec<Logged>,
     /// Agents the current level's end was sent to.
     end_sent: HashSet<String>,
+    /// Agents and projector hosts that have the current level's plan.
+    plan_ready: HashSet<String>,
     /// Showings of each frame so far (retakes and replays count up).
     attempts: HashMap<u64, u32>,
     progress: crate::progress::Progress,
@@ -994,6 +996,7 @@ impl Session {
             plan: None,
             level_log: Vec::new(),
             end_sent: HashSet::new(),
+            plan_ready: HashSet::new(),
             attempts: HashMap::new(),
             progress: Default::default(),
             entries_stored: 0,
@@ -1274,6 +1277,16 @@ impl Session {
                 }
                 Ok(None)
             }
+            Event::Message {
+                agent,
+                link,
+                msg: AgentMessage::LevelReady { level },
+            } if self.watchers.get(&agent).is_some_and(|w| w.link == link) => {
+                if self.plan.as_ref().is_some_and(|p| p.index == level) {
+                    self.plan_ready.insert(agent);
+                }
+                Ok(None)
+            }
             Event::Columns { agent, link, .. } | Event::Message { agent, link, .. }
                 if !self.is_current(&agent, link) =>
             {
@@ -1349,8 +1362,30 @@ impl Session {
                 });
                 Ok(None)
             }
+            Event::Message {
+                agent,
+                msg: AgentMessage::LevelReady { level },
+                ..
+            } => {
+                if self.plan.as_ref().is_some_and(|p| p.index == level) {
+                    self.plan_ready.insert(agent);
+                }
+                Ok(None)
+            }
             Event::Message { agent, msg, .. } => Ok(Some((agent, msg))),
         }
+    }
+
+    /// Whether every agent and projector host has the current level's plan:
+    /// a level's first frame waits for it (a schedule that arrives behind a
+    /// big plan misses its window: at 16 agents on 2 cores the plan of 121
+    /// frames reached the last agent 15 ms after it was sent, after the first
+    /// display start, and most agents missed the level's first two frames).
+    fn plan_everywhere(&self) -> bool {
+        self.agents
+            .keys()
+            .chain(self.watchers.keys())
+            .all(|a| self.plan_ready.contains(a))
     }
 
     fn schedule(
@@ -1457,6 +1492,8 @@ impl Session {
         };
         let mut next = 0;
         let mut finished = 0;
+        // A level's frames: the first waits until its plan is everywhere.
+        let level_frames = matches!(frames.first(), Some((FrameKind::Level { .. }, ..)));
         // A frame's deadline: generous, the level timeout.
         let patience = Duration::from_secs_f64(self.cfg().network.level_timeout_s);
         loop {
@@ -1477,7 +1514,11 @@ impl Session {
                     );
                     self.stats.frames += l.exposures_us.len() as u64;
                     flight.push_back(f);
-                } else if next < frames.len() && self.away.is_empty() && self.rejoined.is_empty() {
+                } else if next < frames.len()
+                    && self.away.is_empty()
+                    && self.rejoined.is_empty()
+                    && (next > 0 || !level_frames || self.plan_everywhere())
+                {
                     let (kind, pattern, exposures) = frames[next].clone();
                     let everyone: Vec<String> = self.agents.keys().cloned().collect();
                     let f = self.schedule(kind, pattern.clone(), &exposures, None, 0, &everyone);
@@ -1514,8 +1555,12 @@ impl Session {
                     }
                 }
                 _ => {
-                    self.next_event(Instant::now() + patience, "frame reports")
-                        .await?
+                    let what = if next == 0 && level_frames && !self.plan_everywhere() {
+                        "the level's plan to reach every agent"
+                    } else {
+                        "frame reports"
+                    };
+                    self.next_event(Instant::now() + patience, what).await?
                 }
             };
             if let Some((agent, msg)) = self.background(ev)? {
@@ -1885,6 +1930,7 @@ impl Session {
                 "level planned"
             );
             self.plan = Some(plan.clone());
+            self.plan_ready.clear();
             let lit = plan
                 .frames
                 .iter()

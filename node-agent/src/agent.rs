@@ -235,7 +235,7 @@ async fn watch(
             }
         }
     });
-    let pinger = spawn_pinger(ctl_tx);
+    let pinger = spawn_pinger(ctl_tx.clone());
     let result = loop {
         let msg = match read_control(&mut recv, &conn).await {
             Ok(m) => m,
@@ -247,6 +247,10 @@ async fn watch(
                 coordinator_ns,
                 ..
             } => sink.clock().pong(*agent_sent_ns, *coordinator_ns),
+            CoordinatorMessage::Level(plan) => {
+                let _ = ctl_tx.send(AgentMessage::LevelReady { level: plan.index });
+                sink.message(&msg);
+            }
             CoordinatorMessage::Finish => {
                 sink.message(&msg);
                 break Ok(());
@@ -543,6 +547,7 @@ async fn run_capture(
             } => clock.pong(agent_sent_ns, coordinator_ns),
             CoordinatorMessage::Level(plan) => {
                 debug!(level = plan.index, frames = plan.frames.len(), "level");
+                let _ = ctl_tx.send(AgentMessage::LevelReady { level: plan.index });
                 let _ = stage_tx.send(Stage::Pass(Work::Level(plan)));
             }
             CoordinatorMessage::Frame(f) => {
