@@ -950,6 +950,8 @@ struct Session {
     end_sent: HashSet<String>,
     /// Agents and projector hosts that have the current level's plan.
     plan_ready: HashSet<String>,
+    /// When the current level's plan was sent.
+    plan_sent: Instant,
     /// Showings of each frame so far (retakes and replays count up).
     attempts: HashMap<u64, u32>,
     progress: crate::progress::Progress,
@@ -997,6 +999,7 @@ impl Session {
             level_log: Vec::new(),
             end_sent: HashSet::new(),
             plan_ready: HashSet::new(),
+            plan_sent: Instant::now(),
             attempts: HashMap::new(),
             progress: Default::default(),
             entries_stored: 0,
@@ -1282,9 +1285,7 @@ impl Session {
                 link,
                 msg: AgentMessage::LevelReady { level },
             } if self.watchers.get(&agent).is_some_and(|w| w.link == link) => {
-                if self.plan.as_ref().is_some_and(|p| p.index == level) {
-                    self.plan_ready.insert(agent);
-                }
+                self.plan_arrived(agent, level);
                 Ok(None)
             }
             Event::Columns { agent, link, .. } | Event::Message { agent, link, .. }
@@ -1367,12 +1368,24 @@ impl Session {
                 msg: AgentMessage::LevelReady { level },
                 ..
             } => {
-                if self.plan.as_ref().is_some_and(|p| p.index == level) {
-                    self.plan_ready.insert(agent);
-                }
+                self.plan_arrived(agent, level);
                 Ok(None)
             }
             Event::Message { agent, msg, .. } => Ok(Some((agent, msg))),
+        }
+    }
+
+    /// `agent` (or projector host) has level `level`'s plan.
+    fn plan_arrived(&mut self, agent: String, level: u32) {
+        if self.plan.as_ref().is_some_and(|p| p.index == level) {
+            self.plan_ready.insert(agent);
+            if self.plan_everywhere() {
+                debug!(
+                    level,
+                    after_s = self.plan_sent.elapsed().as_secs_f64(),
+                    "the level's plan reached every agent"
+                );
+            }
         }
     }
 
@@ -1942,6 +1955,7 @@ impl Session {
             self.progress
                 .begin(format!("level {}", plan.index), plan.frames.len(), lit);
             self.broadcast(CoordinatorMessage::Level(plan.clone()));
+            self.plan_sent = Instant::now();
             // Planned per frame, or the whole calibrated bracket for every frame.
             let exposures = match &brackets {
                 Some(b) => b.plan(&plan, &summaries, p),
