@@ -173,7 +173,10 @@ pub struct AdaptiveTracker {
     level: u8,
     cand_offsets: Vec<u32>,
     cand: Vec<u32>,
-    frame_of_block: Vec<u16>,
+    /// Per block id of the level's grid, the frame that lights it (`u32::MAX`:
+    /// none). (A `u16` until 2026-12-16: the paper's greedy colouring gives
+    /// 103,762 frames at the pixel level of a 1024x768 projector.)
+    frame_of_block: Vec<u32>,
     /// The level's frame-by-frame bookkeeping, rebuilt by `begin_level` (so
     /// not part of the saved state, which is taken between levels): per frame,
     /// the pixels of the candidates it lights in candidate order, frame `f`'s
@@ -610,16 +613,16 @@ impl PixelTracker for AdaptiveTracker {
         self.spare.truncate(plan.frames.len() + 1);
         let ids = plan.grid.id_count(self.projector) as usize;
         self.frame_of_block.clear();
-        self.frame_of_block.resize(ids, u16::MAX);
+        self.frame_of_block.resize(ids, u32::MAX);
         assert!(
-            plan.frames.len() < u16::MAX as usize,
+            plan.frames.len() < u32::MAX as usize,
             "level with {} frames",
             plan.frames.len()
         );
         for (f, frame) in plan.frames.iter().enumerate() {
             if let Pattern::Blocks { ids, .. } = frame {
                 for &id in ids {
-                    self.frame_of_block[id as usize] = f as u16;
+                    self.frame_of_block[id as usize] = f as u32;
                 }
             }
         }
@@ -683,7 +686,7 @@ impl PixelTracker for AdaptiveTracker {
             let f = frame_of_block
                 .get(block as usize)
                 .copied()
-                .unwrap_or(u16::MAX);
+                .unwrap_or(u32::MAX);
             match values.get(f as usize) {
                 Some(FrameValues::Image(v)) => v[k],
                 Some(FrameValues::Lit(v)) => v[slot_of[c] as usize],
@@ -716,6 +719,65 @@ mod tests {
             .flat_map(|y| (r.x0..r.x1).map(move |x| (y * p.width + x) as usize))
             .map(|j| raster[j] as u32)
             .sum()
+    }
+
+    /// A level of more frames than a `u16` counts (the paper's greedy colouring
+    /// at the pixel level of a 1024x768 projector makes 103,762) is tracked as
+    /// the same level without the extra frames: every real frame is padded
+    /// behind 70,000 empty ones, at every level of a capture.
+    #[test]
+    fn a_level_of_more_than_65535_frames_is_tracked_like_a_short_one() {
+        let p = ProjectorSize::new(13, 7);
+        let mut rng = Rng::new(5);
+        let pixels = 12;
+        let rows: Vec<Vec<f32>> = (0..pixels)
+            .map(|_| {
+                let mut row = vec![0.001 * rng.uniform(); p.pixels()];
+                for _ in 0..2 {
+                    let j = (rng.next_u64() % p.pixels() as u64) as usize;
+                    row[j] += rng.uniform();
+                }
+                row
+            })
+            .collect();
+        let render = |raster: &[u8]| -> Vec<Rgb> {
+            rows.iter()
+                .map(|r| {
+                    let v: f32 = r.iter().zip(raster).map(|(t, &on)| t * on as f32).sum();
+                    [v, v, v]
+                })
+                .collect()
+        };
+        let run = |pad: usize| {
+            let rule = StoreRule::threshold(0.08);
+            let mut tracker = AdaptiveTracker::new(p, pixels, 0.01, Some(rule));
+            let mut planner = AdaptivePlanner::new(p, Colouring::Dsatur);
+            let mut raster = vec![1u8; p.pixels()];
+            let mut summary = tracker.calibrate(&render(&raster)).summary;
+            let mut outputs = Vec::new();
+            while let Some(mut plan) = planner.next_level(std::slice::from_ref(&summary)) {
+                let empty = Pattern::Blocks {
+                    grid: plan.grid,
+                    ids: Vec::new(),
+                };
+                plan.frames.splice(0..0, std::iter::repeat_n(empty, pad));
+                tracker.begin_level(&plan);
+                for (f, pattern) in plan.frames.iter().enumerate().skip(pad) {
+                    pattern.rasterize(p, &mut raster);
+                    tracker.observe(f, render(&raster));
+                }
+                let out = tracker.end_level();
+                summary = out.summary.clone();
+                outputs.push(out);
+            }
+            outputs
+        };
+        let short = run(0);
+        assert!(short.len() >= 3, "{} levels", short.len());
+        assert!(short
+            .iter()
+            .any(|o| o.entries.as_ref().is_some_and(|e| !e.entries.is_empty())));
+        assert_eq!(run(70_000), short);
     }
 
     /// Every frame's leak, for every pixel it measures, is what its raster
