@@ -721,6 +721,34 @@ mod tests {
             .sum()
     }
 
+    /// Light transport rows of `pixels` camera pixels: a faint glow from every
+    /// projector pixel and three bright ones each.
+    fn glowing_rows(p: ProjectorSize, pixels: usize, seed: u64) -> Vec<Vec<f32>> {
+        let mut rng = Rng::new(seed);
+        (0..pixels)
+            .map(|_| {
+                let glow = 0.002 * rng.uniform();
+                let mut row = vec![glow; p.pixels()];
+                for _ in 0..3 {
+                    let j = (rng.next_u64() % p.pixels() as u64) as usize;
+                    row[j] += rng.uniform();
+                }
+                row
+            })
+            .collect()
+    }
+
+    /// What the camera pixels of `rows` see of a projector raster (in three
+    /// channels of different weights).
+    fn render(rows: &[Vec<f32>], raster: &[u8]) -> Vec<Rgb> {
+        rows.iter()
+            .map(|r| {
+                let v: f32 = r.iter().zip(raster).map(|(t, &on)| t * on as f32).sum();
+                [v, 0.5 * v, 0.25 * v]
+            })
+            .collect()
+    }
+
     /// A level of more frames than a `u16` counts (the paper's greedy colouring
     /// at the pixel level of a 1024x768 projector makes 103,762) is tracked as
     /// the same level without the extra frames: every real frame is padded
@@ -728,26 +756,9 @@ mod tests {
     #[test]
     fn a_level_of_more_than_65535_frames_is_tracked_like_a_short_one() {
         let p = ProjectorSize::new(13, 7);
-        let mut rng = Rng::new(5);
         let pixels = 12;
-        let rows: Vec<Vec<f32>> = (0..pixels)
-            .map(|_| {
-                let mut row = vec![0.001 * rng.uniform(); p.pixels()];
-                for _ in 0..2 {
-                    let j = (rng.next_u64() % p.pixels() as u64) as usize;
-                    row[j] += rng.uniform();
-                }
-                row
-            })
-            .collect();
-        let render = |raster: &[u8]| -> Vec<Rgb> {
-            rows.iter()
-                .map(|r| {
-                    let v: f32 = r.iter().zip(raster).map(|(t, &on)| t * on as f32).sum();
-                    [v, v, v]
-                })
-                .collect()
-        };
+        let rows = glowing_rows(p, pixels, 5);
+        let render = |raster: &[u8]| render(&rows, raster);
         let run = |pad: usize| {
             let rule = StoreRule::threshold(0.08);
             let mut tracker = AdaptiveTracker::new(p, pixels, 0.01, Some(rule));
@@ -788,27 +799,9 @@ mod tests {
     #[test]
     fn leaks_are_the_lit_share_of_the_stored_blocks_on_the_raster() {
         let p = ProjectorSize::new(13, 7);
-        let mut rng = Rng::new(3);
         let pixels = 40;
-        let rows: Vec<Vec<f32>> = (0..pixels)
-            .map(|_| {
-                let glow = 0.002 * rng.uniform();
-                let mut row = vec![glow; p.pixels()];
-                for _ in 0..3 {
-                    let j = (rng.next_u64() % p.pixels() as u64) as usize;
-                    row[j] += rng.uniform();
-                }
-                row
-            })
-            .collect();
-        let render = |raster: &[u8]| -> Vec<Rgb> {
-            rows.iter()
-                .map(|r| {
-                    let v: f32 = r.iter().zip(raster).map(|(t, &on)| t * on as f32).sum();
-                    [v, 0.5 * v, 0.25 * v]
-                })
-                .collect()
-        };
+        let rows = glowing_rows(p, pixels, 3);
+        let render = |raster: &[u8]| render(&rows, raster);
         let floor = 0.01;
         let rule = StoreRule::threshold(8.0 * floor);
         let mut tracker = AdaptiveTracker::new(p, pixels, floor, Some(rule));
