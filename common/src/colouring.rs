@@ -194,21 +194,11 @@ impl ConflictGraph {
         // its saturation grows, stale entries are skipped). The first bucket
         // pops by degree, largest first; the others last-in first-out, which
         // keeps the colouring moving through neighbourhoods just touched.
-        let first: Vec<u32> = (0..n as u32)
+        let mut first: Vec<u32> = (0..n as u32)
             .filter(|&v| colour[v as usize] == u32::MAX)
             .collect();
-        // (Keys computed once: sort_by_key computes them per comparison.)
-        let degree: Vec<u32> = first
-            .iter()
-            .map(|&v| self.degree_bound(v as usize))
-            .collect();
-        let mut order: Vec<(u32, std::cmp::Reverse<u32>)> = first
-            .iter()
-            .zip(&degree)
-            .map(|(&v, &d)| (d, std::cmp::Reverse(v)))
-            .collect();
-        order.sort_unstable();
-        let first: Vec<u32> = order.into_iter().map(|(_, v)| v.0).collect();
+        // Cached: sort_by_key would walk a vertex's cliques per comparison.
+        first.sort_by_cached_key(|&v| (self.degree_bound(v as usize), std::cmp::Reverse(v)));
         let mut buckets: Vec<Vec<u32>> = vec![first];
         for v in 0..n {
             if colour[v] == u32::MAX {

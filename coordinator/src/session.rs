@@ -1280,11 +1280,14 @@ impl Session {
                 }
                 Ok(None)
             }
+            // From an agent or a projector host, of its current connection.
             Event::Message {
                 agent,
                 link,
                 msg: AgentMessage::LevelReady { level },
-            } if self.watchers.get(&agent).is_some_and(|w| w.link == link) => {
+            } if self.is_current(&agent, link)
+                || self.watchers.get(&agent).is_some_and(|w| w.link == link) =>
+            {
                 self.plan_arrived(agent, level);
                 Ok(None)
             }
@@ -1361,14 +1364,6 @@ impl Session {
                     detail,
                     at_ns: net::now_ns(),
                 });
-                Ok(None)
-            }
-            Event::Message {
-                agent,
-                msg: AgentMessage::LevelReady { level },
-                ..
-            } => {
-                self.plan_arrived(agent, level);
                 Ok(None)
             }
             Event::Message { agent, msg, .. } => Ok(Some((agent, msg))),
