@@ -11,7 +11,7 @@ use crate::hdr::{Bracket, RawFrame};
 use crate::pattern::Pattern;
 use crate::pipeline::CameraPipeline;
 use crate::relight::{self, Reconstruction};
-use crate::sim::{Region, Rng, SimCamera, SimScene};
+use crate::sim::{Light, Region, Rng, SimCamera, SimScene};
 use crate::transport::{CameraTransport, Transport};
 use serde::{Deserialize, Serialize};
 use std::time::Instant;
@@ -250,21 +250,21 @@ pub fn capture_in_process(
                      cams: &mut [SimCamera],
                      stats: &mut CaptureStats| {
         pattern.rasterize(p, &mut raster);
-        let emitted = scene.emitted(&raster);
+        let light = scene.light(&raster);
         stats.patterns += new_pattern as u64;
         stats.frames += exposures.len() as u64;
         frame_id.set(frame_id.get() + 1);
         let shots = cams
             .iter_mut()
             .map(|c| {
-                let radiance = c.render_emitted(&emitted);
+                let radiance = c.render_light(&light);
                 c.expose_bracket(&radiance, exposures, bracket.gain, frame_id.get() - 1)
             })
             .collect::<Vec<Vec<RawFrame>>>();
-        (shots, emitted)
+        (shots, light)
     };
-    // Takes the frame just shown (its light `emitted`) again, on `cams` only.
-    let retake = |emitted: &[Rgb],
+    // Takes the frame just shown (its light `light`) again, on `cams` only.
+    let retake = |light: &Light,
                   exposures: &[u32],
                   cams: &[&SimCamera],
                   frame_id: u64,
@@ -273,7 +273,7 @@ pub fn capture_in_process(
         stats.bracket_retakes += 1;
         cams.iter()
             .map(|c| {
-                let radiance = c.render_emitted(emitted);
+                let radiance = c.render_light(light);
                 c.expose_bracket(&radiance, exposures, bracket.gain, frame_id)
             })
             .collect::<Vec<Vec<RawFrame>>>()
@@ -365,7 +365,7 @@ pub fn capture_in_process(
             false => vec![brackets.ladder().to_vec(); plan.frames.len()],
         };
         for (f, pattern) in plan.frames.iter().enumerate() {
-            let (mut shots, emitted) = shoot(pattern, true, &exposures[f], cameras, &mut stats);
+            let (mut shots, light) = shoot(pattern, true, &exposures[f], cameras, &mut stats);
             // Cameras whose frame saturated where a shorter exposure exists take
             // it again with every calibrated exposure, under the same number.
             let again: Vec<usize> = (0..cameras.len())
@@ -374,7 +374,7 @@ pub fn capture_in_process(
             if !again.is_empty() {
                 let cams: Vec<&SimCamera> = again.iter().map(|&i| &cameras[i]).collect();
                 let retaken = retake(
-                    &emitted,
+                    &light,
                     brackets.ladder(),
                     &cams,
                     frame_id.get() - 1,

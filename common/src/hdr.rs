@@ -839,6 +839,9 @@ mod response_tests {
             let rel = (lut[z] - truth).abs() / (truth - b);
             worst = worst.max(rel);
         }
-        assert!(worst < 0.05, "worst relative error {worst}");
+        // Sensor noise alone puts the worst at 0.036-0.061 (12 realisations
+        // each of two noise generators); a gamma off by 0.1 is 0.28 off at
+        // z = 400, a linear response 19.
+        assert!(worst < 0.08, "worst relative error {worst}");
     }
 }

@@ -412,7 +412,7 @@ mod tests {
         fn shoot(&mut self, pattern: &Pattern, exposures: &[u32]) -> Vec<RawFrame> {
             let mut raster = vec![0u8; self.projector.pixels()];
             pattern.rasterize(self.projector, &mut raster);
-            let radiance = self.cam.render_emitted(&self.cam.scene.emitted(&raster));
+            let radiance = self.cam.render(&raster);
             self.frame += 1;
             self.cam
                 .expose_bracket(&radiance, exposures, self.settings.bracket.gain, self.frame)

@@ -286,12 +286,12 @@ impl Fill {
                     if pattern.check(p).is_ok() {
                         pattern.rasterize(p, &mut raster);
                     }
-                    let emitted = world.scene.emitted(&raster);
+                    let light = world.scene.light(&raster);
                     let views = &world.cameras[self.camera];
                     let refs: Vec<(&SimCamera, common::sim::Rect)> =
                         views.iter().map(|(s, r)| (s, *r)).collect();
                     let c = &self.host.cfg.cameras[self.camera];
-                    let r = Arc::new(compose_views(&refs, c.width, c.height, &emitted));
+                    let r = Arc::new(compose_views(&refs, c.width, c.height, &light));
                     *cache = Some((id, r.clone()));
                     r
                 }

@@ -12,7 +12,7 @@ use common::geometry::ProjectorSize;
 use common::hdr::RawFrame;
 use common::pattern::Pattern;
 use common::pipeline::CameraPipeline;
-use common::sim::{Rng, SimCamera, SimScene};
+use common::sim::{Light, Rng, SimCamera, SimScene};
 use common::wire::{
     AgentMessage, CameraCalibration, CameraExposure, CameraLevel, ColumnContent, ColumnHeader,
     FrameDone, FrameKind, FrameSchedule, CALIBRATION_LEVEL, MAX_ENTRIES_PER_BLOB,
@@ -230,14 +230,11 @@ impl Processor {
                 .map_err(|e| format!("frame {}: {e}", schedule.frame_id))?;
         }
         // The light the projector emits, shared by every simulated camera.
-        let emitted = match &self.scene {
-            Some(scene) => {
-                pattern.rasterize(self.projector, &mut self.raster);
-                scene.emitted(&self.raster)
-            }
-            None => Vec::new(),
-        };
-        let raws = self.raw_frames(&schedule, &emitted, pixels)?;
+        let light = self.scene.as_ref().map(|scene| {
+            pattern.rasterize(self.projector, &mut self.raster);
+            scene.light(&self.raster)
+        });
+        let raws = self.raw_frames(&schedule, light.as_ref(), pixels)?;
         let kind = schedule.kind;
         let used = &self.used;
         let id = schedule.frame_id;
@@ -299,7 +296,7 @@ impl Processor {
     fn raw_frames(
         &mut self,
         schedule: &FrameSchedule,
-        emitted: &[common::acquisition::Rgb],
+        light: Option<&Light>,
         pixels: Vec<Pixels>,
     ) -> Result<Vec<Vec<RawFrame>>, String> {
         let mut raws: Vec<Vec<RawFrame>> = vec![Vec::new(); self.cameras.len()];
@@ -309,7 +306,15 @@ impl Processor {
                     check_frames(ph, &frames, &schedule.exposures_us)?;
                     frames
                 }
-                Pixels::Simulated => self.simulate(ph, schedule, emitted)?,
+                Pixels::Simulated => match light {
+                    Some(light) => self.simulate(ph, schedule, light)?,
+                    None => {
+                        return Err(format!(
+                            "camera {}: a simulated frame without a simulated scene",
+                            ph.index
+                        ))
+                    }
+                },
             };
             if ph.whole {
                 raws[ph.views[0]] = frames;
@@ -343,7 +348,7 @@ impl Processor {
         &self,
         ph: &Physical,
         schedule: &FrameSchedule,
-        emitted: &[common::acquisition::Rgb],
+        light: &Light,
     ) -> Result<Vec<RawFrame>, String> {
         let first = ph.views[0];
         let Some(sim) = self.cameras[first].sim.as_ref() else {
@@ -353,7 +358,7 @@ impl Processor {
             ));
         };
         if ph.whole {
-            let radiance = sim.render_emitted(emitted);
+            let radiance = sim.render_light(light);
             return Ok(sim.expose_bracket(
                 &radiance,
                 &schedule.exposures_us,
@@ -366,7 +371,7 @@ impl Processor {
             .iter()
             .map(|&v| (self.cameras[v].sim.as_ref().unwrap(), self.cameras[v].rect))
             .collect();
-        let full = common::sim::compose_views(&sims, ph.width, ph.height, emitted);
+        let full = common::sim::compose_views(&sims, ph.width, ph.height, light);
         Ok(schedule
             .exposures_us
             .iter()

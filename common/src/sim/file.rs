@@ -48,6 +48,7 @@ pub fn load(params: SceneParams) -> Result<SimScene, String> {
             rgb_rows: Some(rows),
             low_rank: None,
             regions,
+            by_column: Default::default(),
         });
     }
     Ok(SimScene { params, cameras })

@@ -4,10 +4,12 @@
 //! the rest of `common`; nothing outside tests and simulated drivers depends on it.
 
 mod file;
+pub mod render;
 pub mod rng;
 pub mod scene;
 pub mod sensor;
 
+pub use render::Light;
 pub use rng::Rng;
 pub use scene::{CameraPose, CameraTruth, Region, SceneKind, SceneParams, SimCameraSpec, SimScene};
 pub use sensor::{compose_views, Rect, SensorModel, SimCamera};

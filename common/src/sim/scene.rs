@@ -177,6 +177,9 @@ pub struct CameraTruth {
     pub rgb_rows: Option<RgbRows>,
     pub low_rank: Option<LowRank>,
     pub regions: Vec<Region>,
+    /// The sparse components by columns, built on the first sparse frame
+    /// ([`CameraTruth::render`]).
+    pub by_column: std::sync::OnceLock<super::render::Columns>,
 }
 
 /// A simulated scene: every camera's exact transport.
@@ -205,14 +208,14 @@ fn hat(x: f32, n: u32, nodes: u32) -> [(u32, f32); 2] {
 }
 
 impl LowRank {
-    fn cam_nodes(&self) -> usize {
+    pub(super) fn cam_nodes(&self) -> usize {
         (self.cam_grid.0 * self.cam_grid.1) as usize
     }
-    fn proj_nodes(&self) -> usize {
+    pub(super) fn proj_nodes(&self) -> usize {
         (self.proj_grid.0 * self.proj_grid.1) as usize
     }
 
-    fn weights(grid: (u32, u32), w: u32, h: u32, k: usize) -> [(usize, f32); 4] {
+    pub(super) fn weights(grid: (u32, u32), w: u32, h: u32, k: usize) -> [(usize, f32); 4] {
         let (x, y) = ((k % w as usize) as f32, (k / w as usize) as f32);
         let hx = hat(x, w, grid.0);
         let hy = hat(y, h, grid.1);
@@ -227,6 +230,12 @@ impl LowRank {
 
     /// `T p`, added into `out` (camera pixels).
     fn apply(&self, p: ProjectorSize, cam: (u32, u32), pattern: &[Rgb], out: &mut [Rgb]) {
+        let proj = self.project(p, pattern);
+        self.expand(&proj, cam, out);
+    }
+
+    /// The projector-node coefficients of a pattern: `sum_j psi_Q(j) b[j] p[j]`.
+    fn project(&self, p: ProjectorSize, pattern: &[Rgb]) -> Vec<Rgb> {
         let pn = self.proj_nodes();
         let proj: Vec<Rgb> = pattern
             .par_chunks(p.width as usize * 8)
@@ -255,6 +264,12 @@ impl LowRank {
                     a
                 },
             );
+        proj
+    }
+
+    /// `T p` from the pattern's projector-node coefficients, added into `out`.
+    pub(super) fn expand(&self, proj: &[Rgb], cam: (u32, u32), out: &mut [Rgb]) {
+        let pn = self.proj_nodes();
         let node: Vec<Rgb> = (0..self.cam_nodes())
             .map(|pi| {
                 let mut s = [0.0f32; 3];
@@ -736,9 +751,8 @@ impl SimScene {
 
     /// The light the projector emits for a binary raster (1 = lit), its dark
     /// level included.
-    pub fn emitted(&self, raster: &[u8]) -> Vec<Rgb> {
-        let dark = self.params.projector_dark_level;
-        raster.iter().map(|&v| [v as f32 + dark; 3]).collect()
+    pub fn light(&self, raster: &[u8]) -> super::render::Light {
+        super::render::Light::of_raster(raster, self.params.projector_dark_level)
     }
 
     /// The dual image under `c'' = 1` on every camera: `sum_c T_c^T 1`.
@@ -1091,6 +1105,7 @@ fn build_camera(params: &SceneParams, layout: &Layout, spec: &SimCameraSpec) -> 
         rgb_rows: Some(rgb),
         low_rank,
         regions,
+        by_column: Default::default(),
     }
 }
 

@@ -4,11 +4,13 @@
 //!
 //! Sensor model: electrons = radiance x exposure x sensitivity, with photon shot
 //! noise (Gaussian approximation of Poisson); DN = black + gain x conversion x
-//! electrons + read noise; quantised to `bits` and clipped (saturation). Seeded:
+//! electrons + read noise; quantised to `bits` and clipped (saturation). The two
+//! noises are independent Gaussians, drawn as one with their summed variance. Seeded:
 //! the noise of an exposure depends only on (seed, camera, exposure sequence
 //! number), never on thread scheduling.
 
-use super::rng::Rng;
+use super::render::Light;
+use super::rng::{Normals, Rng};
 use super::scene::SimScene;
 use crate::acquisition::Rgb;
 use crate::hdr::{RawFrame, SensorResponse};
@@ -91,27 +93,28 @@ impl SensorModel {
         let max = self.max_dn() as f32;
         const CHUNK: usize = 8192;
         let mut data = vec![[0u16; 3]; radiance.len()];
+        // Shot and read noise are independent Gaussians, drawn as one of their
+        // summed variance (in DN^2: conv^2 e + read^2).
+        let read_var = self.read_noise_dn * self.read_noise_dn;
+        let shot_var = if self.shot_noise { conv * conv } else { 0.0 };
+        let per_us = exposure_us as f32 * self.sensitivity;
+        let well = self.full_well_e * 4.0;
         data.par_chunks_mut(CHUNK).enumerate().for_each(|(c, out)| {
             let mut rng = noise.clone();
-            rng = Rng::derive(rng.next_u64(), c as u64, 0);
+            let mut z = Normals::new(Rng::derive(rng.next_u64(), c as u64, 0));
             for (i, o) in out.iter_mut().enumerate() {
                 let r = radiance[c * CHUNK + i];
                 for ch in 0..3 {
-                    let (shot, read) = rng.normal_pair();
-                    let e = (r[ch].max(0.0) * exposure_us as f32 * self.sensitivity)
-                        .min(self.full_well_e * 4.0);
-                    let e = if self.shot_noise {
-                        (e + e.sqrt() * shot).max(0.0)
-                    } else {
-                        e
-                    };
-                    let mut dn = self.black_level_dn + conv * e + self.read_noise_dn * read;
+                    let e = (r[ch].max(0.0) * per_us).min(well);
+                    let sigma = (shot_var * e + read_var).sqrt();
+                    let mut dn = self.black_level_dn + conv * e + sigma * z.draw();
                     if self.gamma != 1.0 && dn > self.black_level_dn {
                         let range = max - self.black_level_dn;
                         let frac = ((dn - self.black_level_dn) / range).min(1.0);
                         dn = self.black_level_dn + range * frac.powf(1.0 / self.gamma);
                     }
-                    o[ch] = dn.round().clamp(0.0, max) as u16;
+                    // Rounded to the nearest DN (`f32::round` is a libm call here).
+                    o[ch] = (dn.clamp(0.0, max) + 0.5) as u16;
                 }
             }
         });
@@ -175,13 +178,13 @@ impl SimCamera {
     /// Scene radiance at this camera for a projector raster (1 = lit), including
     /// the projector's dark level.
     pub fn render(&self, raster: &[u8]) -> Vec<Rgb> {
-        self.render_emitted(&self.scene.emitted(raster))
+        self.render_light(&self.scene.light(raster))
     }
 
     /// Scene radiance at this camera for the light the projector emits
-    /// ([`SimScene::emitted`]), which all cameras of a frame share.
-    pub fn render_emitted(&self, emitted: &[Rgb]) -> Vec<Rgb> {
-        self.scene.cameras[self.camera].apply(self.scene.projector(), emitted)
+    /// ([`SimScene::light`]), which all cameras of a frame share.
+    pub fn render_light(&self, light: &Light) -> Vec<Rgb> {
+        self.scene.cameras[self.camera].render(self.scene.projector(), light)
     }
 
     /// Exposes an already rendered radiance image once per bracket entry. The
@@ -210,19 +213,19 @@ impl SimCamera {
 pub type Rect = (u32, u32, u32, u32);
 
 /// One sensor frame of a mirror array (or any camera cut into views): every
-/// view renders its viewpoint of the light `emitted` into its rectangle
+/// view renders its viewpoint of the light `light` into its rectangle
 /// `(x, y, width, height)` of a frame of `width` x `height` pixels; the rest of
 /// the frame is dark.
 pub fn compose_views(
     views: &[(&SimCamera, Rect)],
     width: u32,
     height: u32,
-    emitted: &[Rgb],
+    light: &Light,
 ) -> Vec<Rgb> {
     let mut full = vec![[0.0f32; 3]; (width * height) as usize];
     let renders: Vec<Vec<Rgb>> = views
         .par_iter()
-        .map(|(s, _)| s.render_emitted(emitted))
+        .map(|(s, _)| s.render_light(light))
         .collect();
     for ((_, (x, y, w, _)), r) in views.iter().zip(&renders) {
         for (row, src) in r.chunks(*w as usize).enumerate() {
@@ -256,5 +259,38 @@ mod tests {
         }
         let sat = s.expose(&r, 1_000_000, 1.0, Rng::new(1));
         assert_eq!(sat.data[0], [4095; 3]);
+    }
+
+    /// The DN of a uniform patch has the model's mean and variance: shot noise
+    /// `conv^2 e`, read noise, and a twelfth of a DN of quantisation.
+    #[test]
+    fn noise_has_the_variance_of_shot_and_read_noise() {
+        let s = SensorModel::default();
+        let conv = s.conversion() as f64;
+        let n = 200_000;
+        for r in [0.125f32, 1.25, 10.0] {
+            let e = r as f64 * 100.0 * s.sensitivity as f64;
+            let frame = s.expose(&vec![[r; 3]; n], 100, 1.0, Rng::new(r.to_bits() as u64));
+            let var_model = conv * conv * e + (s.read_noise_dn as f64).powi(2) + 1.0 / 12.0;
+            for ch in 0..3 {
+                let v: Vec<f64> = frame.data.iter().map(|d| d[ch] as f64).collect();
+                let mean = v.iter().sum::<f64>() / n as f64;
+                let var = v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n as f64;
+                let mean_model = s.black_level_dn as f64 + conv * e;
+                // Five standard errors of each.
+                let (se_mean, se_var) = (
+                    (var_model / n as f64).sqrt(),
+                    var_model * (2.0 / n as f64).sqrt(),
+                );
+                assert!(
+                    (mean - mean_model).abs() < 5.0 * se_mean,
+                    "{e} electrons, channel {ch}: mean {mean}, model {mean_model}"
+                );
+                assert!(
+                    (var - var_model).abs() < 5.0 * se_var,
+                    "{e} electrons, channel {ch}: variance {var}, model {var_model}"
+                );
+            }
+        }
     }
 }
