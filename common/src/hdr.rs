@@ -693,6 +693,13 @@ mod tests {
 /// linear sensor's table the identity).
 ///
 /// `samples` pixels are taken on a fixed stride; `lambda` weighs smoothness.
+///
+/// Near black the samples thin out and the log curve is steepest, so the fit
+/// is only trusted down to the lowest bin with data; below it the curve follows
+/// the power law (`linear ~ (z - black)^k`) fitted to the trusted bins just above
+/// and reaches zero at black. The result is non-decreasing, as every camera's
+/// response is (an unconstrained fit had turned upwards below the data and,
+/// for one noise draw in 24, mapped black above saturation).
 pub fn recover_response(
     frames: &[RawFrame],
     max_dn: u16,
@@ -734,12 +741,14 @@ pub fn recover_response(
     // Saturated and black samples say nothing about the curve: zero weight.
     let top = (max_dn as f32 * 0.98) as u16;
     let bottom = (black_dn + (max_dn as f32 - black_dn) * 0.005) as u16;
+    let mut support = [0usize; BINS];
     for (s, &(k, c)) in picks.iter().enumerate() {
         for f in frames {
             let z = f.data[k][c];
             if z >= top || z <= bottom {
                 continue;
             }
+            support[bin(z)] += 1;
             let w = weight(bin(z));
             let ln_t = (f.exposure_us as f64 * f.gain as f64).ln();
             add_row(&[(bin(z), w), (BINS + s, -w)], w * ln_t);
@@ -755,7 +764,45 @@ pub fn recover_response(
     }
     let g = solve_spd(&mut ata, &mut atb, n);
     // Linear value per bin centre, up to scale; then pin at black and saturation.
-    let lin_bin: Vec<f64> = (0..BINS).map(|b| g[b].exp()).collect();
+    let mut lin_bin: Vec<f64> = (0..BINS).map(|b| g[b].exp()).collect();
+    // Below the lowest of the bins with data that reach down from the middle:
+    // the power law of the trusted bins just above, zero at black.
+    const MIN_SUPPORT: usize = 3;
+    let centre = |b: usize| (b as f64 + 0.5) * (max_dn as f64 + 1.0) / BINS as f64;
+    let mut low = BINS / 2;
+    while low > 0 && support[low - 1] >= MIN_SUPPORT && centre(low - 1) > black_dn as f64 {
+        low -= 1;
+    }
+    let fit: Vec<(f64, f64)> = (low..(low + 8).min(BINS / 2))
+        .filter(|&b| centre(b) > black_dn as f64 + 0.5)
+        .map(|b| ((centre(b) - black_dn as f64).ln(), g[b]))
+        .collect();
+    if fit.len() >= 2 {
+        let m = fit.len() as f64;
+        let (mx, my) = (
+            fit.iter().map(|p| p.0).sum::<f64>() / m,
+            fit.iter().map(|p| p.1).sum::<f64>() / m,
+        );
+        let sxx: f64 = fit.iter().map(|p| (p.0 - mx).powi(2)).sum();
+        let sxy: f64 = fit.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum();
+        let k = (sxy / sxx.max(1e-12)).clamp(0.2, 5.0);
+        let (x0, g0) = ((centre(low) - black_dn as f64).max(0.5).ln(), g[low]);
+        for (b, l) in lin_bin.iter_mut().enumerate().take(low) {
+            let d = centre(b) - black_dn as f64;
+            *l = if d > 0.0 {
+                (g0 + k * (d.ln() - x0)).exp()
+            } else {
+                0.0
+            };
+        }
+    }
+    // Non-decreasing, outwards from the middle (the best determined bins).
+    for b in (0..BINS / 2).rev() {
+        lin_bin[b] = lin_bin[b].min(lin_bin[b + 1]);
+    }
+    for b in BINS / 2 + 1..BINS {
+        lin_bin[b] = lin_bin[b].max(lin_bin[b - 1]);
+    }
     let interp = |z: f64| -> f64 {
         let t = (z / (max_dn as f64 + 1.0) * BINS as f64 - 0.5).clamp(0.0, (BINS - 1) as f64);
         let i = (t.floor() as usize).min(BINS - 2);
@@ -763,7 +810,12 @@ pub fn recover_response(
         lin_bin[i] * (1.0 - f) + lin_bin[i + 1] * f
     };
     let (lo, hi) = (interp(black_dn as f64), interp(max_dn as f64));
-    let span = (max_dn as f64 - black_dn as f64) / (hi - lo).max(1e-30);
+    if !(hi > lo && hi.is_finite()) {
+        // No bracket spanned any of the range: nothing to recover.
+        tracing::warn!("no response could be recovered from the floodlit bracket; assuming linear");
+        return (0..=max_dn).map(|z| z as f32).collect();
+    }
+    let span = (max_dn as f64 - black_dn as f64) / (hi - lo);
     (0..=max_dn as usize)
         .map(|z| (black_dn as f64 + (interp(z as f64) - lo) * span) as f32)
         .collect()

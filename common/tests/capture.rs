@@ -398,13 +398,16 @@ fn a_non_linear_sensor_is_linearised_by_a_recovered_response() {
         e
     };
     // The curve comes from one floodlit bracket, so its scale error depends on
-    // the noise: 3% to 10% over seeds 77 to 80. Hold the median of three draws.
-    let mut recovered: Vec<_> = [77, 78, 79]
+    // the noise: 1.4% to 11% over seeds 60 to 83. Hold the median of four
+    // draws; seed 75's curve had turned upwards below its data and mapped
+    // black above saturation (relight error 1e33) before the low end followed
+    // a power law and the curve was kept monotone.
+    let mut recovered: Vec<_> = [75, 77, 78, 79]
         .iter()
         .map(|&sd| run(ResponseMode::Recover, sd))
         .collect();
     recovered.sort_by(|a, b| a.relight_rel_rmse.total_cmp(&b.relight_rel_rmse));
-    let median = &recovered[1];
+    let median = &recovered[2];
     assert!(median.relight_rel_rmse < 0.1, "recovered: {median:?}");
     assert!(
         recovered
