@@ -324,12 +324,25 @@ fn frames(a: &BenchArgs, b: &mut Bench) {
                             })
                             .collect();
                         // A long capture (the paper's row at the size runs
-                        // for tens of minutes) reports each level as it ends, so a
-                        // run cut short still shows how far it got.
+                        // for an hour, most of it in its last level) reports each
+                        // level as it ends and a long level every minute, so a run
+                        // cut short still shows how far it got.
                         let started = Instant::now();
                         let mut patterns = 0;
+                        let mut reported = Instant::now();
                         let c = capture_in_process(&mut cams, &settings, &mut |e| {
+                            if let CaptureEvent::Progress { level, frame, frames, .. } = e {
+                                if reported.elapsed().as_secs() >= 60 {
+                                    reported = Instant::now();
+                                    eprintln!(
+                                        "    {} x{cameras} {name} seed {seed}: level {level}, frame {frame} of {frames}, {:.0} s",
+                                        kind.name(),
+                                        started.elapsed().as_secs_f64()
+                                    );
+                                }
+                            }
                             if let CaptureEvent::LevelDone { stats, .. } = e {
+                                reported = Instant::now();
                                 patterns += stats.frames;
                                 if started.elapsed().as_secs() >= 30 {
                                     eprintln!(
