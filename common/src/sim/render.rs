@@ -8,7 +8,7 @@
 //! light a large share of the projector use the row-wise product instead; both
 //! compute the same matrix product (to float rounding).
 
-use super::scene::{CameraTruth, LowRank};
+use super::scene::{add, CameraTruth, LowRank};
 use crate::acquisition::Rgb;
 use crate::geometry::ProjectorSize;
 
@@ -20,6 +20,8 @@ pub struct Light {
     pub dark: f32,
     /// (projector pixel, raster value) of every lit pixel, ascending.
     pub lit: Vec<(u32, f32)>,
+    /// The light as an image, made once for all cameras of a dense frame.
+    image: std::sync::OnceLock<Vec<Rgb>>,
 }
 
 impl Light {
@@ -35,16 +37,19 @@ impl Light {
             pixels: raster.len(),
             dark,
             lit,
+            image: Default::default(),
         }
     }
 
     /// The emitted light as an image, one RGB value per projector pixel.
-    pub fn image(&self) -> Vec<Rgb> {
-        let mut out = vec![[self.dark; 3]; self.pixels];
-        for &(j, v) in &self.lit {
-            out[j as usize] = [v + self.dark; 3];
-        }
-        out
+    pub fn image(&self) -> &[Rgb] {
+        self.image.get_or_init(|| {
+            let mut out = vec![[self.dark; 3]; self.pixels];
+            for &(j, v) in &self.lit {
+                out[j as usize] = [v + self.dark; 3];
+            }
+            out
+        })
     }
 
     /// Whether reading the lit pixels' columns beats the row-wise product: a
@@ -165,7 +170,7 @@ impl CameraTruth {
     pub fn render(&self, p: ProjectorSize, light: &Light) -> Vec<Rgb> {
         assert_eq!(light.pixels, p.pixels());
         if !light.sparse() {
-            return self.apply(p, &light.image());
+            return self.apply(p, light.image());
         }
         let cols = self.by_column.get_or_init(|| Columns::build(self, p));
         let mut out: Vec<Rgb> = cols
@@ -176,21 +181,14 @@ impl CameraTruth {
         for (part, rows) in cols.colour.iter().zip(&self.rows) {
             for &(j, v) in &light.lit {
                 for (k, w) in part.column(j) {
-                    let (c, o) = (rows.colour[k], &mut out[k]);
-                    let w = w * v;
-                    o[0] += c[0] * w;
-                    o[1] += c[1] * w;
-                    o[2] += c[2] * w;
+                    add(&mut out[k], rows.colour[k], w * v);
                 }
             }
         }
         if let Some(part) = &cols.rgb {
             for &(j, v) in &light.lit {
                 for (k, t) in part.column(j) {
-                    let o = &mut out[k];
-                    o[0] += t[0] * v;
-                    o[1] += t[1] * v;
-                    o[2] += t[2] * v;
+                    add(&mut out[k], t, v);
                 }
             }
         }
@@ -209,10 +207,7 @@ impl LowRank {
         for &(j, v) in lit {
             let b = self.b[j as usize];
             for (q, w) in Self::weights(self.proj_grid, p.width, p.height, j as usize) {
-                let w = w * v;
-                acc[q][0] += b[0] * w;
-                acc[q][1] += b[1] * w;
-                acc[q][2] += b[2] * w;
+                add(&mut acc[q], b, w * v);
             }
         }
         acc
@@ -262,7 +257,7 @@ mod tests {
             let light = Light::of_raster(&raster, 0.01);
             assert!(light.sparse());
             let by_columns = cam.render(p, &light);
-            let by_rows = cam.apply(p, &light.image());
+            let by_rows = cam.apply(p, light.image());
             let scale = by_rows.iter().flatten().fold(0.0f32, |m, v| m.max(*v));
             assert!(scale > 0.0, "{kind:?} is dark");
             for (k, (a, b)) in by_columns.iter().zip(&by_rows).enumerate() {
@@ -282,9 +277,6 @@ mod tests {
     fn a_light_is_its_raster_over_the_dark_level() {
         let light = Light::of_raster(&[0, 1, 0, 2], 0.25);
         assert_eq!(light.lit, vec![(1, 1.0), (3, 2.0)]);
-        assert_eq!(
-            light.image(),
-            vec![[0.25; 3], [1.25; 3], [0.25; 3], [2.25; 3]]
-        );
+        assert_eq!(light.image(), &[[0.25; 3], [1.25; 3], [0.25; 3], [2.25; 3]]);
     }
 }

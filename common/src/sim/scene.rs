@@ -189,7 +189,7 @@ pub struct SimScene {
     pub cameras: Vec<CameraTruth>,
 }
 
-fn add(a: &mut Rgb, b: Rgb, s: f32) {
+pub(super) fn add(a: &mut Rgb, b: Rgb, s: f32) {
     a[0] += b[0] * s;
     a[1] += b[1] * s;
     a[2] += b[2] * s;
