@@ -83,6 +83,9 @@ pub struct CameraPipeline {
     tracker: Option<Box<dyn PixelTracker>>,
     /// [`fingerprint`] of the calibration (0 before it).
     calibration_id: u64,
+    /// Merges into fresh memory and into buffers handed back, since the
+    /// last level ended (logged at debug level).
+    merges: (usize, usize),
 }
 
 impl CameraPipeline {
@@ -107,6 +110,7 @@ impl CameraPipeline {
             },
             tracker: None,
             calibration_id: 0,
+            merges: (0, 0),
         }
     }
 
@@ -210,7 +214,8 @@ impl CameraPipeline {
 
     /// Merges one bracket into an HDR image (after calibration), into a
     /// buffer the tracker has done with where it has one (fresh memory
-    /// costs a page fault per 4 KiB).
+    /// costs a page fault per 4 KiB; a capture takes it for its first few
+    /// frames only, until its tracker has buffers to hand back).
     pub fn merge(&mut self, frames: &[RawFrame]) -> Result<Vec<Rgb>, String> {
         let dark = self.dark.as_ref().ok_or("merge before calibration")?;
         if let Some(f) = frames
@@ -226,8 +231,14 @@ impl CameraPipeline {
             ));
         }
         let mut out = match self.tracker.as_mut().and_then(|t| t.spare_image()) {
-            Some(buffer) if buffer.len() == self.pixels => buffer,
-            _ => vec![[0.0; 3]; self.pixels],
+            Some(buffer) if buffer.len() == self.pixels => {
+                self.merges.1 += 1;
+                buffer
+            }
+            _ => {
+                self.merges.0 += 1;
+                vec![[0.0; 3]; self.pixels]
+            }
         };
         merge_into(frames, dark, &self.response, &self.params, &mut out);
         Ok(out)
@@ -283,6 +294,12 @@ impl CameraPipeline {
     }
 
     pub fn end_level(&mut self) -> Result<LevelOutput, String> {
+        let (fresh, recycled) = std::mem::take(&mut self.merges);
+        tracing::debug!(
+            fresh,
+            recycled,
+            "merges of the level (into fresh memory, into buffers used before)"
+        );
         Ok(self.tracker()?.end_level())
     }
 
@@ -507,5 +524,38 @@ mod tests {
         let mut c = rig.pipeline();
         c.restore(&calibration, None).unwrap();
         assert_eq!(c.checkpoint(true).unwrap(), calibration);
+    }
+
+    /// A capture merges into fresh memory only until its tracker has
+    /// buffers to hand back: at most one level's worth of frames, however
+    /// many levels follow.
+    #[test]
+    fn merges_reuse_the_buffers_of_earlier_levels() {
+        let mut rig = Rig::new(3);
+        let (mut pl, cal) = rig.calibrated();
+        let mut planner = rig.settings.scheme.planner(rig.projector);
+        let (mut fresh, mut merges, mut widest) = (0, 0, 0);
+        let mut summaries = vec![cal.summary];
+        while let Some(plan) = planner.next_level(&summaries) {
+            let ladder = rig.settings.bracket.exposures_us.clone();
+            pl.begin_level(&plan).unwrap();
+            for (f, pattern) in plan.frames.iter().enumerate() {
+                let shot = rig.shoot(pattern, &ladder);
+                let image = pl.merge(&shot).unwrap();
+                pl.observe(f, image).unwrap();
+            }
+            fresh += pl.merges.0;
+            merges += pl.merges.0 + pl.merges.1;
+            widest = widest.max(plan.frames.len());
+            summaries = vec![pl.end_level().unwrap().summary];
+        }
+        assert!(
+            merges > 2 * (widest + 1),
+            "{merges} merges: too few levels to tell"
+        );
+        assert!(
+            fresh <= widest + 1,
+            "{fresh} of {merges} merges into fresh memory; the widest level has {widest} frames"
+        );
     }
 }

@@ -105,11 +105,15 @@ struct PlannerRow {
 #[derive(Serialize)]
 struct AgentRow {
     camera: String,
-    /// The slower kind of frame's merge and observation: every pixel lit
-    /// (the image kept, so merged into fresh memory) or 7 of 16 (merged into
-    /// a recycled buffer, values gathered).
+    /// A frame's merge as the agent runs it after a capture's first frames
+    /// (into a buffer the tracker handed back), and the slower kind of
+    /// frame's observation: every pixel lit (the image kept) or 7 of 16
+    /// (values gathered).
     merge_ms: f64,
     track_ms: f64,
+    /// The merge into fresh memory: a capture's first frames only, until
+    /// the tracker has buffers to hand back (5 of 308 in the plane capture
+    /// at 1024 x 768; `RUST_LOG=common::pipeline=debug` counts them per level).
     merge_fresh_ms: f64,
     track_every_pixel_ms: f64,
     merge_recycled_ms: f64,
@@ -438,8 +442,8 @@ fn agent(w: u32, h: u32) -> AgentRow {
     let (mut fresh, mut recycled, mut every, mut some, mut mem) =
         (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for i in 0..5 {
-        // Into fresh memory: a frame's merge where the tracker keeps every
-        // image (frames lighting most pixels).
+        // Into fresh memory, as a capture's first frames merge (before the
+        // tracker has buffers to hand back); the tracker keeps the image.
         let t = Instant::now();
         let img = input.merge();
         fresh.push(t.elapsed().as_secs_f64() * 1e3);
@@ -467,12 +471,10 @@ fn agent(w: u32, h: u32) -> AgentRow {
     }
     let (fresh_ms, recycled_ms, memory_pass_ms) = (median(fresh), median(recycled), median(mem));
     let (every_ms, some_ms) = (median(every), median(some));
-    // The slower of the two kinds of frame.
-    let (merge_ms, track_ms) = if fresh_ms + every_ms >= recycled_ms + some_ms {
-        (fresh_ms, every_ms)
-    } else {
-        (recycled_ms, some_ms)
-    };
+    // A frame after the capture's first few: merged into a buffer handed
+    // back (the merge does not depend on what the frame lights), then the
+    // slower of the two kinds of observation.
+    let (merge_ms, track_ms) = (recycled_ms, every_ms.max(some_ms));
     let level_end = (w * h <= 640 * 480).then(|| {
         let img = input.merge();
         let at = &mut input.some_pixels;
@@ -488,7 +490,7 @@ fn agent(w: u32, h: u32) -> AgentRow {
     });
     let total = merge_ms + track_ms;
     eprintln!(
-        "  agent {w}x{h}: every pixel lit: merge {fresh_ms:.2} ms (fresh memory) + track {every_ms:.2} ms; 7 of 16 lit: merge {recycled_ms:.2} ms (recycled buffer) + track {some_ms:.2} ms; memory pass {memory_pass_ms:.2} ms"
+        "  agent {w}x{h}: merge {recycled_ms:.2} ms (into a buffer handed back; {fresh_ms:.2} ms into fresh memory, a capture's first frames); track {every_ms:.2} ms (every pixel lit), {some_ms:.2} ms (7 of 16); memory pass {memory_pass_ms:.2} ms"
     );
     if let Some((ms, frames)) = level_end {
         eprintln!("  agent {w}x{h}: end of a {frames}-frame level {ms:.0} ms (7 of 16 pixels)");
@@ -727,8 +729,8 @@ fn print_table(b: &Bench) {
     }
     for r in &b.agent {
         println!(
-            "agent per frame {}: {:.1} ms (merge {:.1} + track {:.1}), {:.1}x one memory pass of {:.1} ms (targets < 33 ms, < 3x)",
-            r.camera, r.total_ms, r.merge_ms, r.track_ms, r.over_memory_pass, r.memory_pass_ms
+            "agent per frame {}: {:.1} ms (merge {:.1} + track {:.1}), {:.1}x one memory pass of {:.1} ms (targets < 33 ms, < 3x); a capture's first frames merge into fresh memory: {:.1} ms",
+            r.camera, r.total_ms, r.merge_ms, r.track_ms, r.over_memory_pass, r.memory_pass_ms, r.merge_fresh_ms
         );
     }
     if let Some(c) = &b.codec {
