@@ -92,67 +92,6 @@ pub struct DarkReference {
     pub mean: Vec<Vec<[f32; 3]>>,
     /// Temporal noise (one sigma) of one dark sample, in DN, at the longest exposure.
     pub noise_dn: f32,
-    /// `mean` as the merge reads it (made on the first merge).
-    #[serde(skip)]
-    pub packed: PackedDark,
-}
-
-/// The dark levels in 16-bit fixed point, `step` DN apart (1/16 DN up to
-/// 4096 DN, coarser only where some pixel's dark level is higher): the
-/// merge's reads of them are half the bytes of `f32`s, and at 2048 x 2048
-/// the merge is bound by memory (it reads the raw bracket and a dark frame
-/// per exposure). Rounding moves a dark level by at most half a step, a
-/// small fraction of a sensor's read noise.
-#[derive(Clone, Default)]
-pub struct PackedDark(std::sync::OnceLock<Packed>);
-
-#[derive(Clone)]
-struct Packed {
-    step: f32,
-    /// Per exposure, R, G, B of every pixel.
-    mean: Vec<Vec<u16>>,
-}
-
-/// Finest step of the packed dark levels, in DN.
-const DARK_STEP: f32 = 1.0 / 16.0;
-
-impl PackedDark {
-    fn get(&self, mean: &[Vec<[f32; 3]>]) -> &Packed {
-        self.0.get_or_init(|| {
-            let top = mean
-                .iter()
-                .flat_map(|m| m.as_flattened())
-                .fold(0.0f32, |a, &v| a.max(v));
-            let mut step = DARK_STEP;
-            while top / step > u16::MAX as f32 {
-                step *= 2.0;
-            }
-            let mean = mean
-                .iter()
-                .map(|m| {
-                    m.as_flattened()
-                        .par_iter()
-                        .with_min_len(1 << 14)
-                        .map(|&v| (v / step).round().clamp(0.0, u16::MAX as f32) as u16)
-                        .collect()
-                })
-                .collect();
-            Packed { step, mean }
-        })
-    }
-}
-
-/// A cache: equal whatever it holds.
-impl PartialEq for PackedDark {
-    fn eq(&self, _: &Self) -> bool {
-        true
-    }
-}
-
-impl std::fmt::Debug for PackedDark {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str("PackedDark")
-    }
 }
 
 impl DarkReference {
@@ -200,22 +139,16 @@ impl DarkReference {
             exposures_us,
             mean,
             noise_dn,
-            packed: PackedDark::default(),
         }
     }
 
-    fn index(&self, exposure_us: u32) -> usize {
-        self.exposures_us
+    fn for_exposure(&self, exposure_us: u32) -> &[[f32; 3]] {
+        let i = self
+            .exposures_us
             .iter()
             .position(|&e| e == exposure_us)
-            .unwrap_or_else(|| panic!("no dark frame for exposure {exposure_us} us"))
-    }
-
-    /// The packed dark levels of `exposure_us` (R, G, B of every pixel) and
-    /// their step in DN.
-    fn packed(&self, exposure_us: u32) -> (&[u16], f32) {
-        let p = self.packed.get(&self.mean);
-        (&p.mean[self.index(exposure_us)], p.step)
+            .unwrap_or_else(|| panic!("no dark frame for exposure {exposure_us} us"));
+        &self.mean[i]
     }
 
     /// For every exposure (shortest first), the brightest radiometric value the
@@ -350,13 +283,12 @@ fn merge_with(
         .iter()
         .map(|f| {
             assert_eq!(f.data.len(), n, "frames of one bracket differ in size");
-            let (dark, dark_step) = dark.packed(f.exposure_us);
+            let dark = dark.for_exposure(f.exposure_us).as_flattened();
             assert_eq!(dark.len(), 3 * n, "dark frame of another size");
             let scale = f.exposure_us as f32 * f.gain * response.radiometric_scale;
             Run {
                 raw: f.data.as_flattened(),
                 dark,
-                dark_step,
                 scale,
                 top,
                 floor_dn: params.floor_dn,
@@ -389,7 +321,7 @@ fn merge_with(
             for (j, o) in out.iter_mut().enumerate() {
                 let mut sums = SampleSums::default();
                 for r in &runs {
-                    sums.add(r, response.lin(r.raw[j]), r.dark[j] as f32 * r.dark_step);
+                    sums.add(r, response.lin(r.raw[j]), r.dark[j]);
                 }
                 *o = sums.value();
             }
@@ -451,15 +383,11 @@ fn merge_fused_any<const N: usize>(runs: &[Run; N], response: &SensorResponse, o
 fn fused_samples<const N: usize>(runs: &[Run; N], lin: impl Fn(u16) -> f32, out: &mut [f32]) {
     let len = out.len();
     let raw: [&[u16]; N] = std::array::from_fn(|e| &runs[e].raw[..len]);
-    let dark: [&[u16]; N] = std::array::from_fn(|e| &runs[e].dark[..len]);
+    let dark: [&[f32]; N] = std::array::from_fn(|e| &runs[e].dark[..len]);
     for j in 0..len {
         let mut sums = SampleSums::default();
         for e in 0..N {
-            sums.add(
-                &runs[e],
-                lin(raw[e][j]),
-                dark[e][j] as f32 * runs[e].dark_step,
-            );
+            sums.add(&runs[e], lin(raw[e][j]), dark[e][j]);
         }
         out[j] = sums.value();
     }
@@ -539,9 +467,7 @@ impl SampleSums {
 #[derive(Clone, Copy)]
 struct Run<'a> {
     raw: &'a [u16],
-    /// Packed dark levels ([`PackedDark`]), `dark_step` DN apart.
-    dark: &'a [u16],
-    dark_step: f32,
+    dark: &'a [f32],
     /// Radiometric units to DN: exposure x gain x the sensor's scale.
     scale: f32,
     /// Linear DN from which a sample counts as saturated.
@@ -591,7 +517,6 @@ mod tests {
             exposures_us: vec![100, 400, 1600],
             mean: vec![vec![[64.0; 3]]; 3],
             noise_dn: 2.0,
-            packed: Default::default(),
         };
         let params = MergeParams {
             floor_dn: 10.0,
@@ -619,49 +544,8 @@ mod tests {
             exposures_us: vec![10, 1000],
             mean: vec![],
             noise_dn: 3.0,
-            packed: Default::default(),
         };
         assert!((dark.noise_floor(4.0, 2.0, &resp) - 4.0 * 3.0 / 1000.0).abs() < 1e-9);
-    }
-
-    /// Packed dark levels are within half a step of the measured ones, the
-    /// step 1/16 DN unless some level would not fit 16 bits.
-    #[test]
-    fn dark_levels_pack_to_within_half_a_step() {
-        let mut rng = crate::sim::Rng::new(5);
-        for (top, step) in [
-            (100.0f32, 1.0 / 16.0),
-            (4000.0, 1.0 / 16.0),
-            (5000.0, 1.0 / 8.0),
-            (70000.0, 2.0),
-        ] {
-            let mean: Vec<Vec<Rgb>> = (0..2)
-                .map(|_| {
-                    (0..500)
-                        .map(|_| [0; 3].map(|_: u8| top * rng.uniform()))
-                        .collect()
-                })
-                .collect();
-            let mut mean = mean;
-            mean[1][7] = [top, 0.0, top / 3.0];
-            let dark = DarkReference {
-                exposures_us: vec![10, 20],
-                mean: mean.clone(),
-                noise_dn: 1.0,
-                packed: Default::default(),
-            };
-            for (e, m) in [10, 20].into_iter().zip(&mean) {
-                let (packed, got_step) = dark.packed(e);
-                assert_eq!(got_step, step, "levels up to {top} DN");
-                for (&p, &v) in packed.iter().zip(m.as_flattened()) {
-                    let d = p as f32 * step;
-                    assert!(
-                        (d - v).abs() <= step / 2.0 * 1.0001,
-                        "{v} DN packed as {d} (step {step})"
-                    );
-                }
-            }
-        }
     }
 
     /// The merge as its definition reads, one sample at a time.
@@ -681,9 +565,7 @@ mod tests {
                     for f in frames {
                         let scale = f.exposure_us as f32 * f.gain * response.radiometric_scale;
                         let z = response.lin(f.data[k][c]);
-                        // The dark level as the merge keeps it (packed).
-                        let (packed, step) = dark.packed(f.exposure_us);
-                        let d = packed[3 * k + c] as f32 * step;
+                        let d = dark.for_exposure(f.exposure_us)[k][c];
                         let lo = d + params.floor_dn;
                         // Reciprocals taken once, as the merge does.
                         let (per_scale, per_half_top) = (1.0 / scale, 2.0 / top);
@@ -738,7 +620,6 @@ mod tests {
                 })
                 .collect(),
             noise_dn: 2.0,
-            packed: Default::default(),
         };
         // Per sample: half uniform over the whole range in every exposure
         // (some saturate, some sit at the floor), a quarter saturated in
