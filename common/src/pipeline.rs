@@ -83,9 +83,15 @@ pub struct CameraPipeline {
     tracker: Option<Box<dyn PixelTracker>>,
     /// [`fingerprint`] of the calibration (0 before it).
     calibration_id: u64,
-    /// Merges into fresh memory and into buffers handed back, since the
-    /// last level ended (logged at debug level).
-    merges: (usize, usize),
+    /// The capture's merges so far (logged at debug level as levels end).
+    merges: Merges,
+}
+
+/// Merges into fresh memory and into buffers the tracker handed back.
+#[derive(Clone, Copy, Debug, Default)]
+struct Merges {
+    fresh: usize,
+    reused: usize,
 }
 
 impl CameraPipeline {
@@ -110,7 +116,7 @@ impl CameraPipeline {
             },
             tracker: None,
             calibration_id: 0,
-            merges: (0, 0),
+            merges: Merges::default(),
         }
     }
 
@@ -232,11 +238,11 @@ impl CameraPipeline {
         }
         let mut out = match self.tracker.as_mut().and_then(|t| t.spare_image()) {
             Some(buffer) if buffer.len() == self.pixels => {
-                self.merges.1 += 1;
+                self.merges.reused += 1;
                 buffer
             }
             _ => {
-                self.merges.0 += 1;
+                self.merges.fresh += 1;
                 vec![[0.0; 3]; self.pixels]
             }
         };
@@ -294,11 +300,11 @@ impl CameraPipeline {
     }
 
     pub fn end_level(&mut self) -> Result<LevelOutput, String> {
-        let (fresh, recycled) = std::mem::take(&mut self.merges);
+        let Merges { fresh, reused } = self.merges;
         tracing::debug!(
             fresh,
-            recycled,
-            "merges of the level (into fresh memory, into buffers used before)"
+            reused,
+            "merges so far (into fresh memory, into buffers used before)"
         );
         Ok(self.tracker()?.end_level())
     }
@@ -534,21 +540,14 @@ mod tests {
         let mut rig = Rig::new(3);
         let (mut pl, cal) = rig.calibrated();
         let mut planner = rig.settings.scheme.planner(rig.projector);
-        let (mut fresh, mut merges, mut widest) = (0, 0, 0);
+        let mut widest = 0;
         let mut summaries = vec![cal.summary];
         while let Some(plan) = planner.next_level(&summaries) {
-            let ladder = rig.settings.bracket.exposures_us.clone();
-            pl.begin_level(&plan).unwrap();
-            for (f, pattern) in plan.frames.iter().enumerate() {
-                let shot = rig.shoot(pattern, &ladder);
-                let image = pl.merge(&shot).unwrap();
-                pl.observe(f, image).unwrap();
-            }
-            fresh += pl.merges.0;
-            merges += pl.merges.0 + pl.merges.1;
             widest = widest.max(plan.frames.len());
-            summaries = vec![pl.end_level().unwrap().summary];
+            summaries = vec![rig.level(&plan, &mut [&mut pl]).pop().unwrap().summary];
         }
+        let Merges { fresh, reused } = pl.merges;
+        let merges = fresh + reused;
         assert!(
             merges > 2 * (widest + 1),
             "{merges} merges: too few levels to tell"

@@ -112,8 +112,8 @@ struct AgentRow {
     merge_ms: f64,
     track_ms: f64,
     /// The merge into fresh memory: a capture's first frames only, until
-    /// the tracker has buffers to hand back (5 of 308 in the plane capture
-    /// at 1024 x 768; `RUST_LOG=common::pipeline=debug` counts them per level).
+    /// the tracker has buffers to hand back (5 of 248 merges in the plane
+    /// capture at 128 x 96; `RUST_LOG=common::pipeline=debug` counts them).
     merge_fresh_ms: f64,
     track_every_pixel_ms: f64,
     merge_recycled_ms: f64,
