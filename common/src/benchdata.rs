@@ -172,10 +172,7 @@ pub fn agent_input(w: u32, h: u32) -> AgentInput {
         })
         .collect();
     let dark = DarkReference::from_frames(&dark_frames, &response);
-    let params = MergeParams {
-        floor_dn: 5.0,
-        headroom_dn: 16.0,
-    };
+    let params = MergeParams { headroom_dn: 16.0 };
     let flood = merge(&raw, &dark, &response, &params);
     let every_pixel = at_level_3(&flood);
     let mut some = flood;

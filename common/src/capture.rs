@@ -222,6 +222,8 @@ pub enum CaptureEvent<'a> {
 pub struct Capture {
     pub transport: Transport,
     pub flood: Vec<Vec<Rgb>>,
+    /// Per camera, each pixel's noise floor (radiometric units).
+    pub floors: Vec<Vec<f32>>,
     pub stats: CaptureStats,
 }
 
@@ -337,12 +339,14 @@ pub fn capture_in_process(
     };
     let mut summaries: Vec<LevelSummary> = Vec::new();
     let mut flood = Vec::new();
+    let mut floors = Vec::new();
     for (i, pl) in pipelines.iter_mut().enumerate() {
         let cal = pl
             .calibrate()
             .expect("simulated calibration frames are consistent");
         stats.dark_noise_dn.push(cal.dark_noise_dn);
         stats.noise_floor.push(cal.noise_floor);
+        floors.push(cal.pixel_floors);
         if let Some(e) = cal.output.entries {
             transport.cameras[i].push(e);
         }
@@ -428,6 +432,7 @@ pub fn capture_in_process(
     Capture {
         transport,
         flood,
+        floors,
         stats,
     }
 }

@@ -4,8 +4,10 @@
 //! A merged value is in the scene's own units: the dark frame (sensor black level
 //! plus the projector's stray light) is subtracted exposure by exposure, then
 //! exposure time, gain and the camera's radiometric scale are divided out. Sample
-//! weights are zero at both ends of the sensor range, so saturated samples and
-//! samples in the noise floor never enter the average. Pure functions; no clock.
+//! weights are zero at saturation; every other sample enters the average, noise
+//! and all, so a pixel no light reaches averages to zero. The dark repeats also
+//! give each pixel's noise floor ([`DarkReference::pixel_floors`]). Pure
+//! functions; no clock.
 
 use crate::acquisition::Rgb;
 use rayon::prelude::*;
@@ -92,6 +94,126 @@ pub struct DarkReference {
     pub mean: Vec<Vec<[f32; 3]>>,
     /// Temporal noise (one sigma) of one dark sample, in DN, at the longest exposure.
     pub noise_dn: f32,
+    /// The temporal noise of a dark sample as a function of its mean.
+    pub noise: DarkNoise,
+}
+
+/// The temporal noise of a dark sample against its mean (the photon transfer
+/// line): variance = `offset_dn2 + per_dn * mean`, in DN, fitted over every
+/// pixel and exposure of the dark repeats. Read noise alone makes it flat;
+/// the light a projector's black still emits adds photon shot noise that
+/// grows with the mean (`per_dn` is then the sensor's DN per electron), and
+/// where a camera sees much of the projector's area through each pixel that
+/// noise is many times the read noise.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DarkNoise {
+    pub offset_dn2: f32,
+    pub per_dn: f32,
+    /// Dark brackets averaged into the reference (its mean carries 1/repeats
+    /// of a sample's variance into every frame it is subtracted from).
+    pub repeats: u32,
+}
+
+impl DarkNoise {
+    /// Noise from quantisation alone: a single repeat, nothing measured.
+    pub const QUANTISATION: DarkNoise = DarkNoise {
+        offset_dn2: 0.0,
+        per_dn: 0.0,
+        repeats: 1,
+    };
+
+    /// Variance (DN^2) of one sample whose dark mean is `mean` DN; never
+    /// below the 1/12 DN^2 of rounding to whole DN.
+    pub fn variance(&self, mean: f32) -> f32 {
+        (self.offset_dn2 + self.per_dn * mean).max(1.0 / 12.0)
+    }
+
+    /// Fits the line to the samples' (mean, unbiased variance) pairs, binned
+    /// by mean: least squares weighted by each bin's count over its variance
+    /// of a variance (2 sigma^4 / (repeats - 1) a sample), iterated from
+    /// equal weights. Unweighted, the few bright samples, whose variances
+    /// scatter by hundreds of DN^2, set the line, and it missed the read
+    /// noise at the dark level by more than the read noise itself. A slope
+    /// the data do not support (negative) gives a flat line.
+    fn fit(bins: &NoiseBins, repeats: u32) -> DarkNoise {
+        let used = bins.n.iter().filter(|&&n| n > 0.0).count();
+        if used == 0 || repeats < 2 {
+            return DarkNoise::QUANTISATION;
+        }
+        let (mut offset, mut per_dn) = (0.0f64, 0.0f64);
+        for round in 0..4 {
+            let (mut w, mut wm, mut wv, mut wmm, mut wmv) = (0.0, 0.0, 0.0, 0.0, 0.0);
+            for i in 0..NOISE_BINS {
+                let n = bins.n[i];
+                if n == 0.0 {
+                    continue;
+                }
+                let (m, v) = (bins.m[i] / n, bins.v[i] / n);
+                let model = (offset + per_dn * m).max(1.0 / 12.0);
+                let weight = if round == 0 { n } else { n / (model * model) };
+                w += weight;
+                wm += weight * m;
+                wv += weight * v;
+                wmm += weight * m * m;
+                wmv += weight * m * v;
+            }
+            let (mean_m, mean_v) = (wm / w, wv / w);
+            let var_m = wmm / w - mean_m * mean_m;
+            let cov = wmv / w - mean_m * mean_v;
+            per_dn = if used >= 2 && var_m > 1e-9 {
+                (cov / var_m).max(0.0)
+            } else {
+                0.0
+            };
+            offset = mean_v - per_dn * mean_m;
+        }
+        DarkNoise {
+            offset_dn2: offset as f32,
+            per_dn: per_dn as f32,
+            repeats,
+        }
+    }
+}
+
+/// Bins of [`DarkNoise::fit`] over the sample means: per bin the samples,
+/// and the sums of their means and variances (f64: millions of samples).
+const NOISE_BINS: usize = 256;
+
+struct NoiseBins {
+    /// The linear DN of bin 0's lower edge, and bins per DN.
+    from: f32,
+    per_dn: f32,
+    n: Vec<f64>,
+    m: Vec<f64>,
+    v: Vec<f64>,
+}
+
+impl NoiseBins {
+    fn new(from: f32, to: f32) -> Self {
+        NoiseBins {
+            from,
+            per_dn: NOISE_BINS as f32 / (to - from).max(1.0),
+            n: vec![0.0; NOISE_BINS],
+            m: vec![0.0; NOISE_BINS],
+            v: vec![0.0; NOISE_BINS],
+        }
+    }
+
+    fn add(&mut self, m: f64, v: f64) {
+        let i = (((m as f32 - self.from) * self.per_dn) as usize).min(NOISE_BINS - 1);
+        self.n[i] += 1.0;
+        self.m[i] += m;
+        self.v[i] += v;
+    }
+
+    fn join(mut self, o: NoiseBins) -> Self {
+        for i in 0..NOISE_BINS {
+            self.n[i] += o.n[i];
+            self.m[i] += o.m[i];
+            self.v[i] += o.v[i];
+        }
+        self
+    }
 }
 
 impl DarkReference {
@@ -135,10 +257,48 @@ impl DarkReference {
         } else {
             0.0
         };
+        // The noise line from every sample that no repeat saw at either end
+        // of the sensor's range and whose mean is in the lower three
+        // quarters of it (samples within a few sigmas of saturation lose the
+        // top of their spread, short of reaching it).
+        let top = response.lin(response.max_dn);
+        let bottom = response.lin(0);
+        let fit_below = bottom + 0.75 * (top - bottom);
+        let repeats = frames.len();
+        // Chunk by chunk in parallel, summed in order (the same bits every run).
+        let chunks: Vec<(usize, usize)> = (0..exposures_us.len())
+            .flat_map(|e| (0..n).step_by(MERGE_CHUNK).map(move |at| (e, at)))
+            .collect();
+        let sums = chunks
+            .into_par_iter()
+            .map(|(e, at)| {
+                let mut sums = NoiseBins::new(bottom, fit_below);
+                for j in at..(at + MERGE_CHUNK).min(n) {
+                    for c in 0..3 {
+                        let (mut s, mut ss, mut clipped) = (0.0f64, 0.0f64, false);
+                        for rep in frames {
+                            let z = response.lin(rep[e].data[j][c]);
+                            clipped |= z >= top || z <= bottom;
+                            s += z as f64;
+                            ss += (z as f64) * (z as f64);
+                        }
+                        let r = repeats as f64;
+                        let m = s / r;
+                        if !clipped && m < fit_below as f64 {
+                            sums.add(m, (ss - s * m) / (r - 1.0).max(1.0));
+                        }
+                    }
+                }
+                sums
+            })
+            .collect::<Vec<_>>()
+            .into_iter()
+            .fold(NoiseBins::new(bottom, fit_below), NoiseBins::join);
         DarkReference {
             exposures_us,
             mean,
             noise_dn,
+            noise: DarkNoise::fit(&sums, repeats as u32),
         }
     }
 
@@ -175,21 +335,65 @@ impl DarkReference {
             .collect()
     }
 
-    /// The HDR noise floor in radiometric units: `sigmas` standard deviations of a
-    /// dark sample at the longest exposure, exposure and gain divided out.
-    pub fn noise_floor(&self, sigmas: f32, gain: f32, response: &SensorResponse) -> f32 {
-        let t = *self.exposures_us.last().unwrap() as f32;
-        // Quantisation alone leaves 1/sqrt(12) DN of noise even on a perfect sensor.
-        let sigma = self.noise_dn.max(0.29);
-        sigmas * sigma / (t * gain * response.radiometric_scale)
+    /// Per pixel, the noise floor its measurements are held to (radiometric
+    /// units): `sigmas` standard deviations of what the pixel reads in a frame
+    /// that sends it no light, the frame's sample less the reference's mean.
+    /// That is its dark sample's noise ([`DarkNoise`], from the pixel's own
+    /// dark level) and the reference's, at the longest exposure whose dark
+    /// level leaves `sigmas` of that noise below saturation: where the
+    /// projector's black saturates a pixel's long exposures, the merge takes
+    /// its value from a shorter one. The channel with the highest floor sets
+    /// the pixel's (trackers compare a measurement's peak channel). A pixel
+    /// that saturates at every exposure gets its shortest exposure's floor.
+    pub fn pixel_floors(
+        &self,
+        sigmas: f32,
+        gain: f32,
+        response: &SensorResponse,
+        params: &MergeParams,
+    ) -> Vec<f32> {
+        let top = response.lin(response.max_dn) - params.headroom_dn;
+        let with_reference = (1.0 + 1.0 / self.noise.repeats.max(1) as f32).sqrt();
+        let per_scale: Vec<f32> = self
+            .exposures_us
+            .iter()
+            .map(|&e| sigmas * with_reference / (e as f32 * gain * response.radiometric_scale))
+            .collect();
+        let n = self.mean.first().map_or(0, |m| m.len());
+        let mut out = vec![0.0f32; n];
+        out.par_chunks_mut(MERGE_CHUNK)
+            .enumerate()
+            .for_each(|(i, out)| {
+                for (j, o) in out.iter_mut().enumerate() {
+                    let k = i * MERGE_CHUNK + j;
+                    *o = (0..3)
+                        .map(|c| {
+                            let mut floor = f32::INFINITY;
+                            for (e, mean) in self.mean.iter().enumerate() {
+                                let m = mean[k][c];
+                                let sigma = self.noise.variance(m).sqrt();
+                                if e == 0 || m + sigmas * sigma < top {
+                                    floor = floor.min(sigma * per_scale[e]);
+                                }
+                            }
+                            floor
+                        })
+                        .fold(0.0, f32::max);
+                }
+            });
+        out
     }
 }
 
 /// How samples are weighted.
+///
+/// Every sample short of saturation enters the weighted mean, however close
+/// to the dark level: until 2026-12-17 samples within a few sigmas of it got
+/// no weight, so a pixel the frame did not light took its value from
+/// whichever exposures' noise happened to be positive, and read noise above
+/// its floor 30 to 100 times as often as Gaussian noise would.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct MergeParams {
-    /// Samples less than this many DN above the dark level get zero weight.
-    pub floor_dn: f32,
     /// Samples within this many DN of `max_dn` get zero weight (saturation).
     pub headroom_dn: f32,
 }
@@ -291,7 +495,6 @@ fn merge_with(
                 dark,
                 scale,
                 top,
-                floor_dn: params.floor_dn,
                 per_scale: 1.0 / scale,
                 per_half_top: 2.0 / top,
             }
@@ -399,7 +602,8 @@ fn fused_samples<const N: usize>(runs: &[Run; N], lin: impl Fn(u16) -> f32, out:
 struct SampleSums {
     num: f32,
     den: f32,
-    /// The longest exposure's value where the sample was at or below the floor.
+    /// The longest exposure's value where the sample was not saturated
+    /// (what a sample whose weights are all zero, at 0 DN, takes).
     low: f32,
     has_low: bool,
     /// The shortest exposure's value where the sample was saturated.
@@ -416,35 +620,31 @@ impl SampleSums {
         let Run {
             scale,
             top,
-            floor_dn,
             per_scale,
             per_half_top,
             ..
         } = *run;
-        let lo = d + floor_dn;
         let signal = z - d;
         let saturated = z >= top;
-        // `&`, not `&&`: no branch.
-        let low = !saturated & (z <= lo);
         // Debevec and Malik's hat over the sensor's linear range [0, top],
         // zero at both ends, times exposure: longer exposures of the same
         // value carry less relative noise. (No division here: a division
         // per sample and exposure was most of the merge's time.)
         let w = 1.0 - (z * per_half_top - 1.0).abs();
-        let used = !saturated & !low;
+        let used = !saturated;
         self.num += if used { w * signal } else { 0.0 };
         self.den += if used { w * scale } else { 0.0 };
         let value = signal * per_scale;
-        // The last low one is the longest, the first saturated one the shortest.
-        self.low = if low { value } else { self.low };
-        self.has_low |= low;
+        // The last used one is the longest, the first saturated one the shortest.
+        self.low = if used { value } else { self.low };
+        self.has_low |= used;
         let first_high = saturated & !self.has_high;
         self.high = if first_high { value } else { self.high };
         self.has_high |= saturated;
     }
 
-    /// The weighted mean; where no exposure had weight, the longest low or
-    /// the shortest saturated exposure's value (0 if neither).
+    /// The weighted mean; where no exposure had weight, the longest
+    /// unsaturated or the shortest saturated exposure's value (0 if neither).
     #[inline(always)]
     fn value(&self) -> f32 {
         let fallback = if self.has_low {
@@ -472,8 +672,6 @@ struct Run<'a> {
     scale: f32,
     /// Linear DN from which a sample counts as saturated.
     top: f32,
-    /// Samples this many DN above the dark level or less get no weight.
-    floor_dn: f32,
     /// `1 / scale`.
     per_scale: f32,
     /// `2 / top`.
@@ -517,24 +715,38 @@ mod tests {
             exposures_us: vec![100, 400, 1600],
             mean: vec![vec![[64.0; 3]]; 3],
             noise_dn: 2.0,
+            noise: DarkNoise::QUANTISATION,
         };
-        let params = MergeParams {
-            floor_dn: 10.0,
-            headroom_dn: 20.0,
-        };
+        let params = MergeParams { headroom_dn: 20.0 };
         // Radiance 5: 100us -> 64 + 1000, 400us -> 64 + 4000 (near top), 1600us saturated.
         let frames = [frame(100, 1064), frame(400, 4064), frame(1600, 4095)];
         let v = merge(&frames, &dark, &resp, &params);
         // 4064 is within 20 DN of the top: excluded. Only the first sample counts.
         assert!((v[0][0] - 5.0).abs() < 1e-4, "{:?}", v[0]);
-        // A dim value: only the longest exposure is above the floor.
+        // A dim value: every exposure enters, weighted by its hat (z / half
+        // of the 4075 DN top here) times its exposure, noise in the short
+        // ones and all: (130 x 1 + 136 x 4 + 192 x 32) / (130 x 200 + 136 x
+        // 800 + 192 x 3200) radiometric units.
         let frames = [frame(100, 65), frame(400, 68), frame(1600, 64 + 32)];
         let v = merge(&frames, &dark, &resp, &params);
-        assert!((v[0][0] - 0.01).abs() < 1e-6, "{:?}", v[0]);
+        let want = 6818.0 / 749_200.0;
+        assert!((v[0][0] - want).abs() < 1e-7, "{:?}, want {want}", v[0]);
+        // Dark noise on both sides of the dark level averages out instead of
+        // taking the positive samples alone: -2, +1 and -1 DN.
+        let frames = [frame(100, 62), frame(400, 65), frame(1600, 63)];
+        let v = merge(&frames, &dark, &resp, &params);
+        let want =
+            (124.0 * -2.0 + 130.0 + -126.0) / (124.0 * 200.0 + 130.0 * 800.0 + 126.0 * 3200.0);
+        assert!((v[0][0] - want).abs() < 1e-8, "{:?}, want {want}", v[0]);
     }
 
+    /// A pixel's floor by hand: 4 sigmas of 2 DN, times sqrt(1 + 1/2) for a
+    /// reference of two repeats, over exposure x gain x scale, at the
+    /// longest exposure its dark level leaves 4 sigmas below saturation
+    /// (4095 - 20 DN headroom): 1000 us for pixel 0; pixel 1's black sits at
+    /// 4070 DN there, so 10 us; pixel 2 saturates at both and takes 10 us.
     #[test]
-    fn noise_floor_scales_with_the_longest_exposure() {
+    fn a_pixels_floor_is_at_its_longest_exposure_short_of_saturation() {
         let resp = SensorResponse {
             max_dn: 4095,
             radiometric_scale: 0.5,
@@ -542,10 +754,24 @@ mod tests {
         };
         let dark = DarkReference {
             exposures_us: vec![10, 1000],
-            mean: vec![],
-            noise_dn: 3.0,
+            mean: vec![
+                vec![[64.0; 3], [80.0, 64.0, 64.0], [4090.0; 3]],
+                vec![[64.0; 3], [4070.0, 64.0, 64.0], [4095.0; 3]],
+            ],
+            noise_dn: 2.0,
+            noise: DarkNoise {
+                offset_dn2: 4.0,
+                per_dn: 0.0,
+                repeats: 2,
+            },
         };
-        assert!((dark.noise_floor(4.0, 2.0, &resp) - 4.0 * 3.0 / 1000.0).abs() < 1e-9);
+        let params = MergeParams { headroom_dn: 20.0 };
+        let floors = dark.pixel_floors(4.0, 2.0, &resp, &params);
+        let k = 4.0 * 2.0 * 1.5f32.sqrt() / (2.0 * 0.5);
+        let want = [k / 1000.0, k / 10.0, k / 10.0];
+        for (f, w) in floors.iter().zip(want) {
+            assert!((f / w - 1.0).abs() < 1e-6, "{floors:?}, want {want:?}");
+        }
     }
 
     /// The merge as its definition reads, one sample at a time.
@@ -566,14 +792,12 @@ mod tests {
                         let scale = f.exposure_us as f32 * f.gain * response.radiometric_scale;
                         let z = response.lin(f.data[k][c]);
                         let d = dark.for_exposure(f.exposure_us)[k][c];
-                        let lo = d + params.floor_dn;
                         // Reciprocals taken once, as the merge does.
                         let (per_scale, per_half_top) = (1.0 / scale, 2.0 / top);
                         if z >= top {
                             fallback.get_or_insert((z - d) * per_scale);
-                        } else if z <= lo {
-                            fallback = Some((z - d) * per_scale);
                         } else {
+                            fallback = Some((z - d) * per_scale);
                             let w = 1.0 - (z * per_half_top - 1.0).abs();
                             num += w * (z - d);
                             den += w * scale;
@@ -591,7 +815,7 @@ mod tests {
     }
 
     /// The vectorised merge gives the same bits as the definition, over
-    /// samples below the floor, saturated, in between, and every mix of them
+    /// samples at 0 DN, near the dark level, saturated, in between, and every mix of them
     /// across a bracket (in any order), for a linear and a non-linear sensor,
     /// and over more pixels than one task takes.
     #[test]
@@ -620,13 +844,15 @@ mod tests {
                 })
                 .collect(),
             noise_dn: 2.0,
+            noise: DarkNoise::QUANTISATION,
         };
-        // Per sample: half uniform over the whole range in every exposure
-        // (some saturate, some sit at the floor), a quarter saturated in
-        // every exposure, a quarter at the floor in every one (where only the
-        // fallback decides the value: the shortest saturated exposure's, the
-        // longest low one's).
-        let modes: Vec<u32> = (0..3 * n).map(|_| (rng.uniform() * 4.0) as u32).collect();
+        // Per sample: two fifths uniform over the whole range in every
+        // exposure (some saturate, some are dark), a fifth saturated in every
+        // exposure, a fifth at 0 DN in every one (where the hat gives no
+        // weight and only the fallback decides the value: the shortest
+        // saturated exposure's, the longest other one's), a fifth near the
+        // dark level.
+        let modes: Vec<u32> = (0..3 * n).map(|_| (rng.uniform() * 5.0) as u32).collect();
         let frames: Vec<RawFrame> = exposures
             .iter()
             .map(|&exposure_us| RawFrame {
@@ -636,17 +862,15 @@ mod tests {
                     .map(|k| {
                         [0, 1, 2].map(|c| match modes[3 * k + c] {
                             2 => 4085 + (rng.uniform() * 10.0) as u16,
-                            3 => 50 + (rng.uniform() * 10.0) as u16,
+                            3 => 0,
+                            4 => 50 + (rng.uniform() * 20.0) as u16,
                             _ => (rng.uniform() * 4096.0).min(4095.0) as u16,
                         })
                     })
                     .collect(),
             })
             .collect();
-        let params = MergeParams {
-            floor_dn: 5.0,
-            headroom_dn: 16.0,
-        };
+        let params = MergeParams { headroom_dn: 16.0 };
         let linear = SensorResponse {
             max_dn: 4095,
             radiometric_scale: 0.75,
@@ -678,9 +902,7 @@ mod tests {
             let top = response.lin(4095) - params.headroom_dn;
             let all = frames.iter().flat_map(|f| f.data.iter().flatten());
             assert!(all.clone().any(|&z| response.lin(z) >= top));
-            assert!(all
-                .clone()
-                .any(|&z| response.lin(z) <= 60.0 + params.floor_dn));
+            assert!(all.clone().any(|&z| z == 0));
         }
     }
 }
@@ -855,6 +1077,120 @@ fn solve_spd(a: &mut [f64], b: &mut [f64], n: usize) -> Vec<f64> {
         x[i] = s / a[i * n + i];
     }
     x
+}
+
+/// The dark noise line and the per-pixel floors, against the sensor model
+/// that made the frames.
+#[cfg(test)]
+mod floor_tests {
+    use super::*;
+    use crate::sim::{Rng, SensorModel};
+
+    const EXPOSURES: [u32; 4] = [1000, 4000, 16000, 64000];
+
+    /// `n` pixels whose black-projector light ramps from 0 to `top`, the
+    /// bracket of [`EXPOSURES`] taken `repeats` times from noise stream `stream`.
+    fn brackets(
+        sensor: &SensorModel,
+        radiance: &[Rgb],
+        repeats: u64,
+        stream: u64,
+    ) -> Vec<Vec<RawFrame>> {
+        (0..repeats)
+            .map(|r| {
+                EXPOSURES
+                    .iter()
+                    .enumerate()
+                    .map(|(e, &t)| {
+                        sensor.expose(radiance, t, 1.0, Rng::derive(7, stream, r * 16 + e as u64))
+                    })
+                    .collect()
+            })
+            .collect()
+    }
+
+    fn ramp(n: usize, top: f32) -> Vec<Rgb> {
+        (0..n).map(|k| [top * k as f32 / n as f32; 3]).collect()
+    }
+
+    /// The fitted line is the sensor's: its slope the DN per electron, its
+    /// value at the black level the read noise and a twelfth of a DN.
+    #[test]
+    fn dark_noise_is_the_sensors_photon_transfer_line() {
+        let sensor = SensorModel::default();
+        let response = sensor.response();
+        let dark =
+            DarkReference::from_frames(&brackets(&sensor, &ramp(20_000, 0.2), 2, 1), &response);
+        let conv = sensor.conversion();
+        assert!(
+            (dark.noise.per_dn / conv - 1.0).abs() < 0.02,
+            "slope {} DN per DN, the sensor's DN per electron {conv}",
+            dark.noise.per_dn
+        );
+        let at_black = dark.noise.variance(sensor.black_level_dn);
+        let want = sensor.read_noise_dn.powi(2) + 1.0 / 12.0;
+        assert!(
+            (at_black - want).abs() < 0.35,
+            "variance at black {at_black}, want {want}"
+        );
+        assert_eq!(dark.noise.repeats, 2);
+        // One repeat measures no noise: quantisation alone.
+        let one = DarkReference::from_frames(&brackets(&sensor, &ramp(1000, 0.2), 1, 1), &response);
+        assert_eq!(one.noise, DarkNoise::QUANTISATION);
+    }
+
+    /// In frames that send them no light, pixels read above their floor about
+    /// as often as `sigmas` sigmas of noise allow, however much light the
+    /// projector's black sends them; a floor from the read noise alone lets
+    /// the black's shot noise through wherever it dominates.
+    #[test]
+    fn pixels_read_noise_above_their_floor_rarely_however_bright_the_black() {
+        let sensor = SensorModel::default();
+        let response = sensor.response();
+        // 0 to 0.2 of black light: the brightest saturate at 16 and 64 ms
+        // on the black alone, as a coarse camera's pixels do at 0.2% black.
+        let n = 8000;
+        let radiance = ramp(n, 0.2);
+        let dark = DarkReference::from_frames(&brackets(&sensor, &radiance, 2, 1), &response);
+        let sigmas = 4.0;
+        let params = MergeParams { headroom_dn: 8.0 };
+        let floors = dark.pixel_floors(sigmas, 1.0, &response, &params);
+        // One floor for every pixel, from the dark frames' RMS noise at the
+        // longest exposure (the project's until 2026-12-17).
+        let uniform = sigmas * dark.noise_dn.max(0.29) / (64000.0 * response.radiometric_scale);
+        let frames = 40;
+        let (mut over, mut over_uniform) = ([0usize; 2], [0usize; 2]);
+        for f in 0..frames {
+            let v = merge(
+                &brackets(&sensor, &radiance, 1, 100 + f)[0],
+                &dark,
+                &response,
+                &params,
+            );
+            for (k, v) in v.iter().enumerate() {
+                let half = (2 * k / n).min(1);
+                let p = v[0].max(v[1]).max(v[2]);
+                over[half] += (p >= floors[k]) as usize;
+                over_uniform[half] += (p >= uniform) as usize;
+            }
+        }
+        let tries = (frames as usize * n / 2) as f64;
+        let rate = over.map(|o| o as f64 / tries);
+        let rate_uniform = over_uniform.map(|o| o as f64 / tries);
+        eprintln!("floors {}..{} (uniform {uniform}); above: per pixel {rate:?}, uniform {rate_uniform:?}", floors[0], floors[n - 1]);
+        for r in rate {
+            // 4 sigmas of Gaussian noise: 3.2e-5 (the merge's choice of
+            // samples had made it 1.9e-2 to 3.2e-2 here).
+            assert!(
+                r < 5e-4,
+                "{rate:?} of dark readings above the pixels' floors"
+            );
+        }
+        assert!(
+            rate_uniform[1] > 0.05,
+            "{rate_uniform:?}: the test's black is too dim to matter"
+        );
+    }
 }
 
 #[cfg(test)]

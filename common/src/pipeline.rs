@@ -6,7 +6,7 @@
 //! Sans-IO: frames go in, T entries and level summaries come out. Never reads a
 //! clock, never blocks, never talks to a camera.
 
-use crate::acquisition::{LevelOutput, LevelPlan, PixelTracker, Rgb};
+use crate::acquisition::{LevelOutput, LevelPlan, NoiseFloor, PixelTracker, Rgb};
 use crate::capture::{CaptureSettings, ResponseMode};
 use crate::geometry::ProjectorSize;
 use crate::hdr::{
@@ -19,8 +19,13 @@ use serde::{Deserialize, Serialize};
 pub struct Calibration {
     /// Temporal noise of one dark sample, DN.
     pub dark_noise_dn: f32,
-    /// The HDR noise floor, radiometric units.
+    /// The HDR noise floor, radiometric units, of the quietest pixel (the
+    /// one the projector's black reaches least): one number for the camera,
+    /// which T values are rounded against.
     pub noise_floor: f32,
+    /// Each pixel's own floor, which the tracker holds it to
+    /// ([`DarkReference::pixel_floors`]).
+    pub pixel_floors: Vec<f32>,
     /// The merged floodlit image.
     pub flood: Vec<Rgb>,
     /// The tracker's output for the floodlit frame (the root level).
@@ -54,7 +59,30 @@ struct Calibrated {
     params: MergeParams,
 }
 
-const CHECKPOINT_VERSION: u32 = 3;
+const CHECKPOINT_VERSION: u32 = 4;
+
+/// Logs how far the projector's black lifts pixels' noise floors above the
+/// lowest (a pixel it barely reaches): a rig whose long exposures saturate
+/// on the black alone measures its weak light poorly.
+fn log_floors(floors: &[f32], dark: &DarkReference) {
+    if floors.is_empty() {
+        return;
+    }
+    let mut sorted = floors.to_vec();
+    sorted.sort_unstable_by(f32::total_cmp);
+    let at = |q: f64| sorted[((sorted.len() - 1) as f64 * q) as usize];
+    let lifted = floors.iter().filter(|&&f| f > 4.0 * sorted[0]).count();
+    tracing::info!(
+        min = at(0.0),
+        median = at(0.5),
+        p99 = at(0.99),
+        max = at(1.0),
+        offset_dn2 = dark.noise.offset_dn2,
+        per_dn = dark.noise.per_dn,
+        "noise floor per pixel: {lifted} of {} pixels above 4x the lowest",
+        floors.len()
+    );
+}
 
 /// A 64-bit fingerprint of a calibration's encoding, to tell one camera's or
 /// capture's from another's (not cryptographic): FNV-1a over 8-byte words.
@@ -85,6 +113,14 @@ pub struct CameraPipeline {
     calibration_id: u64,
     /// The capture's merges so far (logged at debug level as levels end).
     merges: Merges,
+    /// One sigma of the quietest pixel's noise floor (radiometric units; 0
+    /// before calibration): what T values are rounded against.
+    quietest_sigma: f32,
+}
+
+/// The lowest of `floors` (0 for none).
+fn lowest(floors: &[f32]) -> f32 {
+    floors.iter().copied().reduce(f32::min).unwrap_or(0.0)
 }
 
 /// Merges into fresh memory and into buffers the tracker handed back.
@@ -111,12 +147,12 @@ impl CameraPipeline {
             darks: Vec::new(),
             dark: None,
             params: MergeParams {
-                floor_dn: 0.0,
                 headroom_dn: settings.headroom_dn,
             },
             tracker: None,
             calibration_id: 0,
             merges: Merges::default(),
+            quietest_sigma: 0.0,
         }
     }
 
@@ -182,22 +218,26 @@ impl CameraPipeline {
                 recover_response(&self.flood_raw, self.response.max_dn, black, 150, 20.0);
         }
         let dark = DarkReference::from_frames(&self.darks, &self.response);
-        self.params.floor_dn = self.settings.noise_sigmas * dark.noise_dn.max(0.29);
-        let noise_floor = dark.noise_floor(
+        let floors = dark.pixel_floors(
             self.settings.noise_sigmas,
             self.settings.bracket.gain,
             &self.response,
+            &self.params,
         );
+        log_floors(&floors, &dark);
+        let noise_floor = lowest(&floors);
+        self.quietest_sigma = noise_floor / self.settings.noise_sigmas;
         let dark_noise_dn = dark.noise_dn;
         self.dark = Some(dark);
         let flood_raw = std::mem::take(&mut self.flood_raw);
         let flood = self.merge(&flood_raw);
         self.flood_raw = flood_raw;
         let flood = flood?;
-        let mut tracker = self
-            .settings
-            .scheme
-            .tracker(self.projector, self.pixels, noise_floor);
+        let mut tracker = self.settings.scheme.tracker(
+            self.projector,
+            self.pixels,
+            NoiseFloor::PerPixel(floors.clone()),
+        );
         let mut output = tracker.calibrate(&flood);
         output.summary.ceilings = self.dark.as_ref().expect("just built").ceilings(
             self.settings.bracket.gain,
@@ -213,6 +253,7 @@ impl CameraPipeline {
         Ok(Calibration {
             dark_noise_dn,
             noise_floor,
+            pixel_floors: floors,
             flood,
             output,
         })
@@ -267,14 +308,12 @@ impl CameraPipeline {
     }
 
     /// The step the camera's T values may be rounded to when they are sent
-    /// (`quantise_sigmas` dark-noise sigmas, radiometric units; 0 before
-    /// calibration or when off).
+    /// (`quantise_sigmas` sigmas of the quietest pixel's noise, radiometric
+    /// units; 0 before calibration or when off): every stored value is above
+    /// its pixel's floor, so the rounding is at most `quantise_sigmas / 2 /
+    /// noise_sigmas` of any stored value.
     pub fn value_quantum(&self) -> f32 {
-        let Some(dark) = &self.dark else {
-            return 0.0;
-        };
-        let sigma = dark.noise_floor(1.0, self.settings.bracket.gain, &self.response);
-        self.settings.quantise_sigmas * sigma
+        self.settings.quantise_sigmas * self.quietest_sigma
     }
 
     /// The f16 mantissa bits the camera's T values keep when they are sent.
@@ -381,6 +420,12 @@ impl CameraPipeline {
             .tracker(self.projector, self.pixels, 0.0);
         tracker.load_state(&c.tracker)?;
         self.response = calibrated.response;
+        self.quietest_sigma = lowest(&calibrated.dark.pixel_floors(
+            1.0,
+            self.settings.bracket.gain,
+            &self.response,
+            &calibrated.params,
+        ));
         self.dark = Some(calibrated.dark);
         self.params = calibrated.params;
         self.tracker = Some(tracker);

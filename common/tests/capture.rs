@@ -204,8 +204,8 @@ fn four_cameras_respect_each_others_conflicts() {
     for err in &e.relight_rel_rmse_per_camera {
         assert!(*err < 0.03, "camera error {err}");
     }
-    // Significant = twice the level's storing threshold: such a block's ancestors
-    // were all subdivided, so it is a candidate of the pixel.
+    // Significant = twice the pixel's storing threshold: such a block's
+    // ancestors were all subdivided, so it is a candidate of the pixel.
     let mut raster = vec![0u8; p.pixels()];
     for plan in &plans {
         for frame in &plan.frames {
@@ -224,8 +224,8 @@ fn four_cameras_respect_each_others_conflicts() {
                 let light: Vec<Rgb> = raster.iter().map(|&v| [v as f32; 3]).collect();
                 for (ci, cam) in s.cameras.iter().enumerate() {
                     let img = cam.apply(p, &light);
-                    let threshold = 2.0 * 12.0 * c.stats.noise_floor[ci];
                     for (k, v) in img.iter().enumerate() {
+                        let threshold = 2.0 * 12.0 * c.floors[ci][k];
                         if v[0].max(v[1]).max(v[2]) > threshold {
                             strong[ci][k] += 1;
                         }

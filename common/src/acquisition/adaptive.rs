@@ -10,8 +10,8 @@
 //! lights. This keeps the energy of dense inter-reflection from being counted twice.
 
 use super::{
-    peak, LevelEntries, LevelOutput, LevelPlan, LevelSummary, PixelTracker, Planner, Rgb,
-    TransportEntry, CHUNK,
+    peak, LevelEntries, LevelOutput, LevelPlan, LevelSummary, NoiseFloor, PixelTracker, Planner,
+    Rgb, TransportEntry, CHUNK,
 };
 use crate::colouring::{split_dense, Colouring, ConflictGraph, CLIQUE_WORK_BUDGET};
 use crate::geometry::{quad, BlockGrid, ProjectorSize};
@@ -138,8 +138,8 @@ impl Planner for AdaptivePlanner {
 /// subdividing the block.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct StoreRule {
-    /// Store measurements below this (radiometric units).
-    pub below: f32,
+    /// Store measurements below this many times the pixel's noise floor.
+    pub below_floors: f32,
     /// Store measurements below this share of the pixel's floodlit value...
     pub min_share: f32,
     /// ...unless their energy per projector pixel is at least this multiple of
@@ -148,10 +148,10 @@ pub struct StoreRule {
 }
 
 impl StoreRule {
-    /// The paper's rule: a threshold alone.
-    pub fn threshold(below: f32) -> Self {
+    /// The paper's rule: a threshold alone (in noise floors).
+    pub fn threshold(below_floors: f32) -> Self {
         StoreRule {
-            below,
+            below_floors,
             min_share: 0.0,
             concentration: 0.0,
         }
@@ -163,7 +163,7 @@ impl StoreRule {
 pub struct AdaptiveTracker {
     projector: ProjectorSize,
     pixels: usize,
-    noise_floor: f32,
+    noise_floor: NoiseFloor,
     /// `Some(rule)`: hierarchical; `None`: plain adaptive.
     store_below: Option<StoreRule>,
     /// Peak floodlit value per pixel.
@@ -215,7 +215,7 @@ impl AdaptiveTracker {
     pub fn new(
         projector: ProjectorSize,
         pixels: usize,
-        noise_floor: f32,
+        noise_floor: NoiseFloor,
         store_below: Option<StoreRule>,
     ) -> Self {
         AdaptiveTracker {
@@ -388,7 +388,7 @@ impl AdaptiveTracker {
         let p = self.projector;
         let level = self.level;
         let grid = BlockGrid::Quad { level };
-        let floor = self.noise_floor;
+        let floors = &self.noise_floor;
         let store_below = self.store_below;
         let bounds = self.chunk_bounds();
         struct Part {
@@ -426,6 +426,7 @@ impl AdaptiveTracker {
                         self.cand_offsets[k] as usize,
                         self.cand_offsets[k + 1] as usize,
                     );
+                    let floor = floors.at(k);
                     for c in a..b {
                         let m = measured(c, k, self.cand[c]);
                         let v = peak(m);
@@ -437,7 +438,7 @@ impl AdaptiveTracker {
                         }
                         let store = last
                             || store_below.is_some_and(|rule| {
-                                v < rule.below
+                                v < rule.below_floors * floor
                                     || (v < rule.min_share * self.flood_peak[k] && {
                                         let area = grid.rect(self.cand[c], p).area() as f32;
                                         v < rule.concentration * area * self.parent_density[c]
@@ -760,8 +761,8 @@ mod tests {
         let rows = glowing_rows(p, pixels, 5);
         let render = |raster: &[u8]| render(&rows, raster);
         let run = |pad: usize| {
-            let rule = StoreRule::threshold(0.08);
-            let mut tracker = AdaptiveTracker::new(p, pixels, 0.01, Some(rule));
+            let rule = StoreRule::threshold(8.0);
+            let mut tracker = AdaptiveTracker::new(p, pixels, 0.01.into(), Some(rule));
             let mut planner = AdaptivePlanner::new(p, Colouring::Dsatur);
             let mut raster = vec![1u8; p.pixels()];
             let mut summary = tracker.calibrate(&render(&raster)).summary;
@@ -803,8 +804,8 @@ mod tests {
         let rows = glowing_rows(p, pixels, 3);
         let render = |raster: &[u8]| render(&rows, raster);
         let floor = 0.01;
-        let rule = StoreRule::threshold(8.0 * floor);
-        let mut tracker = AdaptiveTracker::new(p, pixels, floor, Some(rule));
+        let rule = StoreRule::threshold(8.0);
+        let mut tracker = AdaptiveTracker::new(p, pixels, floor.into(), Some(rule));
         let mut planner = AdaptivePlanner::new(p, Colouring::Dsatur);
         let mut raster = vec![1u8; p.pixels()];
         let mut summary = tracker.calibrate(&render(&raster)).summary;

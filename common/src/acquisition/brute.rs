@@ -3,8 +3,8 @@
 //! works with a single-pixel camera (the paper's photo-resistor, Figure 4).
 
 use super::{
-    peak, LevelEntries, LevelOutput, LevelPlan, LevelSummary, PixelTracker, Planner, Rgb,
-    TransportEntry,
+    peak, LevelEntries, LevelOutput, LevelPlan, LevelSummary, NoiseFloor, PixelTracker, Planner,
+    Rgb, TransportEntry,
 };
 use crate::geometry::{BlockGrid, ProjectorSize};
 use crate::pattern::Pattern;
@@ -50,14 +50,14 @@ impl Planner for BruteForcePlanner {
 #[derive(serde::Serialize, serde::Deserialize)]
 pub struct BruteForceTracker {
     pixels: usize,
-    noise_floor: f32,
+    noise_floor: NoiseFloor,
     grid: Option<BlockGrid>,
     frame_block: Vec<u32>,
     entries: Vec<TransportEntry>,
 }
 
 impl BruteForceTracker {
-    pub fn new(pixels: usize, noise_floor: f32) -> Self {
+    pub fn new(pixels: usize, noise_floor: NoiseFloor) -> Self {
         BruteForceTracker {
             pixels,
             noise_floor,
@@ -99,11 +99,11 @@ impl PixelTracker for BruteForceTracker {
 
     fn observe(&mut self, frame: usize, image: Vec<Rgb>) {
         let block = self.frame_block[frame];
-        let floor = self.noise_floor;
+        let floor = &self.noise_floor;
         let found: Vec<TransportEntry> = image
             .par_iter()
             .enumerate()
-            .filter(|(_, v)| peak(**v) >= floor)
+            .filter(|&(k, v)| peak(*v) >= floor.at(k))
             .map(|(k, &rgb)| TransportEntry {
                 block,
                 pixel: k as u32,

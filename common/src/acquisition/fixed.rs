@@ -10,8 +10,8 @@
 //! breaks the labels.
 
 use super::{
-    peak, LevelEntries, LevelOutput, LevelPlan, LevelSummary, PixelTracker, Planner, Rgb,
-    TransportEntry,
+    peak, LevelEntries, LevelOutput, LevelPlan, LevelSummary, NoiseFloor, PixelTracker, Planner,
+    Rgb, TransportEntry,
 };
 use crate::geometry::{BlockGrid, ProjectorSize};
 use crate::pattern::{OffsetGrid, Pattern};
@@ -70,7 +70,7 @@ impl Planner for FixedBlockPlanner {
 pub struct FixedBlockTracker {
     projector: ProjectorSize,
     pixels: usize,
-    noise_floor: f32,
+    noise_floor: NoiseFloor,
     flood: Vec<f32>,
     grid: Option<OffsetGrid>,
     last: bool,
@@ -82,7 +82,7 @@ pub struct FixedBlockTracker {
 }
 
 impl FixedBlockTracker {
-    pub fn new(projector: ProjectorSize, pixels: usize, noise_floor: f32) -> Self {
+    pub fn new(projector: ProjectorSize, pixels: usize, noise_floor: NoiseFloor) -> Self {
         FixedBlockTracker {
             projector,
             pixels,
@@ -154,11 +154,11 @@ impl PixelTracker for FixedBlockTracker {
                 });
         } else {
             let pos = (frame - code_bits) as u16;
-            let floor = self.noise_floor;
+            let floor = &self.noise_floor;
             let found: Vec<(u32, u16, Rgb)> = image
                 .par_iter()
                 .enumerate()
-                .filter(|(_, v)| peak(**v) >= floor)
+                .filter(|&(k, v)| peak(*v) >= floor.at(k))
                 .map(|(k, &v)| (k as u32, pos, v))
                 .collect();
             self.scan.extend_from_slice(&found);
@@ -180,7 +180,7 @@ impl PixelTracker for FixedBlockTracker {
             }
             let (label, _) = code.decode(self.bits[k]);
             if (label as u64) < labels
-                && self.flood[k] > self.noise_floor
+                && self.flood[k] > self.noise_floor.at(k)
                 && self.margin[k] > self.best_margin[k]
             {
                 self.best_margin[k] = self.margin[k];

@@ -35,6 +35,34 @@ use serde::{Deserialize, Serialize};
 /// A radiometric RGB value (dark subtracted, exposure and gain divided out).
 pub type Rgb = [f32; 3];
 
+/// The noise floor a tracker holds a camera's measurements to (radiometric
+/// units, a measurement's peak channel): below it a value is noise.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum NoiseFloor {
+    /// One floor for every pixel.
+    Uniform(f32),
+    /// A floor per pixel ([`crate::hdr::DarkReference::pixel_floors`]): the
+    /// projector's black reaches pixels unequally, and its shot noise with it.
+    PerPixel(Vec<f32>),
+}
+
+impl NoiseFloor {
+    /// Pixel `k`'s floor.
+    #[inline]
+    pub fn at(&self, k: usize) -> f32 {
+        match self {
+            NoiseFloor::Uniform(f) => *f,
+            NoiseFloor::PerPixel(f) => f[k],
+        }
+    }
+}
+
+impl From<f32> for NoiseFloor {
+    fn from(f: f32) -> Self {
+        NoiseFloor::Uniform(f)
+    }
+}
+
 /// The brightest channel, which the thresholds compare against.
 #[inline]
 pub fn peak(v: Rgb) -> f32 {
@@ -269,8 +297,12 @@ impl Scheme {
         &self,
         p: ProjectorSize,
         pixels: usize,
-        noise_floor: f32,
+        noise_floor: impl Into<NoiseFloor>,
     ) -> Box<dyn PixelTracker> {
+        let noise_floor = noise_floor.into();
+        if let NoiseFloor::PerPixel(f) = &noise_floor {
+            assert_eq!(f.len(), pixels, "a noise floor per pixel of another camera");
+        }
         match *self {
             Scheme::BruteForce { .. } => Box::new(BruteForceTracker::new(pixels, noise_floor)),
             Scheme::FixedBlocks { .. } => Box::new(FixedBlockTracker::new(p, pixels, noise_floor)),
@@ -285,7 +317,7 @@ impl Scheme {
                 pixels,
                 noise_floor,
                 Some(StoreRule {
-                    below: noise_floor * subdivide_above,
+                    below_floors: subdivide_above,
                     min_share,
                     concentration,
                 }),
