@@ -8,6 +8,7 @@
 //! give equal frames.
 
 use serde::{Deserialize, Serialize};
+use std::collections::HashSet;
 
 /// How a level's conflict graph is coloured.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -315,7 +316,15 @@ pub const CLIQUE_WORK_BUDGET: u64 = 400_000_000;
 
 /// Splits cliques into those kept as they are and the vertices of one dense
 /// clique (the union of the largest ones), so that the sum of squared clique
-/// sizes stays within `budget`.
+/// sizes stays within `budget` where merging costs no frames: the union
+/// stays within the largest clique's size, which a colouring needs in frames
+/// anyway, or, where the largest clique holds half the level's vertices or
+/// more (a level near a brute-force scan), within the level. A level over
+/// the budget through many moderate cliques is coloured over it. (Until
+/// 2026-12-17 the union had no bound: a pixel level of 4 cameras of 640x480
+/// at 1024x768, 703,378 cliques of at most 112 children and 1.24e9 work,
+/// merged 780,828 of its 780,846 children into one clique, a frame each; a
+/// bound of 4 times the largest clique still made it 442 frames.)
 /// Merging over-constrains (more frames), never under-constrains.
 pub fn split_dense(cliques: Vec<Vec<u32>>, budget: u64) -> (Vec<Vec<u32>>, Vec<u32>) {
     let pairs = |c: &Vec<u32>| (c.len() as u64) * (c.len() as u64);
@@ -325,9 +334,30 @@ pub fn split_dense(cliques: Vec<Vec<u32>>, budget: u64) -> (Vec<Vec<u32>>, Vec<u
     }
     let mut cliques = cliques;
     cliques.sort_by_key(|c| std::cmp::Reverse(c.len()));
+    let vertices = cliques
+        .iter()
+        .flatten()
+        .max()
+        .map_or(0, |&v| v as usize + 1);
+    let largest = cliques[0].len();
+    let most = if 2 * largest >= vertices {
+        vertices
+    } else {
+        largest
+    };
     let mut dense = Vec::new();
     let mut split = 0;
+    let mut union = HashSet::new();
     while split < cliques.len() && total > budget {
+        let grown = union.len()
+            + cliques[split]
+                .iter()
+                .filter(|v| !union.contains(*v))
+                .count();
+        if grown > most {
+            break;
+        }
+        union.extend(cliques[split].iter().copied());
         total -= pairs(&cliques[split]);
         dense.extend_from_slice(&cliques[split]);
         split += 1;
@@ -349,6 +379,37 @@ pub fn is_proper(graph: &ConflictGraph, colour: &[u32]) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Over the budget, a level whose cliques cover most of it merges into
+    /// one dense clique (a frame per vertex, as its cliques need anyway); a
+    /// level of many small disjoint cliques merges no more than its largest
+    /// and keeps its colour count.
+    #[test]
+    fn only_cliques_near_the_largest_merge_into_the_dense_one() {
+        // 100 vertices, 10 cliques of 90 of them each (rotated): every pair
+        // is in some clique, so the level needs 100 frames merged or not.
+        let near: Vec<Vec<u32>> = (0..10u32)
+            .map(|r| (0..90u32).map(|i| (i + 10 * r) % 100).collect())
+            .collect();
+        let (kept, dense) = split_dense(near, 1000);
+        assert_eq!(dense, (0..100).collect::<Vec<u32>>());
+        assert!(kept.iter().map(|c| c.len().pow(2)).sum::<usize>() <= 1000 || kept.is_empty());
+        // 10,000 disjoint cliques of 8 (work 640,000) and one of 12, a budget
+        // of 1000: the 12 merge, no more, and the colouring takes 12 frames,
+        // not one per merged vertex.
+        let mut small: Vec<Vec<u32>> = (0..10_000u32)
+            .map(|c| (8 * c..8 * c + 8).collect())
+            .collect();
+        small.push((80_000..80_012).collect());
+        let (kept, dense) = split_dense(small, 1000);
+        assert_eq!(dense, (80_000..80_012).collect::<Vec<u32>>());
+        let g = ConflictGraph::from_cliques(80_012, kept.iter().map(|c| &c[..]));
+        for how in [Colouring::Greedy, Colouring::Dsatur] {
+            let (c, n) = g.colour_with_dense(&dense, how);
+            assert_eq!(n as usize, dense.len().max(12), "{how:?}");
+            assert!(is_proper(&g, &c));
+        }
+    }
 
     #[test]
     fn union_of_cliques_gets_its_clique_number() {

@@ -95,7 +95,19 @@ impl AdaptivePlanner {
                 cliques.push(c);
             }
         }
+        let work: u64 = cliques.iter().map(|c| (c.len() as u64).pow(2)).sum();
+        let largest = cliques.iter().map(Vec::len).max().unwrap_or(0);
+        let count = cliques.len();
         let (cliques, dense) = split_dense(cliques, CLIQUE_WORK_BUDGET);
+        tracing::debug!(
+            level = parent_level + 1,
+            children = children.len(),
+            cliques = count,
+            largest,
+            work,
+            dense = dense.len(),
+            "conflict cliques (work: sum of squared sizes)"
+        );
         let graph = ConflictGraph::from_cliques(children.len(), cliques.iter().map(|c| &c[..]));
         let (colour, count) = graph.colour_with_dense(&dense, self.colouring);
         let mut frames = vec![Vec::new(); count as usize];
