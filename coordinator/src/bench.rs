@@ -24,7 +24,7 @@ pub struct BenchArgs {
     /// Where to write bench.json (and the networked captures' scratch files).
     #[arg(long, default_value = "out/bench")]
     pub out: PathBuf,
-    /// Projector of the frame-count captures, WxH (the 1024x768 takes hours).
+    /// Projector of the frame-count captures, WxH (the 1024x768: 14-63 s a capture on the plane here).
     #[arg(long, value_parser = demo::parse_size, default_value = "128x96")]
     pub projector: (u32, u32),
     /// Cameras of the frame-count captures, WxH.
