@@ -81,10 +81,16 @@ impl AdaptivePlanner {
             cliques.push(kids.iter().map(|&c| index_of(c)).collect());
         }
         let mut seen: HashSet<&[u32]> = HashSet::new();
-        for s in summaries {
+        // The largest conflict set and its camera, for the log: where a level's
+        // colours come from.
+        let mut widest: Option<(usize, &[u32])> = None;
+        for (camera, s) in summaries.iter().enumerate() {
             for set in &s.conflict_sets {
                 if !seen.insert(&set[..]) {
                     continue;
+                }
+                if widest.is_none_or(|(_, w)| set.len() > w.len()) {
+                    widest = Some((camera, &set[..]));
                 }
                 let mut c = Vec::with_capacity(set.len() * 4);
                 for &b in set {
@@ -99,6 +105,25 @@ impl AdaptivePlanner {
         let largest = cliques.iter().map(Vec::len).max().unwrap_or(0);
         let count = cliques.len();
         let (cliques, dense) = split_dense(cliques, CLIQUE_WORK_BUDGET);
+        let (widest_camera, widest_parents, widest_box) = match widest {
+            Some((camera, set)) => {
+                let grid = BlockGrid::Quad {
+                    level: parent_level,
+                };
+                let r = set
+                    .iter()
+                    .map(|&b| grid.rect(b, p))
+                    .fold((u32::MAX, u32::MAX, 0, 0), |(x0, y0, x1, y1), r| {
+                        (x0.min(r.x0), y0.min(r.y0), x1.max(r.x1), y1.max(r.y1))
+                    });
+                (
+                    camera,
+                    set.len(),
+                    format!("x {}..{}, y {}..{}", r.0, r.2, r.1, r.3),
+                )
+            }
+            None => (0, 0, String::new()),
+        };
         tracing::debug!(
             level = parent_level + 1,
             children = children.len(),
@@ -106,7 +131,10 @@ impl AdaptivePlanner {
             largest,
             work,
             dense = dense.len(),
-            "conflict cliques (work: sum of squared sizes)"
+            widest_camera,
+            widest_parents,
+            widest_box,
+            "conflict cliques (work: sum of squared sizes; the widest conflict set's camera, parent blocks and their bounds in projector pixels)"
         );
         let graph = ConflictGraph::from_cliques(children.len(), cliques.iter().map(|c| &c[..]));
         let (colour, count) = graph.colour_with_dense(&dense, self.colouring);
