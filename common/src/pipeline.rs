@@ -420,12 +420,15 @@ impl CameraPipeline {
             .tracker(self.projector, self.pixels, 0.0);
         tracker.load_state(&c.tracker)?;
         self.response = calibrated.response;
+        // As calibration derives it: the floor a pixel is held to depends on
+        // `noise_sigmas` (the exposure it is taken at does), not only its scale.
+        let sigmas = self.settings.noise_sigmas;
         self.quietest_sigma = lowest(&calibrated.dark.pixel_floors(
-            1.0,
+            sigmas,
             self.settings.bracket.gain,
             &self.response,
             &calibrated.params,
-        ));
+        )) / sigmas;
         self.dark = Some(calibrated.dark);
         self.params = calibrated.params;
         self.tracker = Some(tracker);
