@@ -5,9 +5,13 @@
 //! plus the projector's stray light) is subtracted exposure by exposure, then
 //! exposure time, gain and the camera's radiometric scale are divided out. Sample
 //! weights are zero at saturation; every other sample enters the average, noise
-//! and all, so a pixel no light reaches averages to zero. The dark repeats also
-//! give each pixel's noise floor ([`DarkReference::pixel_floors`]). Pure
-//! functions; no clock.
+//! and all, so a pixel no light reaches averages to zero. The weights are the
+//! inverse of each value's variance, from the noise line the dark repeats
+//! measure ([`DarkNoise`]): where read noise dominates, the long exposure
+//! carries scale^2 times a short one's weight, where shot noise does, scale
+//! times (the sum of the photons). The dark repeats also give each pixel's
+//! noise floor ([`DarkReference::pixel_floors`]), the noise of the merge of a
+//! pixel no light reaches. Pure functions; no clock.
 
 use crate::acquisition::Rgb;
 use rayon::prelude::*;
@@ -75,6 +79,21 @@ pub struct SensorResponse {
 }
 
 impl SensorResponse {
+    /// How much of Debevec and Malik's hat over the linear range a
+    /// sample's weight takes: none for a linear sensor, all of it for a
+    /// curve recovered from a bracket ([`recover_response`]), whose error
+    /// varies along it and is largest at its ends (without the hat the
+    /// captured energy of the gamma-2.2 test sensor was 3.6 points further
+    /// from the truth). At the dark level every exposure reads alike, and
+    /// so does its hat: the weights keep their inverse-variance ratios.
+    fn hat_share(&self) -> f32 {
+        if self.linearise.is_empty() {
+            0.0
+        } else {
+            1.0
+        }
+    }
+
     #[inline]
     fn lin(&self, z: u16) -> f32 {
         if self.linearise.is_empty() {
@@ -104,7 +123,11 @@ pub struct DarkReference {
 /// the light a projector's black still emits adds photon shot noise that
 /// grows with the mean (`per_dn` is then the sensor's DN per electron), and
 /// where a camera sees much of the projector's area through each pixel that
-/// noise is many times the read noise.
+/// noise is many times the read noise. The merge weighs samples by the
+/// inverse of this variance. The slope rests on dark levels that differ
+/// across pixels; where the black sends no light it is (near) zero, and the
+/// merge then weighs every level as read noise, favouring long exposures
+/// more than shot noise would (unbiased, a little noisier in bright pixels).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct DarkNoise {
     pub offset_dn2: f32,
@@ -125,7 +148,7 @@ impl DarkNoise {
     /// Variance (DN^2) of one sample whose dark mean is `mean` DN; never
     /// below the 1/12 DN^2 of rounding to whole DN.
     pub fn variance(&self, mean: f32) -> f32 {
-        (self.offset_dn2 + self.per_dn * mean).max(1.0 / 12.0)
+        (self.offset_dn2 + self.per_dn * mean).max(MIN_VARIANCE)
     }
 
     /// Fits the line to the samples' (mean, unbiased variance) pairs, binned
@@ -342,7 +365,12 @@ impl DarkReference {
     /// dark level) and the reference's, at the longest exposure whose dark
     /// level leaves `sigmas` of that noise below saturation: where the
     /// projector's black saturates a pixel's long exposures, the merge takes
-    /// its value from a shorter one. The channel with the highest floor sets
+    /// its value from a shorter one. That exposure carries most of the
+    /// merge's weight at the dark level, and every bracket that measures the
+    /// pixel holds it (planned brackets keep the long end), so the floor is
+    /// its noise alone: the shorter exposures of a full bracket 4x apart
+    /// take 3% off the merge's noise, which the floor leaves as margin. The
+    /// channel with the highest floor sets
     /// the pixel's (trackers compare a measurement's peak channel). A pixel
     /// that saturates at every exposure gets its shortest exposure's floor.
     pub fn pixel_floors(
@@ -391,7 +419,11 @@ impl DarkReference {
 /// to the dark level: until 2026-12-17 samples within a few sigmas of it got
 /// no weight, so a pixel the frame did not light took its value from
 /// whichever exposures' noise happened to be positive, and read noise above
-/// its floor 30 to 100 times as often as Gaussian noise would.
+/// its floor 30 to 100 times as often as Gaussian noise would. Until
+/// 2026-12-18 the weights were Debevec and Malik's hat times exposure: at the
+/// dark level every exposure weighed alike, and an unlit pixel's merge over
+/// six exposures 4x apart had 1.84x the noise of its floor (now the inverse
+/// variance, [`SampleSums`]).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct MergeParams {
     /// Samples within this many DN of `max_dn` get zero weight (saturation).
@@ -487,16 +519,19 @@ fn merge_with(
         .iter()
         .map(|f| {
             assert_eq!(f.data.len(), n, "frames of one bracket differ in size");
-            let dark = dark.for_exposure(f.exposure_us).as_flattened();
-            assert_eq!(dark.len(), 3 * n, "dark frame of another size");
+            let mean = dark.for_exposure(f.exposure_us).as_flattened();
+            assert_eq!(mean.len(), 3 * n, "dark frame of another size");
             let scale = f.exposure_us as f32 * f.gain * response.radiometric_scale;
             Run {
                 raw: f.data.as_flattened(),
-                dark,
+                dark: mean,
                 scale,
                 top,
                 per_scale: 1.0 / scale,
-                per_half_top: 2.0 / top,
+                noise_offset: dark.noise.offset_dn2,
+                noise_per_dn: dark.noise.per_dn,
+                hat_share: response.hat_share(),
+                per_half_max: 2.0 / response.lin(response.max_dn),
             }
         })
         .collect();
@@ -522,11 +557,16 @@ fn merge_with(
             fused!(1 2 3 4 5 6 7 8);
             let runs: Vec<Run> = inputs.iter().map(|e| e.at(at, out.len())).collect();
             for (j, o) in out.iter_mut().enumerate() {
+                let mut first = FirstPass::start(runs[0].dark[j]);
+                for r in &runs {
+                    first.add(r, response.lin(r.raw[j]), r.dark[j]);
+                }
+                let (black, light) = (first.black, first.light());
                 let mut sums = SampleSums::default();
                 for r in &runs {
-                    sums.add(r, response.lin(r.raw[j]), r.dark[j]);
+                    sums.add(r, response.lin(r.raw[j]), r.dark[j], black, light);
                 }
-                *o = sums.value();
+                *o = sums.value(&first);
             }
         });
 }
@@ -588,27 +628,88 @@ fn fused_samples<const N: usize>(runs: &[Run; N], lin: impl Fn(u16) -> f32, out:
     let raw: [&[u16]; N] = std::array::from_fn(|e| &runs[e].raw[..len]);
     let dark: [&[f32]; N] = std::array::from_fn(|e| &runs[e].dark[..len]);
     for j in 0..len {
+        let z: [f32; N] = std::array::from_fn(|e| lin(raw[e][j]));
+        let mut first = FirstPass::start(dark[0][j]);
+        for e in 0..N {
+            first.add(&runs[e], z[e], dark[e][j]);
+        }
+        let (black, light) = (first.black, first.light());
         let mut sums = SampleSums::default();
         for e in 0..N {
-            sums.add(&runs[e], lin(raw[e][j]), dark[e][j]);
+            sums.add(&runs[e], z[e], dark[e][j], black, light);
         }
-        out[j] = sums.value();
+        out[j] = sums.value(&first);
     }
 }
 
-/// One sample's running sums over the exposures of its bracket, shortest
-/// exposure first, without a branch (the loops over samples vectorise).
+/// One sample's pass over its bracket, shortest exposure first, without a
+/// branch (the loops over samples vectorise): the light the weights take its
+/// exposures' shot noise at, and the shortest saturated exposure's value.
+#[derive(Clone, Copy, Default)]
+struct FirstPass {
+    /// The first (shortest) exposure's dark level: the sensor's black and
+    /// next to none of the projector black's light.
+    black: f32,
+    /// The longest unsaturated exposure's linear DN and `1 / scale`.
+    low_z: f32,
+    low_per_scale: f32,
+    /// The shortest exposure's value where the sample was saturated (what a
+    /// sample saturated in every exposure takes).
+    high: f32,
+    has_high: bool,
+}
+
+impl FirstPass {
+    #[inline(always)]
+    fn start(black: f32) -> FirstPass {
+        FirstPass {
+            black,
+            ..FirstPass::default()
+        }
+    }
+
+    #[inline(always)]
+    fn add(&mut self, run: &Run, z: f32, d: f32) {
+        let saturated = z >= run.top;
+        // The last used one is the longest, the first saturated one the shortest.
+        self.low_z = if saturated { self.low_z } else { z };
+        self.low_per_scale = if saturated {
+            self.low_per_scale
+        } else {
+            run.per_scale
+        };
+        let first_high = saturated & !self.has_high;
+        self.high = if first_high {
+            (z - d) * run.per_scale
+        } else {
+            self.high
+        };
+        self.has_high |= saturated;
+    }
+
+    /// The light the sample's exposures see, signal and the projector
+    /// black's alike, from the longest unsaturated exposure over the black
+    /// (radiometric units, 0 below it). Neither the light nor the black
+    /// comes from the dark mean of a longer exposure: weights that did moved
+    /// with the means' errors, which are in the values too, and biased dim
+    /// pixels by 0.4 electrons at 64 ms with 2 dark repeats (amplified by
+    /// the ratio of exposures in the short ones).
+    #[inline(always)]
+    fn light(&self) -> f32 {
+        (self.low_z - self.black).max(0.0) * self.low_per_scale
+    }
+}
+
+/// One sample's inverse-variance sums over its bracket: each unsaturated
+/// exposure's value `(z - d) / scale` weighs `scale^2 / var`, `var` the
+/// noise line's variance ([`DarkNoise::variance`]) at the DN the exposure
+/// reads of the [`FirstPass::light`] (`black + scale x light`), times the
+/// hat of a recovered curve ([`SensorResponse::hat_share`]). Kept as
+/// `num += w (z - d)`, `den += w scale` with `w = scale / var x hat`.
 #[derive(Clone, Copy, Default)]
 struct SampleSums {
     num: f32,
     den: f32,
-    /// The longest exposure's value where the sample was not saturated
-    /// (what a sample whose weights are all zero, at 0 DN, takes).
-    low: f32,
-    has_low: bool,
-    /// The shortest exposure's value where the sample was saturated.
-    high: f32,
-    has_high: bool,
 }
 
 impl SampleSums {
@@ -616,44 +717,28 @@ impl SampleSums {
     /// Rust never fuses a multiply and an add, so vector and scalar code give
     /// the same bits.
     #[inline(always)]
-    fn add(&mut self, run: &Run, z: f32, d: f32) {
+    fn add(&mut self, run: &Run, z: f32, d: f32, black: f32, light: f32) {
         let Run {
             scale,
             top,
-            per_scale,
-            per_half_top,
+            noise_offset,
+            noise_per_dn,
+            hat_share,
+            per_half_max,
             ..
         } = *run;
-        let signal = z - d;
-        let saturated = z >= top;
-        // Debevec and Malik's hat over the sensor's linear range [0, top],
-        // zero at both ends, times exposure: longer exposures of the same
-        // value carry less relative noise. (No division here: a division
-        // per sample and exposure was most of the merge's time.)
-        let w = 1.0 - (z * per_half_top - 1.0).abs();
-        let used = !saturated;
-        self.num += if used { w * signal } else { 0.0 };
+        let used = z < top;
+        let var = (noise_offset + noise_per_dn * (black + scale * light)).max(MIN_VARIANCE);
+        let hat = 1.0 - hat_share * (z * per_half_max - 1.0).abs();
+        let w = scale / var * hat;
+        self.num += if used { w * (z - d) } else { 0.0 };
         self.den += if used { w * scale } else { 0.0 };
-        let value = signal * per_scale;
-        // The last used one is the longest, the first saturated one the shortest.
-        self.low = if used { value } else { self.low };
-        self.has_low |= used;
-        let first_high = saturated & !self.has_high;
-        self.high = if first_high { value } else { self.high };
-        self.has_high |= saturated;
     }
 
-    /// The weighted mean; where no exposure had weight, the longest
-    /// unsaturated or the shortest saturated exposure's value (0 if neither).
+    /// The weighted mean; where every exposure saturated, the shortest's value.
     #[inline(always)]
-    fn value(&self) -> f32 {
-        let fallback = if self.has_low {
-            self.low
-        } else if self.has_high {
-            self.high
-        } else {
-            0.0
-        };
+    fn value(&self, first: &FirstPass) -> f32 {
+        let fallback = if first.has_high { first.high } else { 0.0 };
         if self.den > 0.0 {
             self.num / self.den
         } else {
@@ -661,6 +746,9 @@ impl SampleSums {
         }
     }
 }
+
+/// The variance of rounding to whole DN, the least any sample has.
+const MIN_VARIANCE: f32 = 1.0 / 12.0;
 
 /// One exposure's samples (R, G, B of each pixel, of the frame or of a run
 /// of it), and what the merge compares them with.
@@ -674,8 +762,12 @@ struct Run<'a> {
     top: f32,
     /// `1 / scale`.
     per_scale: f32,
-    /// `2 / top`.
-    per_half_top: f32,
+    /// The dark reference's noise line ([`DarkNoise`]).
+    noise_offset: f32,
+    noise_per_dn: f32,
+    /// [`SensorResponse::hat_share`], and 2 over the linear DN of `max_dn`.
+    hat_share: f32,
+    per_half_max: f32,
 }
 
 impl<'a> Run<'a> {
@@ -723,21 +815,44 @@ mod tests {
         let v = merge(&frames, &dark, &resp, &params);
         // 4064 is within 20 DN of the top: excluded. Only the first sample counts.
         assert!((v[0][0] - 5.0).abs() < 1e-4, "{:?}", v[0]);
-        // A dim value: every exposure enters, weighted by its hat (z / half
-        // of the 4075 DN top here) times its exposure, noise in the short
-        // ones and all: (130 x 1 + 136 x 4 + 192 x 32) / (130 x 200 + 136 x
-        // 800 + 192 x 3200) radiometric units.
+        // A dim value, with a noise line of 4 DN^2 + 0.5 DN^2 per DN: every
+        // exposure enters, weighted by scale^2 over its variance at the
+        // light the longest exposure reads over the first one's black (32 DN
+        // / 3200 = 0.01): 66, 72 and 96
+        // DN expected, variances 37, 40 and 52 DN^2. In `num / den` form,
+        // w = scale / variance: (200/37 x 1 + 800/40 x 4 + 3200/52 x 32) /
+        // (200/37 x 200 + 800/40 x 800 + 3200/52 x 3200).
+        let dark = DarkReference {
+            noise: DarkNoise {
+                offset_dn2: 4.0,
+                per_dn: 0.5,
+                repeats: 2,
+            },
+            ..dark
+        };
         let frames = [frame(100, 65), frame(400, 68), frame(1600, 64 + 32)];
         let v = merge(&frames, &dark, &resp, &params);
-        let want = 6818.0 / 749_200.0;
-        assert!((v[0][0] - want).abs() < 1e-7, "{:?}, want {want}", v[0]);
+        let (w0, w1, w2) = (200.0 / 37.0, 800.0 / 40.0, 3200.0 / 52.0);
+        let want = (w0 + w1 * 4.0 + w2 * 32.0) / (w0 * 200.0 + w1 * 800.0 + w2 * 3200.0);
+        assert!(
+            (v[0][0] / want - 1.0).abs() < 1e-6,
+            "{:?}, want {want}",
+            v[0]
+        );
         // Dark noise on both sides of the dark level averages out instead of
-        // taking the positive samples alone: -2, +1 and -1 DN.
+        // taking the positive samples alone: -2, +1 and -1 DN. The longest
+        // exposure reads below the black, so every sample's variance is the line's
+        // at 64 DN (36 DN^2): weights in proportion to scale^2, as for pure
+        // read noise.
         let frames = [frame(100, 62), frame(400, 65), frame(1600, 63)];
         let v = merge(&frames, &dark, &resp, &params);
         let want =
-            (124.0 * -2.0 + 130.0 + -126.0) / (124.0 * 200.0 + 130.0 * 800.0 + 126.0 * 3200.0);
-        assert!((v[0][0] - want).abs() < 1e-8, "{:?}, want {want}", v[0]);
+            (200.0 * -2.0 + 800.0 + -3200.0) / (200.0f32 * 200.0 + 800.0 * 800.0 + 3200.0 * 3200.0);
+        assert!(
+            (v[0][0] / want - 1.0).abs() < 1e-6,
+            "{:?}, want {want}",
+            v[0]
+        );
     }
 
     /// A pixel's floor by hand: 4 sigmas of 2 DN, times sqrt(1 + 1/2) for a
@@ -786,19 +901,41 @@ mod tests {
             .map(|k| {
                 let mut out = [0.0f32; 3];
                 for (c, o) in out.iter_mut().enumerate() {
-                    let (mut num, mut den) = (0.0f32, 0.0f32);
-                    let mut fallback = None;
-                    for f in frames {
+                    let sample = |f: &RawFrame| {
                         let scale = f.exposure_us as f32 * f.gain * response.radiometric_scale;
                         let z = response.lin(f.data[k][c]);
                         let d = dark.for_exposure(f.exposure_us)[k][c];
-                        // Reciprocals taken once, as the merge does.
-                        let (per_scale, per_half_top) = (1.0 / scale, 2.0 / top);
+                        (scale, z, d)
+                    };
+                    // The first exposure's dark level (the black), the
+                    // longest unsaturated exposure's DN and the shortest
+                    // saturated one's value (reciprocals taken once, as
+                    // the merge does).
+                    let black = sample(&frames[0]).2;
+                    let (mut low, mut high) = ((0.0f32, 0.0f32), None);
+                    for f in frames {
+                        let (scale, z, d) = sample(f);
                         if z >= top {
-                            fallback.get_or_insert((z - d) * per_scale);
+                            high.get_or_insert((z - d) * (1.0 / scale));
                         } else {
-                            fallback = Some((z - d) * per_scale);
-                            let w = 1.0 - (z * per_half_top - 1.0).abs();
+                            low = (z, 1.0 / scale);
+                        }
+                    }
+                    // The light the exposures see (a sample saturated in
+                    // every exposure has no weights to take it for).
+                    let light = (low.0 - black).max(0.0) * low.1;
+                    let (mut num, mut den) = (0.0f32, 0.0f32);
+                    for f in frames {
+                        let (scale, z, d) = sample(f);
+                        if z < top {
+                            let var = dark.noise.variance(black + scale * light);
+                            // The hat over the linear range, for a recovered curve.
+                            let hat = if response.linearise.is_empty() {
+                                1.0
+                            } else {
+                                1.0 - (z * (2.0 / response.lin(response.max_dn)) - 1.0).abs()
+                            };
+                            let w = scale / var * hat;
                             num += w * (z - d);
                             den += w * scale;
                         }
@@ -806,7 +943,7 @@ mod tests {
                     *o = if den > 0.0 {
                         num / den
                     } else {
-                        fallback.unwrap_or(0.0)
+                        high.unwrap_or(0.0)
                     };
                 }
                 out
@@ -844,14 +981,19 @@ mod tests {
                 })
                 .collect(),
             noise_dn: 2.0,
-            noise: DarkNoise::QUANTISATION,
+            // Below the dark level the line is under a twelfth of a DN^2,
+            // where the variance takes its least.
+            noise: DarkNoise {
+                offset_dn2: -19.0,
+                per_dn: 0.34,
+                repeats: 2,
+            },
         };
         // Per sample: two fifths uniform over the whole range in every
         // exposure (some saturate, some are dark), a fifth saturated in every
-        // exposure, a fifth at 0 DN in every one (where the hat gives no
-        // weight and only the fallback decides the value: the shortest
-        // saturated exposure's, the longest other one's), a fifth near the
-        // dark level.
+        // exposure (only the fallback decides the value: the shortest
+        // saturated exposure's), a fifth at 0 DN in every one (below the
+        // dark level: a negative guess), a fifth near the dark level.
         let modes: Vec<u32> = (0..3 * n).map(|_| (rng.uniform() * 5.0) as u32).collect();
         let frames: Vec<RawFrame> = exposures
             .iter()
@@ -1096,9 +1238,19 @@ mod floor_tests {
         repeats: u64,
         stream: u64,
     ) -> Vec<Vec<RawFrame>> {
+        brackets_of(&EXPOSURES, sensor, radiance, repeats, stream)
+    }
+
+    fn brackets_of(
+        exposures: &[u32],
+        sensor: &SensorModel,
+        radiance: &[Rgb],
+        repeats: u64,
+        stream: u64,
+    ) -> Vec<Vec<RawFrame>> {
         (0..repeats)
             .map(|r| {
-                EXPOSURES
+                exposures
                     .iter()
                     .enumerate()
                     .map(|(e, &t)| {
@@ -1137,6 +1289,152 @@ mod floor_tests {
         // One repeat measures no noise: quantisation alone.
         let one = DarkReference::from_frames(&brackets(&sensor, &ramp(1000, 0.2), 1, 1), &response);
         assert_eq!(one.noise, DarkNoise::QUANTISATION);
+    }
+
+    /// Pixels no light reaches, over a bracket of six exposures 4x apart:
+    /// their merged readings have the noise their floors are computed from
+    /// (the longest exposure's and the reference's, less the 3% the five
+    /// shorter exposures take off it) and no bias. The hat-weighted merge
+    /// until 2026-12-18 weighed every exposure alike at the dark level and
+    /// read 1.84x that noise, so a floor of 5 sigmas was 2.7 of its sigmas.
+    #[test]
+    fn an_unlit_pixels_merge_has_the_noise_its_floor_assumes() {
+        let sensor = SensorModel::default();
+        let response = sensor.response();
+        let exposures = [62, 250, 1000, 4000, 16000, 64000];
+        let n = 4000;
+        let black = vec![[0.0f32; 3]; n];
+        let repeats = 2;
+        let dark = DarkReference::from_frames(
+            &brackets_of(&exposures, &sensor, &black, repeats, 1),
+            &response,
+        );
+        let params = MergeParams { headroom_dn: 8.0 };
+        // One sigma of each pixel's reading.
+        let sigma = dark.pixel_floors(1.0, 1.0, &response, &params);
+        let (mut sum, mut squares, mut count) = (0.0f64, 0.0f64, 0usize);
+        for f in 0..20 {
+            let frame = &brackets_of(&exposures, &sensor, &black, 1, 100 + f)[0];
+            for (v, s) in merge(frame, &dark, &response, &params).iter().zip(&sigma) {
+                for c in v {
+                    let x = (c / s) as f64;
+                    sum += x;
+                    squares += x * x;
+                    count += 1;
+                }
+            }
+        }
+        let mean = sum / count as f64;
+        let rms = (squares / count as f64).sqrt();
+        eprintln!(
+            "unlit pixels over 6 exposures: mean {mean}, RMS {rms} sigmas of the floor's noise"
+        );
+        // Alone, the longest exposure would read 1 sigma; with the five
+        // shorter ones, 1 / sqrt(1 + 1/16 + 1/256 + ...) = 0.968.
+        assert!(
+            (0.94..1.0).contains(&rms),
+            "merged RMS {rms} sigmas of the floor's noise (want 0.968)"
+        );
+        // Reference errors are one per pixel: 12,000 draws of 0.45 sigma.
+        assert!(mean.abs() < 0.02, "merged mean {mean} sigmas");
+    }
+
+    /// Lit pixels over a bracket of six exposures, from a few electrons in
+    /// the longest (read noise dominates) to saturating it (shot noise
+    /// does, and the shorter exposures carry the value), over a black that
+    /// sends some light: at every level the merge's mean is the radiance,
+    /// within 4 standard errors. Weights that took the variance at each
+    /// exposure's own dark mean biased the dim levels by 0.4 to 0.5
+    /// electrons at 64 ms (2 dark repeats, as here): the mean's error is in
+    /// the value too.
+    ///
+    /// Where the longest exposure reads within about 2 sigmas of saturation
+    /// a sample is dropped by its own value, and the kept ones read low: the
+    /// mean is 0.1% low there (the hat-weighted merge's was 0.085%), held
+    /// to 0.2%.
+    #[test]
+    fn the_merge_is_unbiased_from_read_noise_to_saturation() {
+        let sensor = SensorModel::default();
+        let response = sensor.response();
+        let exposures = [62, 250, 1000, 4000, 16000, 64000];
+        let per_level = 16000;
+        // Electrons at 64 ms; 11000 is the level near its saturation.
+        let electrons = [2.0f32, 10.0, 50.0, 300.0, 3000.0, 11000.0, 40000.0];
+        let near_saturation = 5;
+        let n = per_level * electrons.len();
+        let black = ramp(n, 0.002);
+        let signal: Vec<f32> = (0..n)
+            .map(|k| electrons[k / per_level] / (64000.0 * sensor.sensitivity))
+            .collect();
+        let lit: Vec<Rgb> = black
+            .iter()
+            .zip(&signal)
+            .map(|(b, s)| b.map(|b| b + s))
+            .collect();
+        let repeats = 2;
+        let dark = DarkReference::from_frames(
+            &brackets_of(&exposures, &sensor, &black, repeats, 1),
+            &response,
+        );
+        assert!(
+            dark.noise.per_dn > 0.0,
+            "the black too dim to measure shot noise"
+        );
+        let params = MergeParams { headroom_dn: 8.0 };
+        let frames = 40;
+        let mut err = vec![(0.0f64, 0.0f64, 0usize); electrons.len()];
+        for f in 0..frames {
+            let frame = &brackets_of(&exposures, &sensor, &lit, 1, 100 + f)[0];
+            for (k, v) in merge(frame, &dark, &response, &params).iter().enumerate() {
+                let e = &mut err[k / per_level];
+                for c in v {
+                    let x = (c / signal[k] - 1.0) as f64;
+                    e.0 += x;
+                    e.1 += x * x;
+                    e.2 += 1;
+                }
+            }
+        }
+        // A pixel's reference error is in all its frames: its share of the
+        // standard error, at the longest exposure the level does not
+        // saturate.
+        let top = response.max_dn as f32 - params.headroom_dn;
+        let reference_error = |level: usize| {
+            let pixels = level * per_level..(level + 1) * per_level;
+            let (mut e, mut var) = (0, 0.0f64);
+            for (i, &t) in exposures.iter().enumerate() {
+                let scale = t as f32 * response.radiometric_scale;
+                let brightest = dark.mean[i][pixels.end - 1][0] + scale * signal[pixels.start];
+                if brightest < top {
+                    e = i;
+                }
+            }
+            for k in pixels.clone() {
+                var += (dark.noise.variance(dark.mean[e][k][0]) / repeats as f32) as f64;
+            }
+            let scale = exposures[e] as f32 * response.radiometric_scale * signal[pixels.start];
+            (var / per_level as f64).sqrt() / scale as f64 / (3.0 * per_level as f64).sqrt()
+        };
+        let mut biased = Vec::new();
+        for (level, (sum, squares, count)) in err.into_iter().enumerate() {
+            let mean = sum / count as f64;
+            let sem = ((squares / count as f64 - mean * mean) / count as f64).sqrt();
+            let se = sem.hypot(reference_error(level));
+            let e = electrons[level];
+            eprintln!("{e} electrons at 64 ms: relative bias {mean:.2e}, standard error {se:.2e}");
+            let bound = if level == near_saturation {
+                2e-3
+            } else {
+                4.0 * se
+            };
+            if mean.abs() >= bound {
+                biased.push((e, mean, bound));
+            }
+        }
+        assert!(
+            biased.is_empty(),
+            "(electrons at 64 ms, relative bias, bound): {biased:?}"
+        );
     }
 
     /// In frames that send them no light, pixels read above their floor about
