@@ -57,6 +57,13 @@ pub struct BenchArgs {
     /// configuration's default).
     #[arg(long, value_parser = clap::value_parser!(u32).range(1..))]
     pub pipeline_depth: Option<u32>,
+    /// The best frame-count row's store rule: a measurement below this many
+    /// times its noise floor does not subdivide its block.
+    #[arg(long, default_value_t = 2.0)]
+    pub best_store_rule: f32,
+    /// The best frame-count row's noise floor, in sigmas.
+    #[arg(long, default_value_t = 4.0)]
+    pub best_sigmas: f32,
     /// Only these sections: frames, planner, agent, codec, orchestration, relight.
     #[arg(long, value_delimiter = ',')]
     pub only: Vec<String>,
@@ -187,6 +194,15 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 pub fn run(a: BenchArgs) -> Result<()> {
+    for (flag, v) in [
+        ("--best-store-rule", a.best_store_rule),
+        ("--best-sigmas", a.best_sigmas),
+    ] {
+        anyhow::ensure!(
+            v.is_finite() && v > 0.0,
+            "{flag} {v} must be a positive number"
+        );
+    }
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let mut b = Bench {
         machine: format!(
@@ -242,15 +258,21 @@ pub fn run(a: BenchArgs) -> Result<()> {
 const PAPER: &str = "paper: adaptive, greedy, fixed bracket";
 /// The project's best against the paper: the paper's store rule at twice the
 /// noise floor, the floor at 4 sigmas (the paper's plain adaptive would let
-/// noise through there, and subdivide it), DSATUR, planned brackets.
-const BEST: &str =
-    "hierarchical, paper's store rule at 2x a 4-sigma floor, dsatur, planned brackets";
+/// noise through there, and subdivide it), DSATUR, planned brackets (by
+/// default: `--best-store-rule`, `--best-sigmas`).
+fn best_name(a: &BenchArgs) -> String {
+    format!(
+        "hierarchical, paper's store rule at {}x a {}-sigma floor, dsatur, planned brackets",
+        a.best_store_rule, a.best_sigmas
+    )
+}
 
 /// Frames per scheme: the paper's adaptive algorithm as written (greedy
 /// colouring, one fixed bracket) against the project's schemes (DSATUR,
 /// brackets planned per frame from the parent level).
 fn frames(a: &BenchArgs, b: &mut Bench) {
     let adaptive = Scheme::from_name("adaptive").unwrap();
+    let best = best_name(a);
     let paper_rule = |subdivide_above| Scheme::Hierarchical {
         colouring: Colouring::Dsatur,
         subdivide_above,
@@ -286,7 +308,12 @@ fn frames(a: &BenchArgs, b: &mut Bench) {
             true,
             None,
         ),
-        (BEST, paper_rule(2.0), true, Some(4.0)),
+        (
+            best.as_str(),
+            paper_rule(a.best_store_rule),
+            true,
+            Some(a.best_sigmas),
+        ),
         (
             "fixed-blocks",
             Scheme::from_name("fixed-blocks").unwrap(),

@@ -171,3 +171,20 @@ fn bench_prints_the_codec_figures_and_writes_bench_json() {
     assert!(c["entries"].as_u64().unwrap() > 1000, "{c}");
     let _ = std::fs::remove_dir_all(&out);
 }
+
+#[test]
+fn a_bench_parameter_out_of_range_is_named() {
+    let out = out_dir("bench-bad");
+    let o = Command::new(env!("CARGO_BIN_EXE_coordinator"))
+        .args(["bench", "--only", "frames", "--best-sigmas", "0", "--out"])
+        .arg(&out)
+        .output()
+        .expect("run coordinator bench");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success());
+    assert!(
+        err.contains("--best-sigmas 0 must be a positive number"),
+        "{err}"
+    );
+    let _ = std::fs::remove_dir_all(&out);
+}
