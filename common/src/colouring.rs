@@ -326,7 +326,12 @@ pub const CLIQUE_WORK_BUDGET: u64 = 400_000_000;
 /// merged 780,828 of its 780,846 children into one clique, a frame each; a
 /// bound of 4 times the largest clique still made it 442 frames.)
 /// Merging over-constrains (more frames), never under-constrains.
-pub fn split_dense(cliques: Vec<Vec<u32>>, budget: u64) -> (Vec<Vec<u32>>, Vec<u32>) {
+/// `vertices` is the level's vertex count (every clique's vertices are below it).
+pub fn split_dense(
+    cliques: Vec<Vec<u32>>,
+    vertices: usize,
+    budget: u64,
+) -> (Vec<Vec<u32>>, Vec<u32>) {
     let pairs = |c: &Vec<u32>| (c.len() as u64) * (c.len() as u64);
     let mut total: u64 = cliques.iter().map(pairs).sum();
     if total <= budget {
@@ -334,11 +339,6 @@ pub fn split_dense(cliques: Vec<Vec<u32>>, budget: u64) -> (Vec<Vec<u32>>, Vec<u
     }
     let mut cliques = cliques;
     cliques.sort_by_key(|c| std::cmp::Reverse(c.len()));
-    let vertices = cliques
-        .iter()
-        .flatten()
-        .max()
-        .map_or(0, |&v| v as usize + 1);
     let largest = cliques[0].len();
     let most = if 2 * largest >= vertices {
         vertices
@@ -391,7 +391,7 @@ mod tests {
         let near: Vec<Vec<u32>> = (0..10u32)
             .map(|r| (0..90u32).map(|i| (i + 10 * r) % 100).collect())
             .collect();
-        let (kept, dense) = split_dense(near, 1000);
+        let (kept, dense) = split_dense(near, 100, 1000);
         assert_eq!(dense, (0..100).collect::<Vec<u32>>());
         assert!(kept.iter().map(|c| c.len().pow(2)).sum::<usize>() <= 1000 || kept.is_empty());
         // 10,000 disjoint cliques of 8 (work 640,000) and one of 12, a budget
@@ -401,7 +401,7 @@ mod tests {
             .map(|c| (8 * c..8 * c + 8).collect())
             .collect();
         small.push((80_000..80_012).collect());
-        let (kept, dense) = split_dense(small, 1000);
+        let (kept, dense) = split_dense(small, 80_012, 1000);
         assert_eq!(dense, (80_000..80_012).collect::<Vec<u32>>());
         let g = ConflictGraph::from_cliques(80_012, kept.iter().map(|c| &c[..]));
         for how in [Colouring::Greedy, Colouring::Dsatur] {

@@ -104,7 +104,9 @@ impl AdaptivePlanner {
         let work: u64 = cliques.iter().map(|c| (c.len() as u64).pow(2)).sum();
         let largest = cliques.iter().map(Vec::len).max().unwrap_or(0);
         let count = cliques.len();
-        let (cliques, dense) = split_dense(cliques, CLIQUE_WORK_BUDGET);
+        let (cliques, dense) = split_dense(cliques, children.len(), CLIQUE_WORK_BUDGET);
+        // The widest set's bounds only for the debug log (a string per level).
+        let widest = widest.filter(|_| tracing::enabled!(tracing::Level::DEBUG));
         let (widest_camera, widest_parents, widest_box) = match widest {
             Some((camera, set)) => {
                 let grid = BlockGrid::Quad {
