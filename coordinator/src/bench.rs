@@ -64,6 +64,11 @@ pub struct BenchArgs {
     /// The best frame-count row's noise floor, in sigmas.
     #[arg(long, default_value_t = 4.0)]
     pub best_sigmas: f32,
+    /// `capture.bracket_margin` of the frame-count captures' planned brackets
+    /// (default: the configuration's). A larger margin keeps shorter
+    /// exposures, and the photons they hold.
+    #[arg(long)]
+    pub bracket_margin: Option<f32>,
     /// Only these sections: frames, planner, agent, codec, orchestration, relight.
     #[arg(long, value_delimiter = ',')]
     pub only: Vec<String>,
@@ -197,6 +202,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
     for (flag, v) in [
         ("--best-store-rule", a.best_store_rule),
         ("--best-sigmas", a.best_sigmas),
+        ("--bracket-margin", a.bracket_margin.unwrap_or(1.0)),
     ] {
         anyhow::ensure!(
             v.is_finite() && v > 0.0,
@@ -345,6 +351,7 @@ fn frames(a: &BenchArgs, b: &mut Bench) {
                     scheme: scheme.clone(),
                     plan_brackets: *plan_brackets,
                     noise_sigmas: noise_sigmas.unwrap_or(cfg.capture.noise_sigmas),
+                    bracket_margin: a.bracket_margin.unwrap_or(cfg.capture.bracket_margin),
                     ..cfg.capture.clone()
                 };
                 let runs: Vec<(common::capture::CaptureStats, f64)> = (1..=a.seeds)
