@@ -556,17 +556,12 @@ fn merge_with(
             }
             fused!(1 2 3 4 5 6 7 8);
             let runs: Vec<Run> = inputs.iter().map(|e| e.at(at, out.len())).collect();
+            let mut z = vec![0.0f32; runs.len()];
             for (j, o) in out.iter_mut().enumerate() {
-                let mut first = FirstPass::start(runs[0].dark[j]);
-                for r in &runs {
-                    first.add(r, response.lin(r.raw[j]), r.dark[j]);
+                for (z, r) in z.iter_mut().zip(&runs) {
+                    *z = response.lin(r.raw[j]);
                 }
-                let (black, light) = (first.black, first.light());
-                let mut sums = SampleSums::default();
-                for r in &runs {
-                    sums.add(r, response.lin(r.raw[j]), r.dark[j], black, light);
-                }
-                *o = sums.value(&first);
+                *o = merge_sample(&runs, &z, |e| runs[e].dark[j]);
             }
         });
 }
@@ -629,17 +624,24 @@ fn fused_samples<const N: usize>(runs: &[Run; N], lin: impl Fn(u16) -> f32, out:
     let dark: [&[f32]; N] = std::array::from_fn(|e| &runs[e].dark[..len]);
     for j in 0..len {
         let z: [f32; N] = std::array::from_fn(|e| lin(raw[e][j]));
-        let mut first = FirstPass::start(dark[0][j]);
-        for e in 0..N {
-            first.add(&runs[e], z[e], dark[e][j]);
-        }
-        let (black, light) = (first.black, first.light());
-        let mut sums = SampleSums::default();
-        for e in 0..N {
-            sums.add(&runs[e], z[e], dark[e][j], black, light);
-        }
-        out[j] = sums.value(&first);
+        out[j] = merge_sample(runs, &z, |e| dark[e][j]);
     }
+}
+
+/// One sample's merge from its exposures' runs, linear DN `z` and dark
+/// levels `d(e)` (one of each per run): [`FirstPass`], then [`SampleSums`].
+#[inline(always)]
+fn merge_sample(runs: &[Run], z: &[f32], d: impl Fn(usize) -> f32) -> f32 {
+    let mut first = FirstPass::start(d(0));
+    for e in 0..runs.len() {
+        first.add(&runs[e], z[e], d(e));
+    }
+    let (black, light) = (first.black, first.light());
+    let mut sums = SampleSums::default();
+    for e in 0..runs.len() {
+        sums.add(&runs[e], z[e], d(e), black, light);
+    }
+    sums.value(&first)
 }
 
 /// One sample's pass over its bracket, shortest exposure first, without a
@@ -981,10 +983,10 @@ mod tests {
                 })
                 .collect(),
             noise_dn: 2.0,
-            // Below the dark level the line is under a twelfth of a DN^2,
-            // where the variance takes its least.
+            // At the darkest blacks (60 DN) the line is under a twelfth of a
+            // DN^2, where the variance takes its least; at 68 DN it is 2.1.
             noise: DarkNoise {
-                offset_dn2: -19.0,
+                offset_dn2: -21.0,
                 per_dn: 0.34,
                 repeats: 2,
             },
@@ -993,7 +995,7 @@ mod tests {
         // exposure (some saturate, some are dark), a fifth saturated in every
         // exposure (only the fallback decides the value: the shortest
         // saturated exposure's), a fifth at 0 DN in every one (below the
-        // dark level: a negative guess), a fifth near the dark level.
+        // dark level: no light), a fifth near the dark level.
         let modes: Vec<u32> = (0..3 * n).map(|_| (rng.uniform() * 5.0) as u32).collect();
         let frames: Vec<RawFrame> = exposures
             .iter()
@@ -1229,6 +1231,8 @@ mod floor_tests {
     use crate::sim::{Rng, SensorModel};
 
     const EXPOSURES: [u32; 4] = [1000, 4000, 16000, 64000];
+    /// Six exposures 4x apart, as the 4-camera rig's calibrated bracket.
+    const SIX: [u32; 6] = [62, 250, 1000, 4000, 16000, 64000];
 
     /// `n` pixels whose black-projector light ramps from 0 to `top`, the
     /// bracket of [`EXPOSURES`] taken `repeats` times from noise stream `stream`.
@@ -1301,10 +1305,10 @@ mod floor_tests {
     fn an_unlit_pixels_merge_has_the_noise_its_floor_assumes() {
         let sensor = SensorModel::default();
         let response = sensor.response();
-        let exposures = [62, 250, 1000, 4000, 16000, 64000];
+        let exposures = SIX;
         let n = 4000;
         let black = vec![[0.0f32; 3]; n];
-        let repeats = 2;
+        let repeats = 4;
         let dark = DarkReference::from_frames(
             &brackets_of(&exposures, &sensor, &black, repeats, 1),
             &response,
@@ -1356,7 +1360,7 @@ mod floor_tests {
     fn the_merge_is_unbiased_from_read_noise_to_saturation() {
         let sensor = SensorModel::default();
         let response = sensor.response();
-        let exposures = [62, 250, 1000, 4000, 16000, 64000];
+        let exposures = SIX;
         let per_level = 16000;
         // Electrons at 64 ms; 11000 is the level near its saturation.
         let electrons = [2.0f32, 10.0, 50.0, 300.0, 3000.0, 11000.0, 40000.0];
