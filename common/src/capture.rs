@@ -59,6 +59,12 @@ pub struct CaptureSettings {
     /// and well below that of the 12,000-electron simulated one (0.91%).
     #[serde(default = "default_value_bits")]
     pub value_bits: u8,
+    /// Combine each level's measurements with the level before it (a block's
+    /// children sum to it at every pixel, so its measurement is one more of
+    /// their light), weighing them by their variance; off, each level's
+    /// values are what its frames measured, as in the paper.
+    #[serde(default = "yes")]
+    pub combine_levels: bool,
 }
 
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -105,6 +111,7 @@ impl CaptureSettings {
             bracket_margin: default_bracket_margin(),
             quantise_sigmas: default_quantise_sigmas(),
             value_bits: default_value_bits(),
+            combine_levels: true,
         }
     }
 

@@ -358,6 +358,45 @@ impl DarkReference {
             .collect()
     }
 
+    /// The variance model of this reference's merges ([`MeasurementNoise`]).
+    pub fn measurement_noise(
+        &self,
+        gain: f32,
+        response: &SensorResponse,
+        params: &MergeParams,
+    ) -> MeasurementNoise {
+        let top = response.lin(response.max_dn) - params.headroom_dn;
+        let peak = |v: &[f32; 3]| v[0].max(v[1]).max(v[2]);
+        // The sensor's bias: the median dark level of the shortest exposure.
+        let bias = self.mean.first().map_or(0.0, |m| {
+            let mut d: Vec<f32> = m.iter().map(peak).collect();
+            if d.is_empty() {
+                return 0.0;
+            }
+            let mid = d.len() / 2;
+            *d.select_nth_unstable_by(mid, f32::total_cmp).1
+        });
+        let longest = self.exposures_us.last().copied().unwrap_or(1).max(1) as f32;
+        MeasurementNoise {
+            scales: self
+                .exposures_us
+                .iter()
+                .map(|&e| {
+                    (
+                        e as f32 * gain * response.radiometric_scale,
+                        e as f32 / longest,
+                    )
+                })
+                .collect(),
+            top,
+            noise: self.noise,
+            bias,
+            dark: self.mean.last().map_or(Vec::new(), |m| {
+                m.iter().map(|v| (peak(v) - bias).max(0.0)).collect()
+            }),
+        }
+    }
+
     /// Per pixel, the noise floor its measurements are held to (radiometric
     /// units): `sigmas` standard deviations of what the pixel reads in a frame
     /// that sends it no light, the frame's sample less the reference's mean.
@@ -410,6 +449,54 @@ impl DarkReference {
                 }
             });
         out
+    }
+}
+
+/// The variance of a merged measurement as a function of its value, per
+/// pixel: what [`merge`]'s inverse-variance weights imply for a pixel whose
+/// light is `v` (radiometric units) when every calibrated exposure was taken,
+/// `1 / sum_e scale_e^2 / var_e(v)` over the exposures that do not saturate
+/// (the shortest if all do), `var_e` the photon transfer line at the pixel's
+/// dark level plus the signal, plus the dark reference's share. Trackers use
+/// it to weigh a block's measurement against its children's (the
+/// hierarchy's measurements of the same light, `docs/acquisition.md#levels`).
+/// The pixel's dark level is kept as its longest exposure's (peak channel),
+/// scaled down for shorter exposures above the sensor's bias.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MeasurementNoise {
+    /// Per exposure, shortest first: DN per radiometric unit, and the
+    /// exposure's share of the longest exposure's dark light.
+    scales: Vec<(f32, f32)>,
+    top: f32,
+    noise: DarkNoise,
+    bias: f32,
+    /// Per pixel, its dark level above `bias` at the longest exposure (DN).
+    dark: Vec<f32>,
+}
+
+impl MeasurementNoise {
+    /// Pixel `k`'s variance (radiometric units^2) when it measures `v`.
+    #[inline]
+    pub fn variance(&self, k: usize, v: f32) -> f32 {
+        let v = v.max(0.0);
+        let with_reference = 1.0 + 1.0 / self.noise.repeats.max(1) as f32;
+        let dark = self.dark[k];
+        let mut info = 0.0f32;
+        let mut shortest = f32::INFINITY;
+        for &(scale, share) in &self.scales {
+            let black = self.bias + dark * share;
+            let var = self.noise.variance(black) * with_reference + self.noise.per_dn * scale * v;
+            let var = var.max(MIN_VARIANCE) / (scale * scale);
+            if black + scale * v < self.top {
+                info += 1.0 / var;
+            }
+            shortest = shortest.min(var);
+        }
+        if info > 0.0 {
+            1.0 / info
+        } else {
+            shortest
+        }
     }
 }
 

@@ -59,7 +59,7 @@ struct Calibrated {
     params: MergeParams,
 }
 
-const CHECKPOINT_VERSION: u32 = 4;
+const CHECKPOINT_VERSION: u32 = 5;
 
 /// Logs how far the projector's black lifts pixels' noise floors above the
 /// lowest (a pixel it barely reaches): a rig whose long exposures saturate
@@ -180,6 +180,15 @@ impl CameraPipeline {
     }
 
     /// Builds the dark reference, merges the floodlit bracket and calibrates the tracker.
+    /// Whether the tracker combines each level with the one before it: the
+    /// variance model ([`crate::hdr::MeasurementNoise`]) is a linear sensor's,
+    /// and a recovered response's scale error differs between a block read
+    /// near the top of the curve and its children read lower, so the levels
+    /// of such a sensor are not combined.
+    fn combines_levels(&self) -> bool {
+        self.settings.combine_levels && self.settings.response == ResponseMode::Linear
+    }
+
     pub fn calibrate(&mut self) -> Result<Calibration, String> {
         if self.flood_raw.is_empty() || self.darks.is_empty() {
             return Err(format!(
@@ -238,6 +247,15 @@ impl CameraPipeline {
             self.pixels,
             NoiseFloor::PerPixel(floors.clone()),
         );
+        if self.combines_levels() {
+            tracker.set_measurement_noise(
+                self.dark.as_ref().expect("just built").measurement_noise(
+                    self.settings.bracket.gain,
+                    &self.response,
+                    &self.params,
+                ),
+            );
+        }
         let mut output = tracker.calibrate(&flood);
         output.summary.ceilings = self.dark.as_ref().expect("just built").ceilings(
             self.settings.bracket.gain,
@@ -420,6 +438,13 @@ impl CameraPipeline {
             .tracker(self.projector, self.pixels, 0.0);
         tracker.load_state(&c.tracker)?;
         self.response = calibrated.response;
+        if self.combines_levels() {
+            tracker.set_measurement_noise(calibrated.dark.measurement_noise(
+                self.settings.bracket.gain,
+                &self.response,
+                &calibrated.params,
+            ));
+        }
         // As calibration derives it: the floor a pixel is held to depends on
         // `noise_sigmas` (the exposure it is taken at does), not only its scale.
         let sigmas = self.settings.noise_sigmas;

@@ -415,8 +415,12 @@ fn a_non_linear_sensor_is_linearised_by_a_recovered_response() {
             .all(|e| e.relight_rel_rmse < 0.15 && (e.energy_ratio - 1.0).abs() < 0.1),
         "recovered: {recovered:?}"
     );
+    // Assumed linear, the sensor's values are wrong by the curve: 0.38 (5.2x
+    // the median) with each level's values as measured, 0.33 (4.4x) when the
+    // levels are combined (each block's measurement then holds its children
+    // to their sum, which takes out part of the curve's error between them).
     let linear = run(ResponseMode::Linear, 77);
-    assert!(linear.relight_rel_rmse > 5.0 * median.relight_rel_rmse);
+    assert!(linear.relight_rel_rmse > 3.0 * median.relight_rel_rmse);
 }
 
 /// Energy renormalisation (Section 3.4) makes each pixel's entries add up to its
@@ -556,4 +560,40 @@ fn planned_brackets_take_fewer_exposures_and_frames_brighter_than_planned_are_ta
     );
     assert_eq!(planned.stats.bracket_retakes, 0);
     assert!(short.stats.bracket_retakes > 10);
+}
+
+/// Combining each level with the one before it (a block's measurement is one
+/// more of its children's light) takes noise out of T: against the scene's
+/// ground truth, the dual image's error falls on the plane (shot noise is most
+/// of it there), for the adaptive scheme and the paper's hierarchical rule,
+/// and the energy stays where it was.
+#[test]
+fn combining_levels_lowers_the_error_against_the_ground_truth() {
+    let s = scene(SceneKind::Plane, (128, 96), (80, 60), 1, 3);
+    for scheme in [Scheme::from_name("adaptive").unwrap(), paper_hierarchical()] {
+        let run = |combine: bool, seed: u64| {
+            let mut cams = vec![SimCamera::new(s.clone(), 0, SensorModel::default(), seed)];
+            let mut settings = CaptureSettings::new(scheme.clone(), bracket());
+            settings.combine_levels = combine;
+            let c = capture_in_process(&mut cams, &settings, &mut |_| {});
+            evaluate(&s, &c.transport, Reconstruction::Bicubic, 2, 1)
+        };
+        for seed in [1, 2] {
+            let (apart, combined) = (run(false, seed), run(true, seed));
+            println!(
+                "{scheme:?} seed {seed}: dual {:.5} -> {:.5}, energy {:.4} -> {:.4}",
+                apart.dual_rel_rmse,
+                combined.dual_rel_rmse,
+                apart.energy_ratio,
+                combined.energy_ratio
+            );
+            assert!(
+                combined.dual_rel_rmse < 0.95 * apart.dual_rel_rmse,
+                "{scheme:?} seed {seed}: {} against {}",
+                combined.dual_rel_rmse,
+                apart.dual_rel_rmse
+            );
+            assert!((combined.energy_ratio - apart.energy_ratio).abs() < 0.01);
+        }
+    }
 }

@@ -69,6 +69,10 @@ pub struct BenchArgs {
     /// exposures, and the photons they hold.
     #[arg(long)]
     pub bracket_margin: Option<f32>,
+    /// Keep each level's values as its frames measured them in every frame
+    /// row (`capture.combine_levels = false`; the paper's row always does).
+    #[arg(long)]
+    pub levels_apart: bool,
     /// Only these sections: frames, planner, agent, codec, orchestration, relight.
     #[arg(long, value_delimiter = ',')]
     pub only: Vec<String>,
@@ -352,6 +356,8 @@ fn frames(a: &BenchArgs, b: &mut Bench) {
                     plan_brackets: *plan_brackets,
                     noise_sigmas: noise_sigmas.unwrap_or(cfg.capture.noise_sigmas),
                     bracket_margin: a.bracket_margin.unwrap_or(cfg.capture.bracket_margin),
+                    // The paper's algorithm as written: each level as measured.
+                    combine_levels: *name != PAPER && !a.levels_apart,
                     ..cfg.capture.clone()
                 };
                 let runs: Vec<(common::capture::CaptureStats, f64)> = (1..=a.seeds)

@@ -15,6 +15,7 @@ use super::{
 };
 use crate::colouring::{split_dense, Colouring, ConflictGraph, CLIQUE_WORK_BUDGET};
 use crate::geometry::{quad, BlockGrid, ProjectorSize};
+use crate::hdr::MeasurementNoise;
 use crate::pattern::Pattern;
 use rayon::prelude::*;
 use std::collections::HashSet;
@@ -251,6 +252,15 @@ pub struct AdaptiveTracker {
     stored: Vec<(u8, u32, Rgb)>,
     /// Subtract light from stored blocks' descendants (see the module comment).
     pub leak_correction: bool,
+    /// Per pixel, the blocks it subdivided at the last level, sorted, with
+    /// their estimates and variances: a block's children sum to it, so its
+    /// measurement is one more of their light (see `decide`).
+    prior_offsets: Vec<u32>,
+    priors: Vec<(u32, Rgb, Rgb)>,
+    /// The variance of a measurement (`Some`: combine each level with the
+    /// one before it; set by the pipeline, not part of the saved state).
+    #[serde(skip)]
+    noise: Option<MeasurementNoise>,
 }
 
 impl AdaptiveTracker {
@@ -282,6 +292,9 @@ impl AdaptiveTracker {
             stored_offsets: vec![0; pixels + 1],
             stored: Vec::new(),
             leak_correction: store_below.is_some(),
+            prior_offsets: Vec::new(),
+            priors: Vec::new(),
+            noise: None,
         }
     }
 
@@ -443,7 +456,11 @@ impl AdaptiveTracker {
             subdivided: Vec<u32>,
             /// (block, value) of every measurement above the floor, for `brightest`.
             seen: Vec<(u32, f32)>,
+            prior_counts: Vec<u32>,
+            priors: Vec<(u32, Rgb, Rgb)>,
         }
+        let noise = self.noise.as_ref();
+        let has_priors = self.prior_offsets.len() == self.pixels + 1;
         let parts: Vec<Part> = bounds
             .par_windows(2)
             .map(|w| {
@@ -456,8 +473,14 @@ impl AdaptiveTracker {
                     sets: HashSet::new(),
                     subdivided: Vec::new(),
                     seen: Vec::new(),
+                    prior_counts: Vec::with_capacity(w[1] - w[0]),
+                    priors: Vec::new(),
                 };
                 let mut split = Vec::new();
+                let mut ms: Vec<Rgb> = Vec::new();
+                let mut vars: Vec<Rgb> = Vec::new();
+                let mut groups: Vec<Option<usize>> = Vec::new();
+                let mut sums: Vec<(Rgb, Rgb)> = Vec::new();
                 let mut split_density = Vec::new();
                 let mut kids: Vec<(u32, f32)> = Vec::new();
                 for k in w[0]..w[1] {
@@ -469,8 +492,32 @@ impl AdaptiveTracker {
                         self.cand_offsets[k + 1] as usize,
                     );
                     let floor = floors.at(k);
+                    ms.clear();
+                    ms.extend((a..b).map(|c| measured(c, k, self.cand[c])));
+                    if let Some(noise) = noise {
+                        let priors: &[(u32, Rgb, Rgb)] = if has_priors {
+                            &self.priors
+                                [self.prior_offsets[k] as usize..self.prior_offsets[k + 1] as usize]
+                        } else {
+                            &[]
+                        };
+                        vars.clear();
+                        vars.extend(ms.iter().map(|m| m.map(|x| noise.variance(k, x))));
+                        if !priors.is_empty() && level > 0 {
+                            combine(
+                                level,
+                                &self.cand[a..b],
+                                priors,
+                                &mut ms,
+                                &mut vars,
+                                &mut groups,
+                                &mut sums,
+                            );
+                        }
+                    }
+                    let mut split_here = 0u32;
                     for c in a..b {
-                        let m = measured(c, k, self.cand[c]);
+                        let m = ms[c - a];
                         let v = peak(m);
                         if v < floor {
                             continue;
@@ -496,8 +543,13 @@ impl AdaptiveTracker {
                         } else {
                             split.push(self.cand[c]);
                             split_density.push(v / grid.rect(self.cand[c], p).area() as f32);
+                            if noise.is_some() {
+                                part.priors.push((self.cand[c], m, vars[c - a]));
+                                split_here += 1;
+                            }
                         }
                     }
+                    part.prior_counts.push(split_here);
                     part.stored_counts.push(stored_here);
                     let start = part.cand.len();
                     kids.clear();
@@ -535,7 +587,20 @@ impl AdaptiveTracker {
         let mut subdivided = Vec::new();
         let mut seen = Vec::with_capacity(parts.iter().map(|p| p.seen.len()).sum());
         let mut stored_counts = Vec::with_capacity(self.pixels);
+        let mut prior_offsets = Vec::new();
+        let mut priors = Vec::new();
+        if noise.is_some() && !last {
+            prior_offsets.reserve(self.pixels + 1);
+            prior_offsets.push(0u32);
+            priors.reserve(parts.iter().map(|p| p.priors.len()).sum());
+        }
         for part in parts {
+            if noise.is_some() && !last {
+                for n in &part.prior_counts {
+                    prior_offsets.push(prior_offsets.last().unwrap() + n);
+                }
+                priors.extend_from_slice(&part.priors);
+            }
             for n in part.offsets {
                 offsets.push(offsets.last().unwrap() + n);
             }
@@ -559,6 +624,8 @@ impl AdaptiveTracker {
         self.cand_offsets = offsets;
         self.cand = cand;
         self.parent_density = parent_density;
+        self.prior_offsets = prior_offsets;
+        self.priors = priors;
         LevelOutput {
             entries: Some(LevelEntries { grid, entries }),
             summary: LevelSummary {
@@ -593,6 +660,54 @@ impl AdaptiveTracker {
         }
         self.stored_offsets = offsets;
         self.stored = stored;
+    }
+}
+
+/// Combines one pixel's measurements of a level with its measurements of
+/// their parents. Light is additive, so a parent's children sum to it at
+/// every pixel, and the parent's measurement (already combined with its own
+/// parent's) is one more measurement of that sum: each child moves by its
+/// share of the variance, `m_i += var_i / (var_P + sum_j var_j) * (P - sum_j
+/// m_j)`, and its variance shrinks by the same factor (the best linear
+/// unbiased estimate under the sum's constraint). A child measured alone
+/// keeps its noise where its siblings hold little of the parent's light;
+/// one that holds most of it gets about half the variance. `cand` are the
+/// pixel's candidates (children at `level`, sorted), `priors` its
+/// subdivided parents (sorted by block, with estimate and variance).
+fn combine(
+    level: u8,
+    cand: &[u32],
+    priors: &[(u32, Rgb, Rgb)],
+    ms: &mut [Rgb],
+    vars: &mut [Rgb],
+    groups: &mut Vec<Option<usize>>,
+    sums: &mut Vec<(Rgb, Rgb)>,
+) {
+    groups.clear();
+    sums.clear();
+    sums.resize(priors.len(), ([0.0; 3], [0.0; 3]));
+    for (i, &c) in cand.iter().enumerate() {
+        let parent = quad::parent(level, c);
+        let g = priors.binary_search_by_key(&parent, |x| x.0).ok();
+        if let Some(g) = g {
+            for ch in 0..3 {
+                sums[g].0[ch] += ms[i][ch];
+                sums[g].1[ch] += vars[i][ch];
+            }
+        }
+        groups.push(g);
+    }
+    for (i, g) in groups.iter().enumerate() {
+        let Some(g) = *g else { continue };
+        let (_, est, var) = priors[g];
+        for ch in 0..3 {
+            let denom = var[ch] + sums[g].1[ch];
+            if denom > 0.0 && denom.is_finite() {
+                let gain = vars[i][ch] / denom;
+                ms[i][ch] += gain * (est[ch] - sums[g].0[ch]);
+                vars[i][ch] *= 1.0 - gain;
+            }
+        }
     }
 }
 
@@ -641,6 +756,8 @@ impl PixelTracker for AdaptiveTracker {
         self.cand = vec![0; self.pixels];
         self.flood_peak = flood.iter().map(|&v| peak(v)).collect();
         self.parent_density = vec![0.0; self.pixels];
+        self.prior_offsets.clear();
+        self.priors.clear();
         let last = self.projector.finest_level() == 0;
         self.decide(last, |_, k, _| flood[k])
     }
@@ -714,6 +831,10 @@ impl PixelTracker for AdaptiveTracker {
             }
             FrameValues::Lit(values)
         };
+    }
+
+    fn set_measurement_noise(&mut self, noise: MeasurementNoise) {
+        self.noise = Some(noise);
     }
 
     fn spare_image(&mut self) -> Option<Vec<Rgb>> {
@@ -790,6 +911,89 @@ mod tests {
                 [v, 0.5 * v, 0.25 * v]
             })
             .collect()
+    }
+
+    /// A hand-computed combination: parent 10 (variance 1), children measured
+    /// 3 and 5 (variance 1 each): the 2 missing go to each child by a third,
+    /// and each variance drops by a third. A child of a parent the pixel did
+    /// not subdivide keeps its measurement.
+    #[test]
+    fn combining_moves_children_by_their_share_of_the_variance() {
+        // Level 2 is a 4x4 grid: blocks 0 and 1 are children of block 0 of
+        // level 1, block 2 of block 1.
+        let priors = [(0u32, [10.0f32; 3], [1.0f32; 3])];
+        let mut ms = vec![[3.0f32, 3.0, 3.0], [5.0, 5.0, 5.0], [7.0, 7.0, 7.0]];
+        let mut vars = vec![[1.0f32; 3], [1.0; 3], [1.0; 3]];
+        let (mut groups, mut sums) = (Vec::new(), Vec::new());
+        combine(
+            2,
+            &[0, 1, 2],
+            &priors,
+            &mut ms,
+            &mut vars,
+            &mut groups,
+            &mut sums,
+        );
+        for ch in 0..3 {
+            assert!((ms[0][ch] - 11.0 / 3.0).abs() < 1e-6, "{ms:?}");
+            assert!((ms[1][ch] - 17.0 / 3.0).abs() < 1e-6, "{ms:?}");
+            assert!((vars[0][ch] - 2.0 / 3.0).abs() < 1e-6, "{vars:?}");
+        }
+        assert_eq!((ms[2], vars[2]), ([7.0; 3], [1.0; 3]));
+    }
+
+    /// The combination is unbiased and has the variance it reports, lower
+    /// than a child's own: children of true light 6, 3, 1 and 0 and their
+    /// parent measured with shot and read noise, 40,000 draws.
+    #[test]
+    fn combined_children_are_unbiased_with_the_variance_they_report() {
+        use crate::sim::rng::Normals;
+        let truth = [6.0f32, 3.0, 1.0, 0.0];
+        let var = |t: f32| 0.05 * t + 0.01;
+        let parent: f32 = truth.iter().sum();
+        let mut normals = Normals::new(Rng::new(7));
+        let n = 40_000;
+        let (mut sum, mut sq, mut reported) = ([0.0f64; 4], [0.0f64; 4], [0.0f64; 4]);
+        let (mut groups, mut sums) = (Vec::new(), Vec::new());
+        for _ in 0..n {
+            let p = parent + var(parent).sqrt() * normals.draw();
+            let priors = [(0u32, [p; 3], [var(parent); 3])];
+            let mut ms: Vec<Rgb> = truth
+                .iter()
+                .map(|&t| [t + var(t).sqrt() * normals.draw(); 3])
+                .collect();
+            let mut vars: Vec<Rgb> = truth.iter().map(|&t| [var(t); 3]).collect();
+            combine(
+                1,
+                &[0, 1, 2, 3],
+                &priors,
+                &mut ms,
+                &mut vars,
+                &mut groups,
+                &mut sums,
+            );
+            for i in 0..4 {
+                let e = (ms[i][0] - truth[i]) as f64;
+                sum[i] += e;
+                sq[i] += e * e;
+                reported[i] += vars[i][0] as f64;
+            }
+        }
+        for i in 0..4 {
+            let (mean, measured) = (sum[i] / n as f64, sq[i] / n as f64);
+            let expected = reported[i] / n as f64;
+            let se = (measured / n as f64).sqrt();
+            assert!(mean.abs() < 4.0 * se, "child {i}: bias {mean} (se {se})");
+            assert!(
+                (measured / expected - 1.0).abs() < 0.05,
+                "child {i}: variance {measured}, reported {expected}"
+            );
+            assert!(expected < var(truth[i]) as f64, "child {i}");
+        }
+        // The brightest child holds half the parent's variance: it drops by
+        // 0.31 / (0.51 + 0.54) of its own.
+        let gain = var(6.0) / (var(parent) + truth.iter().map(|&t| var(t)).sum::<f32>());
+        assert!((reported[0] / n as f64 / var(6.0) as f64 - (1.0 - gain) as f64).abs() < 1e-4);
     }
 
     /// A level of more frames than a `u16` counts (the paper's greedy colouring

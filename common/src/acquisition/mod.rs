@@ -149,6 +149,9 @@ pub trait PixelTracker: Send {
     fn spare_image(&mut self) -> Option<Vec<Rgb>> {
         None
     }
+    /// How noisy a merged measurement is: a tracker that measures the same
+    /// light at several levels combines them with it (the default ignores it).
+    fn set_measurement_noise(&mut self, _noise: crate::hdr::MeasurementNoise) {}
     /// The tracker's whole state (between levels), to resume a capture: an
     /// opaque postcard blob that [`PixelTracker::load_state`] of the same
     /// scheme and software version reads back.
