@@ -11,7 +11,9 @@ use crate::capture::capture_in_process;
 use crate::column::EncodeOptions;
 use crate::config::RigConfig;
 use crate::geometry::{BlockGrid, ProjectorSize};
-use crate::hdr::{merge, merge_into, DarkReference, MergeParams, RawFrame, SensorResponse};
+use crate::hdr::{
+    merge, merge_into, DarkReference, MeasurementNoise, MergeParams, RawFrame, SensorResponse,
+};
 use crate::sim::{SceneKind, SensorModel, SimCamera, SimScene};
 use crate::transport::Transport;
 use rayon::prelude::*;
@@ -174,14 +176,16 @@ pub fn agent_input(w: u32, h: u32) -> AgentInput {
     let dark = DarkReference::from_frames(&dark_frames, &response);
     let params = MergeParams { headroom_dn: 16.0 };
     let flood = merge(&raw, &dark, &response, &params);
-    let every_pixel = at_level_3(&flood);
+    // As the pipeline sets it up: levels combined (`capture.combine_levels`).
+    let noise = dark.measurement_noise(1.0, &response, &params);
+    let every_pixel = at_level_3(&flood, &noise);
     let mut some = flood;
     for (k, v) in some.iter_mut().enumerate() {
         if k % 16 >= 7 {
             *v = [0.0; 3];
         }
     }
-    let some_pixels = at_level_3(&some);
+    let some_pixels = at_level_3(&some, &noise);
     AgentInput {
         raw,
         dark,
@@ -193,11 +197,13 @@ pub fn agent_input(w: u32, h: u32) -> AgentInput {
 }
 
 /// A hierarchical tracker calibrated on `flood` and taken to quad level 3,
-/// every frame of the levels before showing `flood` again.
-fn at_level_3(flood: &[Rgb]) -> AtLevel {
+/// every frame of the levels before showing `flood` again, its levels
+/// combined with `noise` as a capture's are.
+fn at_level_3(flood: &[Rgb], noise: &MeasurementNoise) -> AtLevel {
     let p = ProjectorSize::new(1024, 768);
     let scheme = Scheme::from_name("hierarchical").expect("a built-in scheme");
     let mut tracker = scheme.tracker(p, flood.len(), 1e-4);
+    tracker.set_measurement_noise(noise.clone());
     let out = tracker.calibrate(flood);
     let mut planner = scheme.planner(p);
     let mut plan = planner.next_level(&[out.summary]).expect("a first level");

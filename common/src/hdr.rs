@@ -475,27 +475,78 @@ pub struct MeasurementNoise {
 }
 
 impl MeasurementNoise {
+    /// [`MeasurementNoise::variance`] of each channel of `v` (one pass over
+    /// the exposures for the three).
+    #[inline]
+    pub fn variances(&self, k: usize, v: Rgb) -> Rgb {
+        let v = v.map(|x| x.max(0.0));
+        let with_reference = 1.0 + 1.0 / self.noise.repeats.max(1) as f32;
+        let dark = self.dark[k];
+        let mut info = [0.0f32; 3];
+        for &(scale, share) in self.scales.iter().rev() {
+            let black = self.bias + dark * share;
+            let base = self.noise.variance(black) * with_reference;
+            let inv_s2 = 1.0 / (scale * scale);
+            let mut more = false;
+            for ch in 0..3 {
+                if black + scale * v[ch] < self.top {
+                    let var = (base + self.noise.per_dn * scale * v[ch]).max(MIN_VARIANCE) * inv_s2;
+                    let term = 1.0 / var;
+                    info[ch] += term;
+                    more |= term >= 0.02 * info[ch];
+                } else {
+                    more = true;
+                }
+            }
+            if !more {
+                break;
+            }
+        }
+        let mut out = [0.0f32; 3];
+        for ch in 0..3 {
+            out[ch] = if info[ch] > 0.0 {
+                1.0 / info[ch]
+            } else {
+                self.variance(k, v[ch])
+            };
+        }
+        out
+    }
+
     /// Pixel `k`'s variance (radiometric units^2) when it measures `v`.
     #[inline]
     pub fn variance(&self, k: usize, v: f32) -> f32 {
         let v = v.max(0.0);
         let with_reference = 1.0 + 1.0 / self.noise.repeats.max(1) as f32;
         let dark = self.dark[k];
-        let mut info = 0.0f32;
-        let mut shortest = f32::INFINITY;
-        for &(scale, share) in &self.scales {
+        let var_at = |&(scale, share): &(f32, f32)| {
             let black = self.bias + dark * share;
             let var = self.noise.variance(black) * with_reference + self.noise.per_dn * scale * v;
-            let var = var.max(MIN_VARIANCE) / (scale * scale);
-            if black + scale * v < self.top {
-                info += 1.0 / var;
+            (
+                black + scale * v < self.top,
+                var.max(MIN_VARIANCE) / (scale * scale),
+            )
+        };
+        // From the longest exposure down: each shorter one holds less
+        // information than the one before (a quarter for exposures 4x apart
+        // under shot noise, a sixteenth under read noise), so the sum stops
+        // once a term is under 2% of it (at most 2% off; a third of the
+        // divisions of a six-exposure bracket at the dark level).
+        let mut info = 0.0f32;
+        for e in self.scales.iter().rev() {
+            let (unsaturated, var) = var_at(e);
+            if unsaturated {
+                let term = 1.0 / var;
+                info += term;
+                if term < 0.02 * info {
+                    break;
+                }
             }
-            shortest = shortest.min(var);
         }
         if info > 0.0 {
             1.0 / info
         } else {
-            shortest
+            self.scales.first().map_or(f32::INFINITY, |e| var_at(e).1)
         }
     }
 }
@@ -1428,6 +1479,54 @@ mod floor_tests {
         );
         // Reference errors are one per pixel: 12,000 draws of 0.45 sigma.
         assert!(mean.abs() < 0.02, "merged mean {mean} sigmas");
+    }
+
+    /// The variance model trackers weigh levels by ([`MeasurementNoise`]) is
+    /// the merge's: from a few electrons at 64 ms (read noise and the
+    /// black's shot noise) to past saturating it (the shorter exposures carry
+    /// the value), the merged values' variance over fresh dark references and
+    /// frames is the model's at the pixel's light, within 10%.
+    #[test]
+    fn the_measurement_noise_model_is_the_merges_variance() {
+        let sensor = SensorModel::default();
+        let response = sensor.response();
+        let per_level = 1000;
+        let electrons = [2.0f32, 50.0, 3000.0, 30000.0];
+        let n = per_level * electrons.len();
+        let black = ramp(n, 0.002);
+        let signal: Vec<f32> = (0..n)
+            .map(|k| electrons[k / per_level] / (64000.0 * sensor.sensitivity))
+            .collect();
+        let lit: Vec<Rgb> = black
+            .iter()
+            .zip(&signal)
+            .map(|(b, s)| b.map(|b| b + s))
+            .collect();
+        let params = MergeParams { headroom_dn: 8.0 };
+        let (mut measured, mut model) = (vec![0.0f64; 4], vec![0.0f64; 4]);
+        let draws = 30;
+        for d in 0..draws {
+            let dark = DarkReference::from_frames(
+                &brackets_of(&SIX, &sensor, &black, 2, 1000 + d),
+                &response,
+            );
+            let noise = dark.measurement_noise(1.0, &response, &params);
+            let frame = &brackets_of(&SIX, &sensor, &lit, 1, 2000 + d)[0];
+            for (k, v) in merge(frame, &dark, &response, &params).iter().enumerate() {
+                let l = k / per_level;
+                let e = (v[0] - signal[k]) as f64;
+                measured[l] += e * e;
+                let one = noise.variance(k, signal[k]);
+                let three = noise.variances(k, [signal[k], 0.5 * signal[k], signal[k]]);
+                assert!((three[0] - one).abs() <= 1e-6 * one && three[0] == three[2]);
+                model[l] += one as f64;
+            }
+        }
+        for (l, e) in electrons.iter().enumerate() {
+            let ratio = measured[l] / model[l];
+            eprintln!("{e} electrons at 64 ms: merged variance / model {ratio:.3}");
+            assert!((ratio - 1.0).abs() < 0.1, "{e} electrons: ratio {ratio}");
+        }
     }
 
     /// Lit pixels over a bracket of six exposures, from a few electrons in

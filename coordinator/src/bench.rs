@@ -58,8 +58,10 @@ pub struct BenchArgs {
     #[arg(long, value_parser = clap::value_parser!(u32).range(1..))]
     pub pipeline_depth: Option<u32>,
     /// The best frame-count row's store rule: a measurement below this many
-    /// times its noise floor does not subdivide its block.
-    #[arg(long, default_value_t = 2.0)]
+    /// times its noise floor does not subdivide its block (12: the paper's
+    /// threshold; with the levels combined it is the closest to the paper's
+    /// error at the fewest frames on the plane).
+    #[arg(long, default_value_t = 12.0)]
     pub best_store_rule: f32,
     /// The best frame-count row's noise floor, in sigmas.
     #[arg(long, default_value_t = 4.0)]
@@ -266,10 +268,10 @@ pub fn run(a: BenchArgs) -> Result<()> {
 /// calibrated bracket (the configured one, extended until the floodlit frame
 /// does not saturate: a fixed bracket must hold the brightest frame).
 const PAPER: &str = "paper: adaptive, greedy, fixed bracket";
-/// The project's best against the paper: the paper's store rule at twice the
-/// noise floor, the floor at 4 sigmas (the paper's plain adaptive would let
-/// noise through there, and subdivide it), DSATUR, planned brackets (by
-/// default: `--best-store-rule`, `--best-sigmas`).
+/// The project's best against the paper: the paper's store rule (12 times
+/// the noise floor), the floor at 4 sigmas (the paper's plain adaptive would
+/// let noise through there, and subdivide it), DSATUR, planned brackets, the
+/// levels combined (by default: `--best-store-rule`, `--best-sigmas`).
 fn best_name(a: &BenchArgs) -> String {
     format!(
         "hierarchical, paper's store rule at {}x a {}-sigma floor, dsatur, planned brackets",

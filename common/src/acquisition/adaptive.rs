@@ -502,7 +502,7 @@ impl AdaptiveTracker {
                             &[]
                         };
                         vars.clear();
-                        vars.extend(ms.iter().map(|m| m.map(|x| noise.variance(k, x))));
+                        vars.extend(ms.iter().map(|&m| noise.variances(k, m)));
                         if !priors.is_empty() && level > 0 {
                             combine(
                                 level,
