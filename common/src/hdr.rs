@@ -382,14 +382,13 @@ impl DarkReference {
                 .exposures_us
                 .iter()
                 .map(|&e| {
-                    (
-                        e as f32 * gain * response.radiometric_scale,
-                        e as f32 / longest,
-                    )
+                    let scale = e as f32 * gain * response.radiometric_scale;
+                    (scale, e as f32 / longest, 1.0 / (scale * scale))
                 })
                 .collect(),
             top,
             noise: self.noise,
+            with_reference: 1.0 + 1.0 / self.noise.repeats.max(1) as f32,
             bias,
             dark: self.mean.last().map_or(Vec::new(), |m| {
                 m.iter().map(|v| (peak(v) - bias).max(0.0)).collect()
@@ -464,33 +463,47 @@ impl DarkReference {
 /// scaled down for shorter exposures above the sensor's bias.
 #[derive(Clone, Debug, PartialEq)]
 pub struct MeasurementNoise {
-    /// Per exposure, shortest first: DN per radiometric unit, and the
-    /// exposure's share of the longest exposure's dark light.
-    scales: Vec<(f32, f32)>,
+    /// Per exposure, shortest first: DN per radiometric unit, the
+    /// exposure's share of the longest exposure's dark light, and
+    /// `1 / scale^2`.
+    scales: Vec<(f32, f32, f32)>,
     top: f32,
     noise: DarkNoise,
+    /// A sample's dark variance with the reference's share added.
+    with_reference: f32,
     bias: f32,
     /// Per pixel, its dark level above `bias` at the longest exposure (DN).
     dark: Vec<f32>,
 }
 
 impl MeasurementNoise {
-    /// [`MeasurementNoise::variance`] of each channel of `v` (one pass over
-    /// the exposures for the three).
+    /// Pixel `k`'s variance (radiometric units^2) in each channel when it
+    /// measures `v`: one pass over the exposures for the three channels,
+    /// from the longest down. Each shorter exposure holds less information
+    /// than the one before (a quarter for exposures 4x apart under shot
+    /// noise, a sixteenth under read noise), so the sum stops once every
+    /// channel's term is under 2% of its sum (at most 2% off; half the
+    /// divisions of a six-exposure bracket at the dark level). A channel
+    /// that saturates every exposure gets the shortest one's variance.
     #[inline]
     pub fn variances(&self, k: usize, v: Rgb) -> Rgb {
         let v = v.map(|x| x.max(0.0));
-        let with_reference = 1.0 + 1.0 / self.noise.repeats.max(1) as f32;
         let dark = self.dark[k];
-        let mut info = [0.0f32; 3];
-        for &(scale, share) in self.scales.iter().rev() {
+        let at = |&(scale, share, inv_s2): &(f32, f32, f32), ch: usize| {
             let black = self.bias + dark * share;
-            let base = self.noise.variance(black) * with_reference;
-            let inv_s2 = 1.0 / (scale * scale);
+            let var = self.noise.variance(black) * self.with_reference
+                + self.noise.per_dn * scale * v[ch];
+            (
+                black + scale * v[ch] < self.top,
+                var.max(MIN_VARIANCE) * inv_s2,
+            )
+        };
+        let mut info = [0.0f32; 3];
+        for e in self.scales.iter().rev() {
             let mut more = false;
             for ch in 0..3 {
-                if black + scale * v[ch] < self.top {
-                    let var = (base + self.noise.per_dn * scale * v[ch]).max(MIN_VARIANCE) * inv_s2;
+                let (unsaturated, var) = at(e, ch);
+                if unsaturated {
                     let term = 1.0 / var;
                     info[ch] += term;
                     more |= term >= 0.02 * info[ch];
@@ -502,52 +515,11 @@ impl MeasurementNoise {
                 break;
             }
         }
-        let mut out = [0.0f32; 3];
-        for ch in 0..3 {
-            out[ch] = if info[ch] > 0.0 {
-                1.0 / info[ch]
-            } else {
-                self.variance(k, v[ch])
-            };
-        }
-        out
-    }
-
-    /// Pixel `k`'s variance (radiometric units^2) when it measures `v`.
-    #[inline]
-    pub fn variance(&self, k: usize, v: f32) -> f32 {
-        let v = v.max(0.0);
-        let with_reference = 1.0 + 1.0 / self.noise.repeats.max(1) as f32;
-        let dark = self.dark[k];
-        let var_at = |&(scale, share): &(f32, f32)| {
-            let black = self.bias + dark * share;
-            let var = self.noise.variance(black) * with_reference + self.noise.per_dn * scale * v;
-            (
-                black + scale * v < self.top,
-                var.max(MIN_VARIANCE) / (scale * scale),
-            )
-        };
-        // From the longest exposure down: each shorter one holds less
-        // information than the one before (a quarter for exposures 4x apart
-        // under shot noise, a sixteenth under read noise), so the sum stops
-        // once a term is under 2% of it (at most 2% off; a third of the
-        // divisions of a six-exposure bracket at the dark level).
-        let mut info = 0.0f32;
-        for e in self.scales.iter().rev() {
-            let (unsaturated, var) = var_at(e);
-            if unsaturated {
-                let term = 1.0 / var;
-                info += term;
-                if term < 0.02 * info {
-                    break;
-                }
-            }
-        }
-        if info > 0.0 {
-            1.0 / info
-        } else {
-            self.scales.first().map_or(f32::INFINITY, |e| var_at(e).1)
-        }
+        [0, 1, 2].map(|ch| match (info[ch] > 0.0, self.scales.first()) {
+            (true, _) => 1.0 / info[ch],
+            (false, Some(e)) => at(e, ch).1,
+            (false, None) => f32::INFINITY,
+        })
     }
 }
 
@@ -1407,6 +1379,26 @@ mod floor_tests {
         (0..n).map(|k| [top * k as f32 / n as f32; 3]).collect()
     }
 
+    /// `per_level` pixels at each level of `electrons` (at 64 ms) over a
+    /// black that ramps to 0.002: the black, each pixel's signal, and both.
+    fn lit_levels(
+        sensor: &SensorModel,
+        electrons: &[f32],
+        per_level: usize,
+    ) -> (Vec<Rgb>, Vec<f32>, Vec<Rgb>) {
+        let n = per_level * electrons.len();
+        let black = ramp(n, 0.002);
+        let signal: Vec<f32> = (0..n)
+            .map(|k| electrons[k / per_level] / (64000.0 * sensor.sensitivity))
+            .collect();
+        let lit = black
+            .iter()
+            .zip(&signal)
+            .map(|(b, s)| b.map(|b| b + s))
+            .collect();
+        (black, signal, lit)
+    }
+
     /// The fitted line is the sensor's: its slope the DN per electron, its
     /// value at the black level the read noise and a twelfth of a DN.
     #[test]
@@ -1492,16 +1484,7 @@ mod floor_tests {
         let response = sensor.response();
         let per_level = 1000;
         let electrons = [2.0f32, 50.0, 3000.0, 30000.0];
-        let n = per_level * electrons.len();
-        let black = ramp(n, 0.002);
-        let signal: Vec<f32> = (0..n)
-            .map(|k| electrons[k / per_level] / (64000.0 * sensor.sensitivity))
-            .collect();
-        let lit: Vec<Rgb> = black
-            .iter()
-            .zip(&signal)
-            .map(|(b, s)| b.map(|b| b + s))
-            .collect();
+        let (black, signal, lit) = lit_levels(&sensor, &electrons, per_level);
         let params = MergeParams { headroom_dn: 8.0 };
         let (mut measured, mut model) = (vec![0.0f64; 4], vec![0.0f64; 4]);
         let draws = 30;
@@ -1516,7 +1499,9 @@ mod floor_tests {
                 let l = k / per_level;
                 let e = (v[0] - signal[k]) as f64;
                 measured[l] += e * e;
-                let one = noise.variance(k, signal[k]);
+                let one = noise.variances(k, [signal[k]; 3])[0];
+                // A dimmer channel beside it changes its variance by no more
+                // than the stopping rule's last terms.
                 let three = noise.variances(k, [signal[k], 0.5 * signal[k], signal[k]]);
                 assert!((three[0] - one).abs() <= 1e-6 * one && three[0] == three[2]);
                 model[l] += one as f64;
@@ -1551,16 +1536,7 @@ mod floor_tests {
         // Electrons at 64 ms; 11000 is the level near its saturation.
         let electrons = [2.0f32, 10.0, 50.0, 300.0, 3000.0, 11000.0, 40000.0];
         let near_saturation = 5;
-        let n = per_level * electrons.len();
-        let black = ramp(n, 0.002);
-        let signal: Vec<f32> = (0..n)
-            .map(|k| electrons[k / per_level] / (64000.0 * sensor.sensitivity))
-            .collect();
-        let lit: Vec<Rgb> = black
-            .iter()
-            .zip(&signal)
-            .map(|(b, s)| b.map(|b| b + s))
-            .collect();
+        let (black, signal, lit) = lit_levels(&sensor, &electrons, per_level);
         let repeats = 2;
         let dark = DarkReference::from_frames(
             &brackets_of(&exposures, &sensor, &black, repeats, 1),

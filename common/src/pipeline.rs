@@ -179,16 +179,28 @@ impl CameraPipeline {
         self.darks.push(frames);
     }
 
-    /// Builds the dark reference, merges the floodlit bracket and calibrates the tracker.
-    /// Whether the tracker combines each level with the one before it: the
+    /// Has the tracker combine each level with the one before it, unless the
+    /// settings say not to or the sensor is not linear: the
     /// variance model ([`crate::hdr::MeasurementNoise`]) is a linear sensor's,
     /// and a recovered response's scale error differs between a block read
     /// near the top of the curve and its children read lower, so the levels
     /// of such a sensor are not combined.
-    fn combines_levels(&self) -> bool {
-        self.settings.combine_levels && self.settings.response == ResponseMode::Linear
+    fn combine_levels_in(
+        &self,
+        tracker: &mut dyn PixelTracker,
+        dark: &DarkReference,
+        params: &MergeParams,
+    ) {
+        if self.settings.combine_levels && self.settings.response == ResponseMode::Linear {
+            tracker.set_measurement_noise(dark.measurement_noise(
+                self.settings.bracket.gain,
+                &self.response,
+                params,
+            ));
+        }
     }
 
+    /// Builds the dark reference, merges the floodlit bracket and calibrates the tracker.
     pub fn calibrate(&mut self) -> Result<Calibration, String> {
         if self.flood_raw.is_empty() || self.darks.is_empty() {
             return Err(format!(
@@ -247,15 +259,11 @@ impl CameraPipeline {
             self.pixels,
             NoiseFloor::PerPixel(floors.clone()),
         );
-        if self.combines_levels() {
-            tracker.set_measurement_noise(
-                self.dark.as_ref().expect("just built").measurement_noise(
-                    self.settings.bracket.gain,
-                    &self.response,
-                    &self.params,
-                ),
-            );
-        }
+        self.combine_levels_in(
+            tracker.as_mut(),
+            self.dark.as_ref().expect("just built"),
+            &self.params,
+        );
         let mut output = tracker.calibrate(&flood);
         output.summary.ceilings = self.dark.as_ref().expect("just built").ceilings(
             self.settings.bracket.gain,
@@ -438,13 +446,7 @@ impl CameraPipeline {
             .tracker(self.projector, self.pixels, 0.0);
         tracker.load_state(&c.tracker)?;
         self.response = calibrated.response;
-        if self.combines_levels() {
-            tracker.set_measurement_noise(calibrated.dark.measurement_noise(
-                self.settings.bracket.gain,
-                &self.response,
-                &calibrated.params,
-            ));
-        }
+        self.combine_levels_in(tracker.as_mut(), &calibrated.dark, &calibrated.params);
         // As calibration derives it: the floor a pixel is held to depends on
         // `noise_sigmas` (the exposure it is taken at does), not only its scale.
         let sigmas = self.settings.noise_sigmas;

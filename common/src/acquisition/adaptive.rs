@@ -503,7 +503,7 @@ impl AdaptiveTracker {
                         };
                         vars.clear();
                         vars.extend(ms.iter().map(|&m| noise.variances(k, m)));
-                        if !priors.is_empty() && level > 0 {
+                        if !priors.is_empty() {
                             combine(
                                 level,
                                 &self.cand[a..b],
