@@ -248,10 +248,25 @@ impl ConflictGraph {
 /// below `64 * W` as bits...
 struct SeenColours<const W: usize> {
     low: Vec<[u64; W]>,
-    /// ...the others sorted, for the vertices that have any...
-    high: std::collections::HashMap<usize, Vec<u32>>,
+    /// ...the others, for the vertices that have any, in a set of their own
+    /// (`slot[v]` indexes it; `u32::MAX` for none)...
+    slot: Vec<u32>,
+    high: Vec<HighColours>,
     /// ...and how many, per vertex (counting needs no lookup).
     high_count: Vec<u32>,
+}
+
+/// A vertex's colours from `SeenColours::LOW` on: a sorted list while it is
+/// short against the colours it spans, then a bitset over them. A level of
+/// thousands of colours inserts each neighbour's colour once per shared
+/// clique, so a list (and, until 2026-12-19, a hash map of lists: 151 s for
+/// a diffuse-box capture at 128x96 that takes 20 s when its levels need
+/// fewer colours) made such a level quadratic in its colours; the bitset's
+/// insert is constant, and it is never larger than the list it replaces.
+enum HighColours {
+    Sorted(Vec<u32>),
+    /// Bit `c - LOW` for colour `c`.
+    Bits(Vec<u64>),
 }
 
 impl<const W: usize> SeenColours<W> {
@@ -260,7 +275,8 @@ impl<const W: usize> SeenColours<W> {
     fn new(n: usize) -> Self {
         SeenColours {
             low: vec![[0; W]; n],
-            high: Default::default(),
+            slot: vec![u32::MAX; n],
+            high: Vec::new(),
             high_count: vec![0; n],
         }
     }
@@ -271,18 +287,43 @@ impl<const W: usize> SeenColours<W> {
             let (w, bit) = ((c / 64) as usize, 1u64 << (c % 64));
             let new = self.low[v][w] & bit == 0;
             self.low[v][w] |= bit;
-            new
-        } else {
-            let h = self.high.entry(v).or_default();
-            match h.binary_search(&c) {
+            return new;
+        }
+        if self.slot[v] == u32::MAX {
+            self.slot[v] = self.high.len() as u32;
+            self.high.push(HighColours::Sorted(Vec::new()));
+        }
+        let k = c - Self::LOW;
+        let new = match &mut self.high[self.slot[v] as usize] {
+            HighColours::Bits(bits) => {
+                let (w, bit) = ((k / 64) as usize, 1u64 << (k % 64));
+                if w >= bits.len() {
+                    bits.resize((w + 1).next_power_of_two(), 0);
+                }
+                let new = bits[w] & bit == 0;
+                bits[w] |= bit;
+                new
+            }
+            HighColours::Sorted(list) => match list.binary_search(&k) {
                 Ok(_) => false,
                 Err(pos) => {
-                    h.insert(pos, c);
-                    self.high_count[v] += 1;
+                    list.insert(pos, k);
+                    // The bitset up to the largest colour takes span / 8
+                    // bytes against the list's 4 per colour.
+                    let span = list[list.len() - 1] as usize + 1;
+                    if list.len() >= 16 && 32 * list.len() >= span {
+                        let mut bits = vec![0u64; span.div_ceil(64).next_power_of_two()];
+                        for &u in list.iter() {
+                            bits[(u / 64) as usize] |= 1 << (u % 64);
+                        }
+                        self.high[self.slot[v] as usize] = HighColours::Bits(bits);
+                    }
                     true
                 }
-            }
-        }
+            },
+        };
+        self.high_count[v] += new as u32;
+        new
     }
 
     fn count(&self, v: usize) -> u32 {
@@ -296,15 +337,29 @@ impl<const W: usize> SeenColours<W> {
                 return 64 * i as u32 + w.trailing_ones();
             }
         }
-        let mut c = Self::LOW;
-        for &u in self.high.get(&v).map_or(&[][..], |h| &h[..]) {
-            if u == c {
-                c += 1;
-            } else if u > c {
-                break;
+        let Some(high) = self.high.get(self.slot[v] as usize) else {
+            return Self::LOW;
+        };
+        let k = match high {
+            HighColours::Sorted(list) => {
+                let mut k = 0;
+                for &u in list {
+                    if u == k {
+                        k += 1;
+                    } else if u > k {
+                        break;
+                    }
+                }
+                k
             }
-        }
-        c
+            HighColours::Bits(bits) => bits
+                .iter()
+                .position(|&w| w != u64::MAX)
+                .map_or(64 * bits.len() as u32, |i| {
+                    64 * i as u32 + bits[i].trailing_ones()
+                }),
+        };
+        Self::LOW + k
     }
 }
 
@@ -458,6 +513,27 @@ mod tests {
             .iter()
             .enumerate()
             .all(|(i, &v)| c[v as usize] == i as u32));
+    }
+
+    #[test]
+    fn levels_of_hundreds_of_colours_colour_tightly() {
+        // K600 on 0..600 and K400 on 300..700 (sharing 300): 600 colours,
+        // most past 128, so each vertex's colours grow from a list into a
+        // bitset. Vertex 700 sees only three of K600 (a short list, colour 0
+        // or one past them), and 701..711 form a path off vertex 699.
+        let mut cliques = vec![(0..600).collect::<Vec<u32>>(), (300..700).collect()];
+        cliques.push(vec![700, 0]);
+        cliques.push(vec![700, 250]);
+        cliques.push(vec![700, 599]);
+        for v in 699..711u32 {
+            cliques.push(vec![v, v + 1]);
+        }
+        let g = ConflictGraph::from_cliques(712, cliques.iter().map(|c| &c[..]));
+        for how in [Colouring::Greedy, Colouring::Dsatur] {
+            let (c, n) = g.colour(how);
+            assert!(is_proper(&g, &c), "{how:?}");
+            assert_eq!(n, 600, "{how:?}");
+        }
     }
 
     #[test]
