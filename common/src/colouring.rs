@@ -249,7 +249,8 @@ impl ConflictGraph {
 struct SeenColours<const W: usize> {
     low: Vec<[u64; W]>,
     /// ...the others, for the vertices that have any, in a set of their own
-    /// (`slot[v]` indexes it; `u32::MAX` for none)...
+    /// (`slot[v]` indexes it, `u32::MAX` for none; `slot` is empty until a
+    /// colour past the bits is seen)...
     slot: Vec<u32>,
     high: Vec<HighColours>,
     /// ...and how many, per vertex (counting needs no lookup).
@@ -275,19 +276,30 @@ impl<const W: usize> SeenColours<W> {
     fn new(n: usize) -> Self {
         SeenColours {
             low: vec![[0; W]; n],
-            slot: vec![u32::MAX; n],
+            slot: Vec::new(),
             high: Vec::new(),
             high_count: vec![0; n],
         }
     }
 
     /// Adds colour `c` to `v`'s set; whether it was new.
+    #[inline]
     fn insert(&mut self, v: usize, c: u32) -> bool {
         if c < Self::LOW {
             let (w, bit) = ((c / 64) as usize, 1u64 << (c % 64));
             let new = self.low[v][w] & bit == 0;
             self.low[v][w] |= bit;
             return new;
+        }
+        self.insert_high(v, c)
+    }
+
+    /// `insert` for a colour past the bits (kept out of line: most levels
+    /// never get there). The slots are allocated with the first such colour.
+    #[inline(never)]
+    fn insert_high(&mut self, v: usize, c: u32) -> bool {
+        if self.slot.is_empty() {
+            self.slot = vec![u32::MAX; self.low.len()];
         }
         if self.slot[v] == u32::MAX {
             self.slot[v] = self.high.len() as u32;
@@ -337,7 +349,7 @@ impl<const W: usize> SeenColours<W> {
                 return 64 * i as u32 + w.trailing_ones();
             }
         }
-        let Some(high) = self.high.get(self.slot[v] as usize) else {
+        let Some(high) = self.slot.get(v).and_then(|&i| self.high.get(i as usize)) else {
             return Self::LOW;
         };
         let k = match high {
