@@ -18,7 +18,9 @@ pub enum Colouring {
     Greedy,
     /// DSATUR (Brelaz 1979): always colour the vertex with the most distinct
     /// neighbour colours next. Optimal on the unions of cliques that typical
-    /// levels produce, and never worse than greedy by much elsewhere.
+    /// levels produce, and never worse than greedy by much elsewhere. Where
+    /// it takes more colours than the largest clique, a bounded tabu search
+    /// then tries to take colours off (`ConflictGraph::tabu`).
     #[default]
     Dsatur,
 }
@@ -121,8 +123,229 @@ impl ConflictGraph {
         }
         match how {
             Colouring::Greedy => self.greedy(colour, dense.len() as u32),
-            Colouring::Dsatur => self.dsatur(colour, dense),
+            Colouring::Dsatur => {
+                let (mut colour, mut count) = self.dsatur(colour, dense);
+                if dense.is_empty() {
+                    self.tabu(&mut colour, &mut count, TABU_WORK_BUDGET);
+                }
+                (colour, count)
+            }
         }
+    }
+
+    /// The largest clique's size: no colouring takes fewer colours.
+    pub fn largest_clique(&self) -> u32 {
+        self.clique_offsets
+            .windows(2)
+            .map(|w| w[1] - w[0])
+            .max()
+            .unwrap_or(0)
+    }
+
+    /// Takes frames off a colouring by tabu search (TabuCol: Hertz and de
+    /// Werra 1987; Galinier and Hao 1999): drop one colour (its class's
+    /// vertices move to their least conflicting others), then move one
+    /// conflicting vertex at a time to the colour that removes the most
+    /// conflicts, a move's undoing forbidden for a while so that the search
+    /// leaves local minima, until no edge joins two vertices of one colour;
+    /// then drop the next. Runs while the count is above the largest clique
+    /// (where DSATUR meets that bound, as on most levels, it costs nothing)
+    /// and within `budget` (neighbour visits and move evaluations), on levels
+    /// whose table of neighbour colours (vertices x colours) fits `MAX_TABLE`.
+    /// A fixed seed: equal inputs still give equal frames.
+    fn tabu(&self, colour: &mut Vec<u32>, count: &mut u32, budget: u64) {
+        const MAX_TABLE: usize = 1 << 22;
+        let n = self.vertex_count();
+        let lower = self.largest_clique().max(1);
+        let mut spent = 0u64;
+        let mut rng = crate::sim::rng::Rng::new(0x07ab_0c01);
+        let from = *count;
+        while *count > lower && n * (*count as usize) <= MAX_TABLE && spent < budget {
+            let (fewer, used) = self.tabu_drop(colour, *count, budget - spent, &mut rng);
+            spent += used;
+            match fewer {
+                Some(fewer) => {
+                    *colour = fewer;
+                    *count -= 1;
+                }
+                None => break,
+            }
+        }
+        if from > lower {
+            tracing::debug!(
+                vertices = n,
+                dsatur = from,
+                tabu = *count,
+                bound = lower,
+                work = spent,
+                "tabu search"
+            );
+        }
+    }
+
+    /// One colour fewer than `count` from a proper colouring, within `budget`:
+    /// the colouring and the work spent, or `None` when the budget ran out.
+    fn tabu_drop(
+        &self,
+        colour: &[u32],
+        count: u32,
+        budget: u64,
+        rng: &mut crate::sim::rng::Rng,
+    ) -> (Option<Vec<u32>>, u64) {
+        const SAMPLE: usize = 64;
+        // Moves without a new fewest conflicts before the search gives up.
+        const STALL: u64 = 100_000;
+        let n = self.vertex_count();
+        let k = count as usize - 1;
+        // Drop the smallest class: relabel it to `k`, its vertices to come.
+        let mut sizes = vec![0u32; count as usize];
+        for &c in colour {
+            sizes[c as usize] += 1;
+        }
+        let drop = (0..count).min_by_key(|&c| sizes[c as usize]).unwrap();
+        let mut col: Vec<u32> = colour
+            .iter()
+            .map(|&c| {
+                if c == drop {
+                    u32::MAX
+                } else if c == k as u32 {
+                    drop
+                } else {
+                    c
+                }
+            })
+            .collect();
+        // gamma[v * k + c]: v's neighbours (once per shared clique) of colour c.
+        let mut gamma = vec![0u32; n * k];
+        let mut spent = 0u64;
+        for v in 0..n {
+            let row = &mut gamma[v * k..(v + 1) * k];
+            self.for_each_neighbour(v, |u| {
+                let c = col[u as usize];
+                if c != u32::MAX {
+                    row[c as usize] += 1;
+                }
+                spent += 1;
+            });
+        }
+        // The dropped class's vertices, each to its least conflicting colour.
+        for v in 0..n {
+            if col[v] != u32::MAX {
+                continue;
+            }
+            let row = &gamma[v * k..(v + 1) * k];
+            let c = (0..k).min_by_key(|&c| row[c]).unwrap() as u32;
+            col[v] = c;
+            self.for_each_neighbour(v, |u| {
+                gamma[u as usize * k + c as usize] += 1;
+                spent += 1;
+            });
+        }
+        // The conflicting vertices, with their place in the list.
+        let mut at = vec![u32::MAX; n];
+        let mut conflicting: Vec<u32> = Vec::new();
+        let mut conflicts: u64 = 0;
+        for v in 0..n {
+            let g = gamma[v * k + col[v] as usize];
+            if g > 0 {
+                at[v] = conflicting.len() as u32;
+                conflicting.push(v as u32);
+                conflicts += g as u64;
+            }
+        }
+        conflicts /= 2;
+        let mut tabu_until = vec![0u32; n * k];
+        let mut best = conflicts;
+        let mut iter = 0u64;
+        let mut improved = 0u64;
+        let mut touched: Vec<usize> = Vec::new();
+        while conflicts > 0 {
+            if spent >= budget || iter - improved > STALL {
+                return (None, spent);
+            }
+            iter += 1;
+            // The best move: a conflicting vertex to another colour, not
+            // tabu unless it beats the best seen; ties at random.
+            // (Among at most `SAMPLE` conflicting vertices drawn at random
+            // where there are more: a level of 256k vertices can start with
+            // thousands in conflict, and a move must stay cheap.)
+            let mut choice: Option<(u32, u32)> = None;
+            let mut best_delta = i64::MAX;
+            let mut ties = 0u64;
+            let sampled = conflicting.len().min(SAMPLE);
+            for i in 0..sampled {
+                let v = if sampled < conflicting.len() {
+                    conflicting[(rng.next_u64() % conflicting.len() as u64) as usize]
+                } else {
+                    conflicting[i]
+                } as usize;
+                let row = &gamma[v * k..(v + 1) * k];
+                let here = row[col[v] as usize] as i64;
+                for (c, &g) in row.iter().enumerate() {
+                    if c as u32 == col[v] {
+                        continue;
+                    }
+                    let delta = g as i64 - here;
+                    let allowed = tabu_until[v * k + c] as u64 <= iter
+                        || (conflicts as i64 + delta) < best as i64;
+                    if !allowed || delta > best_delta {
+                        continue;
+                    }
+                    if delta < best_delta {
+                        best_delta = delta;
+                        ties = 0;
+                    }
+                    ties += 1;
+                    // (Reservoir sampling: the new tie with odds 1 / ties.)
+                    if ((rng.next_u64() >> 32) * ties) >> 32 == 0 {
+                        choice = Some((v as u32, c as u32));
+                    }
+                }
+            }
+            spent += (sampled * k) as u64;
+            let Some((v, to)) = choice else {
+                // Every move tabu: let the oldest prohibitions lapse.
+                continue;
+            };
+            let v = v as usize;
+            let from = col[v];
+            tabu_until[v * k + from as usize] =
+                (iter + conflicting.len() as u64 * 6 / 10 + rng.next_u64() % 10) as u32;
+            col[v] = to;
+            conflicts = (conflicts as i64 + best_delta) as u64;
+            if conflicts < best {
+                best = conflicts;
+                improved = iter;
+            }
+            let mut update = |u: usize, col: &[u32], gamma: &[u32]| {
+                let in_conflict = gamma[u * k + col[u] as usize] > 0;
+                if in_conflict && at[u] == u32::MAX {
+                    at[u] = conflicting.len() as u32;
+                    conflicting.push(u as u32);
+                } else if !in_conflict && at[u] != u32::MAX {
+                    let i = at[u] as usize;
+                    let last = *conflicting.last().unwrap() as usize;
+                    conflicting.swap_remove(i);
+                    if last != u {
+                        at[last] = i as u32;
+                    }
+                    at[u] = u32::MAX;
+                }
+            };
+            touched.clear();
+            self.for_each_neighbour(v, |u| {
+                let u = u as usize;
+                gamma[u * k + from as usize] -= 1;
+                gamma[u * k + to as usize] += 1;
+                touched.push(u);
+            });
+            spent += touched.len() as u64;
+            for &u in &touched {
+                update(u, &col, &gamma);
+            }
+            update(v, &col, &gamma);
+        }
+        (Some(col), spent)
     }
 
     fn smallest_free(used: &mut Vec<u32>) -> u32 {
@@ -165,12 +388,7 @@ impl ConflictGraph {
         // (a colour past the bits costs a hash lookup: 3x the time of a level
         // of 120 colours), others one (half the memory traffic on the largest
         // levels, which colour in few).
-        let largest = self
-            .clique_offsets
-            .windows(2)
-            .map(|w| w[1] - w[0])
-            .max()
-            .unwrap_or(0) as usize;
+        let largest = self.largest_clique() as usize;
         if largest.max(dense.len()) > 32 {
             self.dsatur_with::<2>(colour, dense)
         } else {
@@ -381,6 +599,12 @@ impl<const W: usize> SeenColours<W> {
 /// are merged into one dense clique (see `colour_with_dense`).
 pub const CLIQUE_WORK_BUDGET: u64 = 400_000_000;
 
+/// The work (neighbour visits and move evaluations) tabu search may spend on
+/// a level after DSATUR: about 0.2 s on the 2-core VM of docs/performance.md
+/// (a pattern of a real rig's bracket takes about as long to expose), spent
+/// whole only on a level where the search fails.
+pub const TABU_WORK_BUDGET: u64 = 50_000_000;
+
 /// Splits cliques into those kept as they are and the vertices of one dense
 /// clique (the union of the largest ones), so that the sum of squared clique
 /// sizes stays within `budget` where merging costs no frames: the union
@@ -546,6 +770,39 @@ mod tests {
             assert!(is_proper(&g, &c), "{how:?}");
             assert_eq!(n, 600, "{how:?}");
         }
+    }
+
+    /// A graph with a planted colouring: 400 vertices in 8 classes, 800
+    /// cliques of 4 vertices of distinct classes at random (near the density
+    /// where 8 colours get hard to find). DSATUR alone takes 10 colours here;
+    /// the tabu search after it gets back to at most 8 (the planted
+    /// colouring is one), properly.
+    #[test]
+    fn tabu_search_takes_dsatur_down_to_a_planted_colouring() {
+        let (n, k) = (400u32, 8u32);
+        let mut rng = crate::sim::rng::Rng::new(7);
+        let mut cliques = Vec::new();
+        for _ in 0..800 {
+            let mut classes: Vec<u32> = (0..k).collect();
+            for i in (1..k as usize).rev() {
+                classes.swap(i, (rng.next_u64() % (i as u64 + 1)) as usize);
+            }
+            let clique: Vec<u32> = classes[..4]
+                .iter()
+                .map(|&c| c + k * (rng.next_u64() % (n / k) as u64) as u32)
+                .collect();
+            cliques.push(clique);
+        }
+        let g = ConflictGraph::from_cliques(n as usize, cliques.iter().map(|c| &c[..]));
+        let (plain, plain_count) = g.dsatur(vec![u32::MAX; n as usize], &[]);
+        assert!(is_proper(&g, &plain));
+        assert!(plain_count > k, "DSATUR alone: {plain_count} colours");
+        let (c, count) = g.colour(Colouring::Dsatur);
+        assert!(is_proper(&g, &c));
+        assert!(count <= k, "with tabu search: {count} colours");
+        assert!(c.iter().all(|&x| x < count));
+        // Deterministic: the same frames again.
+        assert_eq!(g.colour(Colouring::Dsatur), (c, count));
     }
 
     #[test]

@@ -141,6 +141,12 @@ impl AdaptivePlanner {
         );
         let graph = ConflictGraph::from_cliques(children.len(), cliques.iter().map(|c| &c[..]));
         let (colour, count) = graph.colour_with_dense(&dense, self.colouring);
+        tracing::debug!(
+            level = parent_level + 1,
+            frames = count,
+            bound = graph.largest_clique().max(dense.len() as u32),
+            "level coloured (frames against the largest clique, a lower bound)"
+        );
         let mut frames = vec![Vec::new(); count as usize];
         for (i, &c) in colour.iter().enumerate() {
             frames[c as usize].push(children[i]);
