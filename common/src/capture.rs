@@ -98,6 +98,21 @@ fn default_value_bits() -> u8 {
 }
 
 impl CaptureSettings {
+    /// The scheme's planner, its colouring's tabu search given as much work
+    /// a level as one pattern of the configured bracket exposes for
+    /// (`colouring::TABU_WORK_PER_US`, at most `TABU_WORK_BUDGET`): a level
+    /// of 12.5 ms patterns gets about 12.5 ms of search, one of the demo's
+    /// 85 ms bracket 85 ms.
+    pub fn planner(
+        &self,
+        p: crate::geometry::ProjectorSize,
+    ) -> Box<dyn crate::acquisition::Planner> {
+        use crate::colouring::{TABU_WORK_BUDGET, TABU_WORK_PER_US};
+        let exposed: u64 = self.bracket.exposures_us.iter().map(|&e| e as u64).sum();
+        self.scheme
+            .planner_within(p, (exposed * TABU_WORK_PER_US).min(TABU_WORK_BUDGET))
+    }
+
     pub fn new(scheme: Scheme, bracket: Bracket) -> Self {
         CaptureSettings {
             scheme,
@@ -360,7 +375,7 @@ pub fn capture_in_process(
         summaries.push(cal.output.summary);
         flood.push(cal.flood);
     }
-    let mut planner = settings.scheme.planner(p);
+    let mut planner = settings.planner(p);
     let brackets = BracketPlanner::from_calibration(&summaries, settings.bracket_margin)
         .expect("simulated cameras are calibrated alike");
 

@@ -117,6 +117,12 @@ impl ConflictGraph {
     /// not in the adjacency (a clique too large to list as pairs): they get colours
     /// `0..dense.len()` first, the rest is coloured around them.
     pub fn colour_with_dense(&self, dense: &[u32], how: Colouring) -> (Vec<u32>, u32) {
+        self.colour_within(dense, how, TABU_WORK_BUDGET)
+    }
+
+    /// `colour_with_dense` with the tabu search's budget (`TABU_WORK_BUDGET`
+    /// by default; 0: DSATUR alone).
+    pub fn colour_within(&self, dense: &[u32], how: Colouring, search: u64) -> (Vec<u32>, u32) {
         let mut colour = vec![u32::MAX; self.vertex_count()];
         for (c, &v) in dense.iter().enumerate() {
             colour[v as usize] = c as u32;
@@ -126,7 +132,7 @@ impl ConflictGraph {
             Colouring::Dsatur => {
                 let (mut colour, mut count) = self.dsatur(colour, dense);
                 if dense.is_empty() {
-                    self.tabu(&mut colour, &mut count, TABU_WORK_BUDGET);
+                    self.tabu(&mut colour, &mut count, search);
                 }
                 (colour, count)
             }
@@ -599,11 +605,16 @@ impl<const W: usize> SeenColours<W> {
 /// are merged into one dense clique (see `colour_with_dense`).
 pub const CLIQUE_WORK_BUDGET: u64 = 400_000_000;
 
-/// The work (neighbour visits and move evaluations) tabu search may spend on
-/// a level after DSATUR: about 0.2 s on the 2-core VM of docs/performance.md
-/// (a pattern of a real rig's bracket takes about as long to expose), spent
-/// whole only on a level where the search fails.
+/// The most work (neighbour visits and move evaluations) the tabu search may
+/// spend on a level after DSATUR: about 0.2 s on the 2-core VM of
+/// docs/performance.md, spent whole only on a level where the search fails.
 pub const TABU_WORK_BUDGET: u64 = 50_000_000;
+
+/// The search's work per microsecond on that VM (50M in 0.2 s): a capture
+/// gives it as much work per level as one pattern of its bracket exposes for
+/// (`CaptureSettings::planner`), so that a failed search costs a rig about a
+/// pattern's time, and a colour it takes off saves one.
+pub const TABU_WORK_PER_US: u64 = 250;
 
 /// Splits cliques into those kept as they are and the vertices of one dense
 /// clique (the union of the largest ones), so that the sum of squared clique

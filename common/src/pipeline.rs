@@ -553,7 +553,7 @@ mod tests {
         let mut rig = Rig::new(1);
         let (mut a, cal) = rig.calibrated();
         let calibration = a.checkpoint(true).unwrap();
-        let mut planner = rig.settings.scheme.planner(rig.projector);
+        let mut planner = rig.settings.planner(rig.projector);
         let plan = planner.next_level(&[cal.summary]).unwrap();
         let out = rig.level(&plan, &mut [&mut a]).pop().unwrap();
         let state = a.checkpoint(false).unwrap();
@@ -614,7 +614,7 @@ mod tests {
     fn merges_reuse_the_buffers_of_earlier_levels() {
         let mut rig = Rig::new(3);
         let (mut pl, cal) = rig.calibrated();
-        let mut planner = rig.settings.scheme.planner(rig.projector);
+        let mut planner = rig.settings.planner(rig.projector);
         let mut widest = 0;
         let mut summaries = vec![cal.summary];
         while let Some(plan) = planner.next_level(&summaries) {

@@ -1913,7 +1913,7 @@ impl Session {
     /// resuming): the planner, being deterministic, replays them.
     async fn levels(&mut self, mut history: Vec<Vec<LevelSummary>>) -> Result<()> {
         let p = self.cfg().projector_size();
-        let mut planner = self.cfg().capture.scheme.planner(p);
+        let mut planner = self.cfg().capture.planner(p);
         let brackets = self.bracket_planner(&history[0])?;
         let mut summaries = history.pop().expect("the calibration's summaries");
         for (i, s) in history.iter().enumerate() {

@@ -24,6 +24,8 @@ use std::collections::HashSet;
 pub struct AdaptivePlanner {
     projector: ProjectorSize,
     colouring: Colouring,
+    /// The tabu search's work per level (see `ConflictGraph::colour_within`).
+    search: u64,
     next_index: u32,
 }
 
@@ -32,8 +34,15 @@ impl AdaptivePlanner {
         AdaptivePlanner {
             projector,
             colouring,
+            search: crate::colouring::TABU_WORK_BUDGET,
             next_index: 0,
         }
+    }
+
+    /// The tabu search's work per level after DSATUR (0: none).
+    pub fn with_search_budget(mut self, work: u64) -> Self {
+        self.search = work;
+        self
     }
 
     /// Colours the children of the subdivided blocks into frames.
@@ -140,7 +149,7 @@ impl AdaptivePlanner {
             "conflict cliques (work: sum of squared sizes; the widest conflict set's camera, parent blocks and their bounds in projector pixels)"
         );
         let graph = ConflictGraph::from_cliques(children.len(), cliques.iter().map(|c| &c[..]));
-        let (colour, count) = graph.colour_with_dense(&dense, self.colouring);
+        let (colour, count) = graph.colour_within(&dense, self.colouring, self.search);
         tracing::debug!(
             level = parent_level + 1,
             frames = count,

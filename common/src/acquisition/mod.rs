@@ -285,11 +285,16 @@ impl Scheme {
     }
 
     pub fn planner(&self, p: ProjectorSize) -> Box<dyn Planner> {
+        self.planner_within(p, crate::colouring::TABU_WORK_BUDGET)
+    }
+
+    /// `planner` with the colouring's tabu search given `search` work a level.
+    pub fn planner_within(&self, p: ProjectorSize, search: u64) -> Box<dyn Planner> {
         match *self {
             Scheme::BruteForce { square } => Box::new(BruteForcePlanner::new(p, square)),
             Scheme::FixedBlocks { block } => Box::new(FixedBlockPlanner::new(p, block)),
             Scheme::Adaptive { colouring } | Scheme::Hierarchical { colouring, .. } => {
-                Box::new(AdaptivePlanner::new(p, colouring))
+                Box::new(AdaptivePlanner::new(p, colouring).with_search_budget(search))
             }
         }
     }
