@@ -99,10 +99,12 @@ fn default_value_bits() -> u8 {
 
 impl CaptureSettings {
     /// The scheme's planner, its colouring's tabu search given as much work
-    /// a level as one pattern of the configured bracket exposes for
-    /// (`colouring::TABU_WORK_PER_US`, at most `TABU_WORK_BUDGET`): a level
-    /// of 12.5 ms patterns gets about 12.5 ms of search, one of the demo's
-    /// 85 ms bracket 85 ms.
+    /// a level as one pattern of the configured bracket exposes for, at the
+    /// rate `colouring::TABU_WORK_PER_US` (at most `TABU_WORK_BUDGET`): 3.1M
+    /// for 12.5 ms patterns, 21M for the demo's 85 ms bracket. Under load the
+    /// work takes longer than the exposure it stands for (an A/B in
+    /// docs/performance.md: about 0.15 s a capture at 16 agents, not 12.5 ms
+    /// a level).
     pub fn planner(
         &self,
         p: crate::geometry::ProjectorSize,
