@@ -148,6 +148,79 @@ impl ConflictGraph {
             .unwrap_or(0)
     }
 
+    /// A clique of the graph itself, not only a listed one, grown greedily
+    /// from a proper colouring: from a vertex of the highest colour, each
+    /// next member the vertex of highest colour (then largest degree bound)
+    /// adjacent to all before it, one start after another in that order,
+    /// within `budget` neighbour visits. A DSATUR colouring puts a vertex of
+    /// each lower colour beside every vertex of its highest, which makes
+    /// the first start's clique a large one (on the orchestration bench's
+    /// levels of 256 and 3066 blocks, 32 and 116, both the largest there is
+    /// (checked exhaustively), against listed cliques of 28 and 112). Its
+    /// members (their count a lower bound on the colours) and the work spent.
+    pub fn grown_clique(&self, colour: &[u32], budget: u64) -> (Vec<u32>, u64) {
+        let n = self.vertex_count();
+        let degree: Vec<u32> = (0..n).map(|v| self.degree_bound(v)).collect();
+        let order = |v: u32| {
+            (
+                std::cmp::Reverse(colour[v as usize]),
+                std::cmp::Reverse(degree[v as usize]),
+                v,
+            )
+        };
+        let mut starts: Vec<u32> = (0..n as u32).collect();
+        starts.sort_unstable_by_key(|&v| order(v));
+        // mark[u] == stamp: u is adjacent to every member so far.
+        let mut mark = vec![0u32; n];
+        let mut stamp = 0u32;
+        let (mut best, mut members, mut spent) = (Vec::new(), Vec::new(), 0u64);
+        let mut cand: Vec<u32> = Vec::new();
+        // No clique outgrows a proper colouring's colours.
+        let colours = colour.iter().max().map_or(0, |&c| c + 1);
+        for &s in &starts {
+            if spent >= budget || best.len() as u32 >= colours {
+                break;
+            }
+            // (A clique through `s` has at most its degree bound + 1 members.)
+            if (degree[s as usize] as usize) < best.len() {
+                continue;
+            }
+            stamp += 1;
+            cand.clear();
+            self.for_each_neighbour(s as usize, |u| {
+                if mark[u as usize] != stamp {
+                    mark[u as usize] = stamp;
+                    cand.push(u);
+                }
+            });
+            spent += degree[s as usize] as u64;
+            cand.sort_unstable_by_key(|&u| order(u));
+            // Members join in `cand`'s order: a candidate still marked is
+            // adjacent to every member, and each join narrows the marks to
+            // its own neighbours.
+            members.clear();
+            members.push(s);
+            for &u in &cand {
+                if mark[u as usize] != stamp {
+                    continue;
+                }
+                members.push(u);
+                let u = u as usize;
+                stamp += 1;
+                self.for_each_neighbour(u, |w| {
+                    if mark[w as usize] == stamp - 1 {
+                        mark[w as usize] = stamp;
+                    }
+                });
+                spent += degree[u] as u64;
+            }
+            if members.len() > best.len() {
+                std::mem::swap(&mut best, &mut members);
+            }
+        }
+        (best, spent)
+    }
+
     /// Takes frames off a colouring by tabu search (TabuCol: Hertz and de
     /// Werra 1987; Galinier and Hao 1999): drop one colour (its class's
     /// vertices move to their least conflicting others), then move one
@@ -162,11 +235,28 @@ impl ConflictGraph {
     fn tabu(&self, colour: &mut Vec<u32>, count: &mut u32, budget: u64) {
         const MAX_TABLE: usize = 1 << 22;
         let n = self.vertex_count();
-        let lower = self.largest_clique().max(1);
+        let listed = self.largest_clique().max(1);
+        let mut lower = listed;
         let mut spent = 0u64;
+        if *count > lower {
+            // The listed cliques' union can hold a larger clique (a level whose
+            // blocks all conflict, each pair through some camera, is complete):
+            // one found here ends searches that cannot succeed.
+            let (grown, used) = self.grown_clique(colour, budget / 8);
+            lower = lower.max(grown.len() as u32);
+            spent += used;
+        }
+        // A drop's table of neighbour colours visits every vertex's cliques
+        // first: with less budget left than that, not one move would follow.
+        let table_work: u64 = (0..self.clique_count() as u32)
+            .map(|c| {
+                let s = self.clique(c).len() as u64;
+                s * (s - 1)
+            })
+            .sum();
         let mut rng = crate::sim::rng::Rng::new(0x07ab_0c01);
         let from = *count;
-        while *count > lower && n * (*count as usize) <= MAX_TABLE && spent < budget {
+        while *count > lower && n * (*count as usize) <= MAX_TABLE && spent + table_work < budget {
             let (fewer, used) = self.tabu_drop(colour, *count, budget - spent, &mut rng);
             spent += used;
             match fewer {
@@ -182,6 +272,7 @@ impl ConflictGraph {
                 vertices = n,
                 dsatur = from,
                 tabu = *count,
+                listed_clique = listed,
                 bound = lower,
                 work = spent,
                 "tabu search"
@@ -814,6 +905,71 @@ mod tests {
         assert!(c.iter().all(|&x| x < count));
         // Deterministic: the same frames again.
         assert_eq!(g.colour(Colouring::Dsatur), (c, count));
+    }
+
+    fn adjacent(g: &ConflictGraph, a: u32, b: u32) -> bool {
+        let mut found = false;
+        g.for_each_neighbour(a as usize, |u| found |= u == b);
+        found
+    }
+
+    #[test]
+    fn a_clique_spread_over_listed_cliques_is_found() {
+        // K12 listed as its 66 pairs (largest listed clique: 2), beside a
+        // 5-cycle (no triangle, 3 colours). Every colouring needs 12: the
+        // grown clique is those 12, which tells the search there is nothing
+        // to take off.
+        let mut cliques: Vec<Vec<u32>> = Vec::new();
+        for a in 0..12u32 {
+            for b in a + 1..12 {
+                cliques.push(vec![a, b]);
+            }
+        }
+        for i in 0..5u32 {
+            cliques.push(vec![12 + i, 12 + (i + 1) % 5]);
+        }
+        let g = ConflictGraph::from_cliques(17, cliques.iter().map(|c| &c[..]));
+        assert_eq!(g.largest_clique(), 2);
+        let (colour, count) = g.colour(Colouring::Dsatur);
+        assert_eq!(count, 12);
+        let (mut clique, _) = g.grown_clique(&colour, u64::MAX);
+        clique.sort_unstable();
+        assert_eq!(clique, (0..12).collect::<Vec<u32>>());
+        // The 5-cycle alone: its largest clique is an edge, never more.
+        let cycle = ConflictGraph::from_cliques(17, cliques[66..].iter().map(|c| &c[..]));
+        let (colour, count) = cycle.colour(Colouring::Dsatur);
+        assert_eq!(count, 3);
+        assert_eq!(cycle.grown_clique(&colour, u64::MAX).0.len(), 2);
+        // Random unions of cliques: what is grown is a clique, within the
+        // colours, and a budget of one start's work still grows one.
+        let mut rng = crate::sim::rng::Rng::new(11);
+        for _ in 0..40 {
+            let n = 60u32;
+            let cliques: Vec<Vec<u32>> = (0..30)
+                .map(|_| {
+                    let size = 2 + rng.next_u64() % 6;
+                    (0..size)
+                        .map(|_| (rng.next_u64() % n as u64) as u32)
+                        .collect()
+                })
+                .map(|mut c: Vec<u32>| {
+                    c.sort_unstable();
+                    c.dedup();
+                    c
+                })
+                .collect();
+            let g = ConflictGraph::from_cliques(n as usize, cliques.iter().map(|c| &c[..]));
+            let (colour, count) = g.colour(Colouring::Dsatur);
+            for budget in [1, u64::MAX] {
+                let (clique, _) = g.grown_clique(&colour, budget);
+                assert!(!clique.is_empty() && clique.len() as u32 <= count);
+                for (i, &a) in clique.iter().enumerate() {
+                    for &b in &clique[i + 1..] {
+                        assert!(adjacent(&g, a, b), "{a} and {b} in a grown clique");
+                    }
+                }
+            }
+        }
     }
 
     #[test]
