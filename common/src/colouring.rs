@@ -227,24 +227,27 @@ impl ConflictGraph {
     /// conflicting vertex at a time to the colour that removes the most
     /// conflicts, a move's undoing forbidden for a while so that the search
     /// leaves local minima, until no edge joins two vertices of one colour;
-    /// then drop the next. Runs while the count is above the largest clique
-    /// (where DSATUR meets that bound, as on most levels, it costs nothing)
-    /// and within `budget` (neighbour visits and move evaluations), on levels
-    /// whose table of neighbour colours (vertices x colours) fits `MAX_TABLE`.
+    /// then drop the next. Runs while the count is above the largest clique,
+    /// listed or grown (`grown_clique`, given an eighth of `budget` besides;
+    /// where DSATUR meets that bound, as on most levels, the search costs
+    /// nothing), within `budget` (neighbour visits and move evaluations), on
+    /// levels whose table of neighbour colours (vertices x colours) fits
+    /// `MAX_TABLE`, and for as long as the budget left pays for that table.
     /// A fixed seed: equal inputs still give equal frames.
     fn tabu(&self, colour: &mut Vec<u32>, count: &mut u32, budget: u64) {
         const MAX_TABLE: usize = 1 << 22;
         let n = self.vertex_count();
         let listed = self.largest_clique().max(1);
         let mut lower = listed;
-        let mut spent = 0u64;
+        let (mut spent, mut clique_work) = (0u64, 0u64);
         if *count > lower {
             // The listed cliques' union can hold a larger clique (a level whose
             // blocks all conflict, each pair through some camera, is complete):
-            // one found here ends searches that cannot succeed.
+            // one found here ends searches that cannot succeed. (An eighth of
+            // the budget on top of it: the search keeps its whole budget.)
             let (grown, used) = self.grown_clique(colour, budget / 8);
             lower = lower.max(grown.len() as u32);
-            spent += used;
+            clique_work = used;
         }
         // A drop's table of neighbour colours visits every vertex's cliques
         // first: with less budget left than that, not one move would follow.
@@ -274,6 +277,7 @@ impl ConflictGraph {
                 tabu = *count,
                 listed_clique = listed,
                 bound = lower,
+                clique_work,
                 work = spent,
                 "tabu search"
             );
