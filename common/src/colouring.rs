@@ -236,6 +236,7 @@ impl ConflictGraph {
     /// A fixed seed: equal inputs still give equal frames.
     fn tabu(&self, colour: &mut Vec<u32>, count: &mut u32, budget: u64) {
         const MAX_TABLE: usize = 1 << 22;
+        let started = std::time::Instant::now();
         let n = self.vertex_count();
         let listed = self.largest_clique().max(1);
         let mut lower = listed;
@@ -279,6 +280,7 @@ impl ConflictGraph {
                 bound = lower,
                 clique_work,
                 work = spent,
+                ms = started.elapsed().as_secs_f64() * 1e3,
                 "tabu search"
             );
         }
