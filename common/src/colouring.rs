@@ -241,7 +241,8 @@ impl ConflictGraph {
         let listed = self.largest_clique().max(1);
         let mut lower = listed;
         let (mut spent, mut clique_work) = (0u64, 0u64);
-        if *count > lower {
+        // (A level over the table's bound is not searched: no clique either.)
+        if *count > lower && n * (*count as usize) <= MAX_TABLE {
             // The listed cliques' union can hold a larger clique (a level whose
             // blocks all conflict, each pair through some camera, is complete):
             // one found here ends searches that cannot succeed. (An eighth of
