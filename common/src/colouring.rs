@@ -240,8 +240,10 @@ impl ConflictGraph {
         let n = self.vertex_count();
         let listed = self.largest_clique().max(1);
         let mut lower = listed;
-        let (mut spent, mut clique_work) = (0u64, 0u64);
-        // (A level over the table's bound is not searched: no clique either.)
+        let (mut spent, mut clique_work, mut table_work) = (0u64, 0u64, 0u64);
+        // (A level over the table's bound is not searched: no clique either.
+        // Otherwise the loop below runs on the same conditions, so what is
+        // computed here is computed only where it may.)
         if *count > lower && n * (*count as usize) <= MAX_TABLE {
             // The listed cliques' union can hold a larger clique (a level whose
             // blocks all conflict, each pair through some camera, is complete):
@@ -250,15 +252,15 @@ impl ConflictGraph {
             let (grown, used) = self.grown_clique(colour, budget / 8);
             lower = lower.max(grown.len() as u32);
             clique_work = used;
+            // A drop's table of neighbour colours visits every vertex's cliques
+            // first: with less budget left than that, not one move would follow.
+            table_work = (0..self.clique_count() as u32)
+                .map(|c| {
+                    let s = self.clique(c).len() as u64;
+                    s * (s - 1)
+                })
+                .sum();
         }
-        // A drop's table of neighbour colours visits every vertex's cliques
-        // first: with less budget left than that, not one move would follow.
-        let table_work: u64 = (0..self.clique_count() as u32)
-            .map(|c| {
-                let s = self.clique(c).len() as u64;
-                s * (s - 1)
-            })
-            .sum();
         let mut rng = crate::sim::rng::Rng::new(0x07ab_0c01);
         let from = *count;
         while *count > lower && n * (*count as usize) <= MAX_TABLE && spent + table_work < budget {
