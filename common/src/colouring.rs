@@ -100,6 +100,61 @@ impl ConflictGraph {
         }
     }
 
+    /// Calls `f` once for every neighbour of `v`, in the order of
+    /// [`Self::for_each_neighbour`]'s first visits; `met` (one entry per
+    /// vertex, none of them `v` before the call) marks those met.
+    fn for_each_distinct_neighbour(&self, v: usize, met: &mut [u32], mut f: impl FnMut(u32)) {
+        self.for_each_neighbour(v, |u| {
+            if met[u as usize] != v as u32 {
+                met[u as usize] = v as u32;
+                f(u);
+            }
+        });
+    }
+
+    /// Every vertex's distinct neighbours with the number of cliques it shares
+    /// with each, in the order of [`Self::for_each_neighbour`]'s first visits.
+    fn shared_cliques(&self) -> SharedCliques {
+        let n = self.vertex_count();
+        let mut met = vec![u32::MAX; n];
+        let mut slot = vec![0u32; n];
+        let mut offsets = Vec::with_capacity(n + 1);
+        offsets.push(0u32);
+        let mut list: Vec<(u32, u32)> = Vec::new();
+        for v in 0..n {
+            let from = list.len();
+            self.for_each_neighbour(v, |u| {
+                let u = u as usize;
+                if met[u] != v as u32 {
+                    met[u] = v as u32;
+                    slot[u] = (list.len() - from) as u32;
+                    list.push((u as u32, 1));
+                } else {
+                    list[from + slot[u] as usize].1 += 1;
+                }
+            });
+            offsets.push(list.len() as u32);
+        }
+        SharedCliques { offsets, list }
+    }
+
+    /// Calls `f(u, shared)` for every neighbour `u` of `v` (`shared`: the
+    /// cliques they share), from `lists` where given, else from the cliques
+    /// (`shared` 1, a neighbour once per clique); the first visits' order
+    /// either way.
+    #[inline]
+    fn for_each_shared(
+        &self,
+        lists: Option<&SharedCliques>,
+        v: usize,
+        mut f: impl FnMut(u32, u32),
+    ) {
+        match lists {
+            Some(l) => l.of(v).iter().for_each(|&(u, w)| f(u, w)),
+            None => self.for_each_neighbour(v, |u| f(u, 1)),
+        }
+    }
+
     /// Sum over `v`'s cliques of their other members: an upper bound on its degree.
     fn degree_bound(&self, v: usize) -> u32 {
         self.memberships[self.member_offsets[v] as usize..self.member_offsets[v + 1] as usize]
@@ -263,8 +318,20 @@ impl ConflictGraph {
         }
         let mut rng = crate::sim::rng::Rng::new(0x07ab_0c01);
         let from = *count;
-        while *count > lower && n * (*count as usize) <= MAX_TABLE && spent + table_work < budget {
-            let (fewer, used) = self.tabu_drop(colour, *count, budget - spent, &mut rng);
+        let searched = |count: u32, spent: u64| {
+            count > lower && n * (count as usize) <= MAX_TABLE && spent + table_work < budget
+        };
+        // A move updates its vertex's neighbours once per shared clique: on
+        // lists of distinct neighbours with their shared cliques' count, once
+        // each, in the same order and with the same work counted, so the
+        // search makes the same moves in less time (the orchestration
+        // bench's level of 1024 blocks: 1.19M visits a walk of the cliques,
+        // 115k distinct pairs). Built once for the drops, where they fit.
+        let lists = (searched(*count, spent) && table_work <= MAX_SHARED_PAIRS)
+            .then(|| self.shared_cliques());
+        while searched(*count, spent) {
+            let (fewer, used) =
+                self.tabu_drop(colour, *count, budget - spent, lists.as_ref(), &mut rng);
             spent += used;
             match fewer {
                 Some(fewer) => {
@@ -296,6 +363,7 @@ impl ConflictGraph {
         colour: &[u32],
         count: u32,
         budget: u64,
+        lists: Option<&SharedCliques>,
         rng: &mut crate::sim::rng::Rng,
     ) -> (Option<Vec<u32>>, u64) {
         const SAMPLE: usize = 64;
@@ -326,12 +394,12 @@ impl ConflictGraph {
         let mut spent = 0u64;
         for v in 0..n {
             let row = &mut gamma[v * k..(v + 1) * k];
-            self.for_each_neighbour(v, |u| {
+            self.for_each_shared(lists, v, |u, w| {
                 let c = col[u as usize];
                 if c != u32::MAX {
-                    row[c as usize] += 1;
+                    row[c as usize] += w;
                 }
-                spent += 1;
+                spent += w as u64;
             });
         }
         // The dropped class's vertices, each to its least conflicting colour.
@@ -342,9 +410,9 @@ impl ConflictGraph {
             let row = &gamma[v * k..(v + 1) * k];
             let c = (0..k).min_by_key(|&c| row[c]).unwrap() as u32;
             col[v] = c;
-            self.for_each_neighbour(v, |u| {
-                gamma[u as usize * k + c as usize] += 1;
-                spent += 1;
+            self.for_each_shared(lists, v, |u, w| {
+                gamma[u as usize * k + c as usize] += w;
+                spent += w as u64;
             });
         }
         // The conflicting vertices, with their place in the list.
@@ -439,13 +507,13 @@ impl ConflictGraph {
                 }
             };
             touched.clear();
-            self.for_each_neighbour(v, |u| {
+            self.for_each_shared(lists, v, |u, w| {
                 let u = u as usize;
-                gamma[u * k + from as usize] -= 1;
-                gamma[u * k + to as usize] += 1;
+                gamma[u * k + from as usize] -= w;
+                gamma[u * k + to as usize] += w;
                 touched.push(u);
+                spent += w as u64;
             });
-            spent += touched.len() as u64;
             for &u in &touched {
                 update(u, &col, &gamma);
             }
@@ -504,12 +572,20 @@ impl ConflictGraph {
 
     fn dsatur_with<const W: usize>(&self, mut colour: Vec<u32>, dense: &[u32]) -> (Vec<u32>, u32) {
         let n = self.vertex_count();
+        // A neighbour met again through another clique changes nothing (its
+        // colour is already seen), so each vertex's walk skips those it met
+        // already. Where the cameras' conflict sets overlap that is most of
+        // the walk: on the orchestration bench's level of 3066 blocks, 4.3M
+        // of its 5.0M visits, which takes DSATUR from 23-27 to 17-21 ms
+        // there. The walk's order, and with it the colouring, stays that of
+        // the cliques.
+        let mut met = vec![u32::MAX; n];
         // Distinct colours seen among each vertex's neighbours: colours below 64
         // as a bitmask, the rest (large levels only) in a sorted list.
         let mut seen = SeenColours::<W>::new(n);
         for &v in dense {
             let c = colour[v as usize];
-            self.for_each_neighbour(v as usize, |u| {
+            self.for_each_distinct_neighbour(v as usize, &mut met, |u| {
                 if colour[u as usize] == u32::MAX {
                     seen.insert(u as usize, c);
                 }
@@ -552,7 +628,7 @@ impl ConflictGraph {
             let c = seen.smallest_free(v);
             colour[v] = c;
             count = count.max(c + 1);
-            self.for_each_neighbour(v, |u| {
+            self.for_each_distinct_neighbour(v, &mut met, |u| {
                 let u = u as usize;
                 if colour[u] == u32::MAX && seen.insert(u, c) {
                     let sat = seen.count(u) as usize;
@@ -565,6 +641,19 @@ impl ConflictGraph {
             });
         }
         (colour, count)
+    }
+}
+
+/// Distinct neighbours and the cliques shared with each
+/// ([`ConflictGraph::shared_cliques`]).
+struct SharedCliques {
+    offsets: Vec<u32>,
+    list: Vec<(u32, u32)>,
+}
+
+impl SharedCliques {
+    fn of(&self, v: usize) -> &[(u32, u32)] {
+        &self.list[self.offsets[v] as usize..self.offsets[v + 1] as usize]
     }
 }
 
@@ -704,6 +793,10 @@ impl<const W: usize> SeenColours<W> {
 /// largest cliques, those of a level that degenerates towards a brute-force scan,
 /// are merged into one dense clique (see `colour_with_dense`).
 pub const CLIQUE_WORK_BUDGET: u64 = 400_000_000;
+
+/// The most pairs (summed over the cliques) for which the tabu search builds
+/// its lists of distinct neighbours (at most 64 MB of them).
+pub const MAX_SHARED_PAIRS: u64 = 8 << 20;
 
 /// The most work (neighbour visits and move evaluations) the tabu search may
 /// spend on a level after DSATUR: about 0.2 s on the 2-core VM of
@@ -979,6 +1072,74 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn shared_clique_lists_count_each_neighbour_and_search_the_same() {
+        // Overlapping cliques (as cameras' conflict sets overlap): each
+        // vertex's list holds every neighbour once, with the number of listed
+        // cliques holding both, in the order of the walk's first visits; and
+        // a drop of the search on the lists makes the same moves, counting
+        // the same work, as on the cliques.
+        let mut rng = crate::sim::rng::Rng::new(5);
+        let mut searched = 0;
+        for round in 0..30 {
+            let n = 80u32;
+            let cliques: Vec<Vec<u32>> = (0..60)
+                .map(|_| {
+                    let at = rng.next_u64() % n as u64;
+                    let size = 2 + rng.next_u64() % 9;
+                    let mut c: Vec<u32> = (0..size)
+                        .map(|_| ((at + rng.next_u64() % 12) % n as u64) as u32)
+                        .collect();
+                    c.sort_unstable();
+                    c.dedup();
+                    c
+                })
+                .collect();
+            let g = ConflictGraph::from_cliques(n as usize, cliques.iter().map(|c| &c[..]));
+            let lists = g.shared_cliques();
+            let mut met = vec![u32::MAX; n as usize];
+            for v in 0..n {
+                let mut first: Vec<u32> = Vec::new();
+                g.for_each_neighbour(v as usize, |u| {
+                    if !first.contains(&u) {
+                        first.push(u);
+                    }
+                });
+                let want: Vec<(u32, u32)> = first
+                    .iter()
+                    .map(|&u| {
+                        let shared = cliques
+                            .iter()
+                            .filter(|c| c.len() > 1 && c.contains(&u) && c.contains(&v))
+                            .count();
+                        (u, shared as u32)
+                    })
+                    .collect();
+                assert_eq!(lists.of(v as usize), &want[..], "round {round}, vertex {v}");
+                let mut distinct = Vec::new();
+                g.for_each_distinct_neighbour(v as usize, &mut met, |u| distinct.push(u));
+                assert_eq!(distinct, first, "round {round}, vertex {v}");
+            }
+            let (colour, count) = g.colour_within(&[], Colouring::Dsatur, 0);
+            if count < 3 {
+                continue;
+            }
+            searched += 1;
+            for budget in [2_000, 200_000] {
+                let run = |lists: Option<&SharedCliques>| {
+                    let mut rng = crate::sim::rng::Rng::new(round);
+                    g.tabu_drop(&colour, count, budget, lists, &mut rng)
+                };
+                assert_eq!(
+                    run(Some(&lists)),
+                    run(None),
+                    "round {round}, budget {budget}"
+                );
+            }
+        }
+        assert!(searched > 20, "{searched} rounds searched");
     }
 
     #[test]
