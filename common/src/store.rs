@@ -77,6 +77,15 @@ impl StagedLevels {
     }
 }
 
+/// Stages levels as [`Store::stage_levels`] does, on any thread ([`Store::stager`]).
+pub struct Stager(Store);
+
+impl Stager {
+    pub fn stage_levels(&self, writes: &[LevelWrite<'_>]) -> Result<StagedLevels, StoreError> {
+        self.0.stage_levels(writes)
+    }
+}
+
 /// One stored level of one camera.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct StoredLevel {
@@ -361,6 +370,18 @@ impl Store {
             backend: self.backend.clone(),
             files,
             stored,
+        })
+    }
+
+    /// What [`Self::stage_levels`] needs of this store, to stage levels on
+    /// another thread while this one goes on (a copy of the manifest as it
+    /// is: staging reads only its projector and cameras, which a capture
+    /// does not change).
+    pub fn stager(&self) -> Stager {
+        Stager(Store {
+            dir: self.dir.clone(),
+            backend: self.backend.clone(),
+            manifest: self.manifest.clone(),
         })
     }
 

@@ -823,7 +823,8 @@ enum Payload {
 /// A level's files being written on a thread of their own; the level is
 /// recorded (with its progress entry) and acknowledged when they are durable.
 struct Storing {
-    job: std::thread::JoinHandle<(StagedLevels, Result<(), StoreError>, f64)>,
+    /// The level's files staged and written durably, and the seconds taken.
+    job: std::thread::JoinHandle<(Result<StagedLevels, StoreError>, f64)>,
     progress: Option<LevelProgress>,
     /// (agent, level, camera) to acknowledge.
     acks: Vec<(String, u32, u32)>,
@@ -1818,9 +1819,9 @@ impl Session {
         let Some(s) = self.storing.take() else {
             return Ok(());
         };
-        let (staged, written, secs) = tokio::task::block_in_place(|| s.job.join())
+        let (staged, secs) = tokio::task::block_in_place(|| s.job.join())
             .map_err(|_| anyhow!("the store's writing thread panicked"))?;
-        written?;
+        let staged = staged?;
         let t = Instant::now();
         self.store.commit_levels(staged, s.progress)?;
         self.ingest.store_s += secs + t.elapsed().as_secs_f64();
@@ -2088,7 +2089,9 @@ impl Session {
             .flat_map(|(a, (_, cams))| cams.into_iter().map(move |c| (a.clone(), c)))
             .collect();
         reports.sort_by_key(|(_, c)| c.camera);
-        let t = Instant::now();
+        // Each camera's level as it came in (checked here, so that a bad
+        // report stops the capture now): the floodlit image, the entries and
+        // the pipeline's state.
         let mut levels = Vec::with_capacity(reports.len());
         for (agent, c) in &reports {
             let flood = self.incoming.remove(&(c.camera, level, FLOOD)).map(|inc| {
@@ -2112,47 +2115,57 @@ impl Session {
                     inc.entries.len()
                 );
             }
-            let m = LevelMatrix::from_entries(LevelEntries {
+            let entries = LevelEntries {
                 grid: inc.grid.unwrap_or(grid),
                 entries: inc.entries,
-            });
+            };
             let state = self
                 .incoming
                 .remove(&(c.camera, level, STATE))
                 .and_then(|i| i.state)
                 .expect("checked above");
-            levels.push((m, state, flood));
+            let camera = self.first_camera + c.camera as usize;
+            levels.push((camera, entries, c.summary.clone(), state, flood));
         }
+        debug!(level, results_s = waited.as_secs_f64(), "level results in");
         // Every camera's level in one durable write, on a thread of its own
-        // while the next level is captured; recorded and acknowledged once
-        // durable (the level before, first).
+        // while the next level is planned and captured (its matrices and
+        // files too: up to 15 ms a level at 16 agents, on this side of the
+        // next level's first frame until 2026-12-20); recorded and
+        // acknowledged once durable (the level before, first).
         self.settle_store()?;
-        let writes: Vec<LevelWrite> = reports
-            .iter()
-            .zip(&levels)
-            .map(|((_, c), (m, state, flood))| LevelWrite {
-                camera: self.first_camera + c.camera as usize,
-                level,
-                matrix: m,
-                checkpoint: Some((&c.summary, state)),
-                flood: flood.as_deref(),
-            })
-            .collect();
-        let staged = self.store.stage_levels(&writes)?;
-        debug!(
-            level,
-            results_s = waited.as_secs_f64(),
-            encode_s = t.elapsed().as_secs_f64(),
-            bytes = staged.bytes(),
-            "level results in, storing"
-        );
-        self.ingest.store_s += t.elapsed().as_secs_f64();
+        let stager = self.store.stager();
         let job = std::thread::Builder::new()
             .name("store".into())
             .spawn(move || {
                 let t = Instant::now();
-                let r = staged.write();
-                (staged, r, t.elapsed().as_secs_f64())
+                let levels: Vec<_> = levels
+                    .into_iter()
+                    .map(|(camera, entries, summary, state, flood)| {
+                        let m = LevelMatrix::from_entries(entries);
+                        (camera, m, summary, state, flood)
+                    })
+                    .collect();
+                let writes: Vec<LevelWrite> = levels
+                    .iter()
+                    .map(|(camera, m, summary, state, flood)| LevelWrite {
+                        camera: *camera,
+                        level,
+                        matrix: m,
+                        checkpoint: Some((summary, state)),
+                        flood: flood.as_deref(),
+                    })
+                    .collect();
+                let staged = stager.stage_levels(&writes).and_then(|staged| {
+                    debug!(
+                        level,
+                        encode_s = t.elapsed().as_secs_f64(),
+                        bytes = staged.bytes(),
+                        "level staged, writing"
+                    );
+                    staged.write().map(|()| staged)
+                });
+                (staged, t.elapsed().as_secs_f64())
             })
             .context("starting the store's writing thread")?;
         self.storing = Some(Storing {
