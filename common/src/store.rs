@@ -77,12 +77,35 @@ impl StagedLevels {
     }
 }
 
-/// Stages levels as [`Store::stage_levels`] does, on any thread ([`Store::stager`]).
+/// A copy of a store ([`Store::stager`]) that stages levels and, once
+/// their files are durable, commits them, on a thread of its own. Its
+/// manifest is the store's when the copy was made; the store, meanwhile,
+/// writes no manifest of its own, and afterwards records the same levels
+/// in memory ([`Store::note_levels`]).
 pub struct Stager(Store);
 
 impl Stager {
+    /// As [`Store::stage_levels`].
     pub fn stage_levels(&self, writes: &[LevelWrite<'_>]) -> Result<StagedLevels, StoreError> {
         self.0.stage_levels(writes)
+    }
+
+    /// The capture's description in this copy's manifest.
+    pub fn capture(&self) -> &CaptureInfo {
+        &self.0.manifest.capture
+    }
+
+    /// As [`Store::commit_levels`], with the capture's description as the
+    /// store has it now (`capture`).
+    pub fn commit_levels(
+        &mut self,
+        staged: &StagedLevels,
+        progress: Option<LevelProgress>,
+        capture: CaptureInfo,
+    ) -> Result<(), StoreError> {
+        self.0.manifest.capture = capture;
+        self.0.note_levels(staged, progress);
+        self.0.write_manifest()
     }
 }
 
@@ -373,10 +396,8 @@ impl Store {
         })
     }
 
-    /// What [`Self::stage_levels`] needs of this store, to stage levels on
-    /// another thread while this one goes on (a copy of the manifest as it
-    /// is: staging reads only its projector and cameras, which a capture
-    /// does not change).
+    /// A copy of this store, to stage, write and commit levels on another
+    /// thread while this one goes on ([`Stager`]).
     pub fn stager(&self) -> Stager {
         Stager(Store {
             dir: self.dir.clone(),
@@ -393,21 +414,27 @@ impl Store {
         staged: StagedLevels,
         progress: Option<LevelProgress>,
     ) -> Result<(), StoreError> {
+        self.note_levels(&staged, progress);
+        self.write_manifest()
+    }
+
+    /// [`Self::commit_levels`] in memory only: for levels whose manifest a
+    /// [`Stager`] of this store wrote ([`Stager::commit_levels`]).
+    pub fn note_levels(&mut self, staged: &StagedLevels, progress: Option<LevelProgress>) {
         if let Some(p) = progress {
             self.manifest.progress.retain(|q| q.level != p.level);
             self.manifest.progress.push(p);
         }
-        for (camera, s, flood) in staged.stored {
-            let cam = &mut self.manifest.cameras[camera];
-            if flood {
-                cam.flood = Some(Self::flood_key(camera));
+        for (camera, s, flood) in &staged.stored {
+            let cam = &mut self.manifest.cameras[*camera];
+            if *flood {
+                cam.flood = Some(Self::flood_key(*camera));
             }
             cam.levels.retain(|l| l.level != s.level);
-            cam.levels.push(s);
+            cam.levels.push(s.clone());
             cam.levels
                 .sort_by_key(|l| l.level.map(|v| v as i64).unwrap_or(-1));
         }
-        self.write_manifest()
     }
 
     /// The files of one camera's level (and its floodlit image), checked
@@ -1255,7 +1282,7 @@ mod tests {
             stats: None,
         };
         s.commit_levels(staged, Some(progress.clone())).unwrap();
-        let s = Store::open(&dir).unwrap();
+        let mut s = Store::open(&dir).unwrap();
         let t = s.read_transport().unwrap();
         assert_eq!(t.cameras[0].levels, vec![ma.clone()]);
         assert_eq!(t.cameras[1].levels, vec![mb.clone()]);
@@ -1285,6 +1312,59 @@ mod tests {
         );
         assert_eq!(Store::open(&dir).unwrap().manifest, s.manifest);
         assert!(s.manifest.cameras.iter().all(|c| c.levels.len() == 1));
+        // The same on a thread of its own (a `Stager`, as the coordinator
+        // stores levels): level 1 staged, written and committed there, with
+        // the progress entry and the capture's description the store has
+        // when the thread asks; the store then notes the same levels in
+        // memory, and its manifest is the one on disk.
+        let (m1a, m1b) = (level(5, 4.0), level(2, 8.0));
+        let mut stager = s.stager();
+        let (tx, rx) = std::sync::mpsc::channel::<(LevelProgress, CaptureInfo)>();
+        let job = std::thread::spawn(move || {
+            let writes = [
+                LevelWrite {
+                    camera: 0,
+                    level: 1,
+                    matrix: &m1a,
+                    checkpoint: Some((&summary, b"state a1")),
+                    flood: None,
+                },
+                LevelWrite {
+                    camera: 1,
+                    level: 1,
+                    matrix: &m1b,
+                    checkpoint: Some((&summary, b"state b1")),
+                    flood: None,
+                },
+            ];
+            let staged = stager.stage_levels(&writes).unwrap();
+            staged.write().unwrap();
+            let (progress, capture) = rx.recv().unwrap();
+            stager
+                .commit_levels(&staged, Some(progress), capture)
+                .unwrap();
+            staged
+        });
+        s.manifest.capture.dark_noise_dn = vec![1.5, 2.5];
+        let progress = LevelProgress {
+            level: Some(1),
+            next_frame_id: 20,
+            patterns: 9,
+            frames: 30,
+            stats: None,
+        };
+        tx.send((progress.clone(), s.manifest.capture.clone()))
+            .unwrap();
+        let staged = job.join().unwrap();
+        s.note_levels(&staged, Some(progress.clone()));
+        let on_disk = Store::open(&dir).unwrap();
+        assert_eq!(on_disk.manifest, s.manifest);
+        assert_eq!(on_disk.manifest.capture.dark_noise_dn, vec![1.5, 2.5]);
+        assert_eq!(on_disk.manifest.progress.last(), Some(&progress));
+        let t = on_disk.read_transport().unwrap();
+        assert_eq!(t.cameras[0].levels, vec![ma, level(5, 4.0)]);
+        assert_eq!(t.cameras[1].levels, vec![mb, level(2, 8.0)]);
+        assert_eq!(on_disk.read_checkpoint(1, Some(1)).unwrap().1, b"state b1");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

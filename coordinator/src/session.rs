@@ -22,7 +22,8 @@ use common::geometry::BlockGrid;
 use common::net::{self, Liveness, RigPki};
 use common::pattern::Pattern;
 use common::store::{
-    LevelProgress, LevelWrite, StagedLevels, Store, StoreError, StoredCamera, SubviewOf,
+    CaptureInfo, LevelProgress, LevelWrite, StagedLevels, Store, StoreError, StoredCamera,
+    SubviewOf,
 };
 use common::transport::LevelMatrix;
 use common::wire::{
@@ -820,12 +821,20 @@ enum Payload {
 // ---------------------------------------------------------------------------
 // The session
 
-/// A level's files being written on a thread of their own; the level is
-/// recorded (with its progress entry) and acknowledged when they are durable.
+/// A level's files being written on a thread of their own, and then the
+/// manifest naming them (with the level's progress entry, which the thread
+/// waits for); the level is recorded in memory and acknowledged when both
+/// are durable.
 struct Storing {
-    /// The level's files staged and written durably, and the seconds taken.
+    /// The level's files staged and written durably, then the manifest, and
+    /// the seconds taken.
     job: std::thread::JoinHandle<(Result<StagedLevels, StoreError>, f64)>,
+    /// To the thread: the level's progress entry and the capture's
+    /// description, once (dropped unsent: the manifest without them).
+    to_job: Option<std::sync::mpsc::Sender<(LevelProgress, CaptureInfo)>>,
+    /// The progress entry recorded for the level, and the one sent.
     progress: Option<LevelProgress>,
+    sent: Option<LevelProgress>,
     /// (agent, level, camera) to acknowledge.
     acks: Vec<(String, u32, u32)>,
 }
@@ -1807,23 +1816,35 @@ impl Session {
             stats,
         };
         match &mut self.storing {
-            Some(s) => s.progress = Some(p),
+            Some(s) => {
+                if let Some(tx) = s.to_job.take() {
+                    let _ = tx.send((p.clone(), self.store.manifest.capture.clone()));
+                    s.sent = Some(p.clone());
+                }
+                s.progress = Some(p);
+            }
             None => self.store.record_progress(p)?,
         }
         Ok(())
     }
 
-    /// Waits for the level being written: records it in the manifest (with
-    /// its progress entry) and acknowledges it to the agents.
+    /// Waits for the level being written (and its manifest): records it in
+    /// memory and acknowledges it to the agents.
     fn settle_store(&mut self) -> Result<()> {
-        let Some(s) = self.storing.take() else {
+        let Some(mut s) = self.storing.take() else {
             return Ok(());
         };
+        drop(s.to_job.take());
         let (staged, secs) = tokio::task::block_in_place(|| s.job.join())
             .map_err(|_| anyhow!("the store's writing thread panicked"))?;
         let staged = staged?;
         let t = Instant::now();
-        self.store.commit_levels(staged, s.progress)?;
+        if s.progress == s.sent {
+            self.store.note_levels(&staged, s.progress);
+        } else {
+            // Progress recorded again after the thread had it: written here.
+            self.store.commit_levels(staged, s.progress)?;
+        }
         self.ingest.store_s += secs + t.elapsed().as_secs_f64();
         for (agent, level, camera) in s.acks {
             if let Some(a) = self.agents.get(&agent) {
@@ -2134,7 +2155,8 @@ impl Session {
         // next level's first frame until 2026-12-20); recorded and
         // acknowledged once durable (the level before, first).
         self.settle_store()?;
-        let stager = self.store.stager();
+        let mut stager = self.store.stager();
+        let (to_job, from_session) = std::sync::mpsc::channel::<(LevelProgress, CaptureInfo)>();
         let job = std::thread::Builder::new()
             .name("store".into())
             .spawn(move || {
@@ -2165,12 +2187,26 @@ impl Session {
                     );
                     staged.write().map(|()| staged)
                 });
+                // The manifest, once the session has recorded the level's
+                // progress (at once, as a rule: it does so on the level's
+                // return), off the path to the next level's first frame.
+                let staged = staged.and_then(|staged| {
+                    let (progress, capture) = match from_session.recv() {
+                        Ok((p, c)) => (Some(p), c),
+                        Err(_) => (None, stager.capture().clone()),
+                    };
+                    stager
+                        .commit_levels(&staged, progress, capture)
+                        .map(|()| staged)
+                });
                 (staged, t.elapsed().as_secs_f64())
             })
             .context("starting the store's writing thread")?;
         self.storing = Some(Storing {
             job,
+            to_job: Some(to_job),
             progress: None,
+            sent: None,
             acks: reports
                 .iter()
                 .map(|(agent, c)| (agent.clone(), level, c.camera))
