@@ -102,9 +102,11 @@ impl CaptureSettings {
     /// a level as one pattern of the configured bracket exposes for, at the
     /// rate `colouring::TABU_WORK_PER_US` (at most `TABU_WORK_BUDGET`): 3.1M
     /// for 12.5 ms patterns, 21M for the demo's 85 ms bracket. Under load the
-    /// work takes longer than the exposure it stands for: on the orchestration
-    /// bench at 16 agents a failed search of 3.1M took 39 ms (its level of
-    /// 1024 blocks; docs/performance.md, Orchestration, 2026-12-20).
+    /// work can take longer than the exposure it stands for: on the
+    /// orchestration bench at 16 agents, its level of 1024 blocks, where the
+    /// search fails, is planned in 22-24 ms with its 3.1M (40-45 ms before
+    /// the search's lists of shared cliques; docs/performance.md,
+    /// Orchestration, session 15 of 2026-12-20).
     pub fn planner(
         &self,
         p: crate::geometry::ProjectorSize,
