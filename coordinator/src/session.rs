@@ -2149,11 +2149,12 @@ impl Session {
             levels.push((camera, entries, c.summary.clone(), state, flood));
         }
         debug!(level, results_s = waited.as_secs_f64(), "level results in");
-        // Every camera's level in one durable write, on a thread of its own
-        // while the next level is planned and captured (its matrices and
-        // files too: up to 15 ms a level at 16 agents, on this side of the
-        // next level's first frame until 2026-12-20); recorded and
-        // acknowledged once durable (the level before, first).
+        // Every camera's level in one durable write, then the manifest
+        // naming it, on a thread of its own while the next level is planned
+        // and captured (the matrices, the files' encoding and the manifest's
+        // fsync too: 5-20 ms a transition at 16 agents, which were on this
+        // side of the next level's first frame until 2026-12-20); recorded
+        // and acknowledged once durable (the level before, first).
         self.settle_store()?;
         let mut stager = self.store.stager();
         let (to_job, from_session) = std::sync::mpsc::channel::<(LevelProgress, CaptureInfo)>();
