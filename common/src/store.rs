@@ -90,20 +90,17 @@ impl Stager {
         self.0.stage_levels(writes)
     }
 
-    /// The capture's description in this copy's manifest.
-    pub fn capture(&self) -> &CaptureInfo {
-        &self.0.manifest.capture
-    }
-
     /// As [`Store::commit_levels`], with the capture's description as the
-    /// store has it now (`capture`).
+    /// store has it now (`capture`; `None`: as it was when copied).
     pub fn commit_levels(
         &mut self,
         staged: &StagedLevels,
         progress: Option<LevelProgress>,
-        capture: CaptureInfo,
+        capture: Option<CaptureInfo>,
     ) -> Result<(), StoreError> {
-        self.0.manifest.capture = capture;
+        if let Some(capture) = capture {
+            self.0.manifest.capture = capture;
+        }
         self.0.note_levels(staged, progress);
         self.0.write_manifest()
     }
@@ -227,6 +224,7 @@ pub struct Manifest {
 
 /// A store: a local directory, or (with the `s3` feature) a prefix of an
 /// S3-compatible bucket named `s3://bucket/prefix`.
+#[derive(Clone)]
 pub struct Store {
     dir: PathBuf,
     backend: Backend,
@@ -399,11 +397,7 @@ impl Store {
     /// A copy of this store, to stage, write and commit levels on another
     /// thread while this one goes on ([`Stager`]).
     pub fn stager(&self) -> Stager {
-        Stager(Store {
-            dir: self.dir.clone(),
-            backend: self.backend.clone(),
-            manifest: self.manifest.clone(),
-        })
+        Stager(self.clone())
     }
 
     /// Records levels whose files [`StagedLevels::write`] made durable, and
@@ -1341,7 +1335,7 @@ mod tests {
             staged.write().unwrap();
             let (progress, capture) = rx.recv().unwrap();
             stager
-                .commit_levels(&staged, Some(progress), capture)
+                .commit_levels(&staged, Some(progress), Some(capture))
                 .unwrap();
             staged
         });

@@ -2192,10 +2192,7 @@ impl Session {
                 // progress (at once, as a rule: it does so on the level's
                 // return), off the path to the next level's first frame.
                 let staged = staged.and_then(|staged| {
-                    let (progress, capture) = match from_session.recv() {
-                        Ok((p, c)) => (Some(p), c),
-                        Err(_) => (None, stager.capture().clone()),
-                    };
+                    let (progress, capture) = from_session.recv().ok().unzip();
                     stager
                         .commit_levels(&staged, progress, capture)
                         .map(|()| staged)
