@@ -229,61 +229,129 @@ pub fn add_dual(
     recon: Reconstruction,
     out: &mut [Rgb],
 ) {
-    let mut grids = GridSums::default();
-    grids.add_camera(cam, light, p, recon);
-    grids.upsample_add(p, out);
+    GridSums::of(&[(cam, light)], p, recon).upsample_add(p, out);
 }
 
 /// Block sums `T^T light` per level grid, summed over cameras before the one
 /// reconstruction per grid (it is linear, and it costs more than reading T).
-#[derive(Default)]
 struct GridSums {
     grids: Vec<(BlockGrid, LevelBasis, Vec<Rgb>)>,
 }
 
+/// Entries a task of [`GridSums::of`] reads, about (a level's blocks are cut
+/// into runs of this many; tasks are whole runs).
+const RUN_ENTRIES: usize = 1 << 15;
+
 impl GridSums {
-    fn add_camera(
-        &mut self,
-        cam: &CameraTransport,
-        light: &[Rgb],
-        p: ProjectorSize,
-        recon: Reconstruction,
-    ) {
-        assert_eq!(light.len(), cam.pixels());
-        for level in &cam.levels {
-            let g = level.grid();
-            let i = match self.grids.iter().position(|(grid, _, _)| *grid == g) {
-                Some(i) => i,
-                None => {
-                    let basis = LevelBasis::new(g, p, recon);
-                    let n = basis.x.len() * basis.y.len();
-                    self.grids.push((g, basis, vec![[0.0f32; 3]; n]));
-                    self.grids.len() - 1
-                }
-            };
-            let (_, basis, vals) = &mut self.grids[i];
-            let sums: Vec<Rgb> = (0..level.blocks.len())
-                .into_par_iter()
-                .map(|i| {
-                    let (pix, v) = level.column(i);
-                    let mut s = [0.0f32; 3];
-                    for (&k, v) in pix.iter().zip(v) {
-                        let l = light[k as usize];
-                        for ch in 0..3 {
-                            s[ch] += v[ch] * l[ch];
-                        }
+    /// Every camera's levels under its light, in one parallel pass over all
+    /// of them: runs of blocks, a level's cut where it is large, are summed
+    /// straight into per-task sums of every grid, which are then added up
+    /// (a pass per level with a sequential scatter cost more than reading T
+    /// on small levels: 16 cameras of 7 levels are 112 of them).
+    fn of(cams: &[(&CameraTransport, &[Rgb])], p: ProjectorSize, recon: Reconstruction) -> Self {
+        let mut grids: Vec<(BlockGrid, LevelBasis, Vec<Rgb>)> = Vec::new();
+        // A task: (camera, level, blocks, grid), in the order of the cameras' levels.
+        let mut runs: Vec<(usize, usize, std::ops::Range<usize>, usize)> = Vec::new();
+        for (c, (cam, light)) in cams.iter().enumerate() {
+            assert_eq!(light.len(), cam.pixels());
+            for (l, level) in cam.levels.iter().enumerate() {
+                let g = level.grid();
+                let gi = match grids.iter().position(|(grid, _, _)| *grid == g) {
+                    Some(i) => i,
+                    None => {
+                        let basis = LevelBasis::new(g, p, recon);
+                        let n = basis.x.len() * basis.y.len();
+                        grids.push((g, basis, vec![[0.0f32; 3]; n]));
+                        grids.len() - 1
                     }
-                    s
-                })
-                .collect();
-            for (i, s) in sums.into_iter().enumerate() {
-                let (cx, cy) = basis.cell(level.blocks[i]);
-                let o = &mut vals[cy * basis.x.len() + cx];
-                for ch in 0..3 {
-                    o[ch] += s[ch];
+                };
+                let mut start = 0;
+                while start < level.blocks.len() {
+                    let target = level.indptr[start] as usize + RUN_ENTRIES;
+                    let end = level.indptr[start + 1..]
+                        .partition_point(|&e| (e as usize) < target)
+                        .max(1)
+                        + start;
+                    let end = end.min(level.blocks.len());
+                    runs.push((c, l, start..end, gi));
+                    start = end;
                 }
             }
         }
+        // Per grid, each block id's compact cell (`u32::MAX`: an empty row or column).
+        let cells: Vec<Vec<u32>> = grids
+            .iter()
+            .map(|(g, basis, _)| {
+                let (cols, rows) = g.dims(p);
+                let nx = basis.x.len() as u32;
+                (0..rows)
+                    .flat_map(|by| {
+                        let cy = basis.y.compact[by as usize];
+                        basis.x.compact.iter().map(move |&cx| {
+                            if cx == u32::MAX || cy == u32::MAX {
+                                u32::MAX
+                            } else {
+                                cy * nx + cx
+                            }
+                        })
+                    })
+                    .take((cols * rows) as usize)
+                    .collect()
+            })
+            .collect();
+        let sizes: Vec<usize> = grids.iter().map(|(_, _, v)| v.len()).collect();
+        let sums = runs
+            .par_iter()
+            .fold(
+                || vec![Vec::new(); sizes.len()],
+                |mut acc: Vec<Vec<Rgb>>, (c, l, blocks, gi)| {
+                    let (cam, light) = cams[*c];
+                    let level = &cam.levels[*l];
+                    let out = &mut acc[*gi];
+                    if out.is_empty() {
+                        out.resize(sizes[*gi], [0.0; 3]);
+                    }
+                    let cell = &cells[*gi];
+                    for i in blocks.clone() {
+                        let (pix, v) = level.column(i);
+                        let mut s = [0.0f32; 3];
+                        for (&k, v) in pix.iter().zip(v) {
+                            let l = light[k as usize];
+                            for ch in 0..3 {
+                                s[ch] += v[ch] * l[ch];
+                            }
+                        }
+                        let o = &mut out[cell[level.blocks[i] as usize] as usize];
+                        for ch in 0..3 {
+                            o[ch] += s[ch];
+                        }
+                    }
+                    acc
+                },
+            )
+            .reduce(
+                || vec![Vec::new(); sizes.len()],
+                |mut a, b| {
+                    for (x, y) in a.iter_mut().zip(b) {
+                        if x.is_empty() {
+                            *x = y;
+                        } else {
+                            for (u, w) in x.iter_mut().zip(&y) {
+                                for ch in 0..3 {
+                                    u[ch] += w[ch];
+                                }
+                            }
+                        }
+                    }
+                    a
+                },
+            );
+        for ((_, _, vals), s) in grids.iter_mut().zip(sums) {
+            if !s.is_empty() {
+                *vals = s;
+            }
+        }
+        GridSums { grids }
     }
 
     fn upsample_add(&self, p: ProjectorSize, out: &mut [Rgb]) {
@@ -295,14 +363,14 @@ impl GridSums {
 
 /// The dual image `sum_c T_c^T light_c`; `lights[c] = None` leaves camera `c` dark.
 pub fn dual_image(t: &Transport, lights: &[Option<&[Rgb]>], recon: Reconstruction) -> Vec<Rgb> {
-    let mut grids = GridSums::default();
-    for (cam, light) in t.cameras.iter().zip(lights) {
-        if let Some(light) = light {
-            grids.add_camera(cam, light, t.projector, recon);
-        }
-    }
+    let cams: Vec<(&CameraTransport, &[Rgb])> = t
+        .cameras
+        .iter()
+        .zip(lights)
+        .filter_map(|(cam, light)| light.map(|l| (cam, l)))
+        .collect();
     let mut out = vec![[0.0f32; 3]; t.projector.pixels()];
-    grids.upsample_add(t.projector, &mut out);
+    GridSums::of(&cams, t.projector, recon).upsample_add(t.projector, &mut out);
     out
 }
 
@@ -458,6 +526,100 @@ mod tests {
                     "{recon:?}: {lhs} vs {rhs}"
                 );
             }
+        }
+    }
+
+    /// The one pass over every camera's levels (runs of blocks, summed into
+    /// per-task grids) equals the dual image summed entry by entry, one
+    /// camera and level at a time: grids shared between cameras and not, a
+    /// level long enough to be cut into runs, a camera left dark.
+    #[test]
+    fn a_dual_image_is_every_cameras_levels_summed_entry_by_entry() {
+        let p = ProjectorSize::new(40, 30);
+        let mut seed = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = move || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            seed
+        };
+        let grid_sets: [&[BlockGrid]; 4] = [
+            &[BlockGrid::Quad { level: 1 }, BlockGrid::Quad { level: 5 }],
+            &[BlockGrid::Quad { level: 3 }, BlockGrid::Square { size: 4 }],
+            &[BlockGrid::Quad { level: 5 }, BlockGrid::Quad { level: 6 }],
+            &[BlockGrid::Square { size: 4 }],
+        ];
+        let (w, h) = (30u32, 20u32);
+        let mut t = Transport {
+            projector: p,
+            cameras: Vec::new(),
+        };
+        for grids in grid_sets {
+            let mut cam = CameraTransport::new(w, h);
+            for grid in grids {
+                // Level 6 of 40x30 has 1200 blocks, 4 in 5 of them with 200
+                // entries each here: several runs.
+                let per_block = if *grid == (BlockGrid::Quad { level: 6 }) {
+                    200
+                } else {
+                    3
+                };
+                let mut entries = Vec::new();
+                for id in 0..grid.id_count(p) as u32 {
+                    if grid.rect(id, p).is_empty() || next() % 5 == 0 {
+                        continue;
+                    }
+                    for k in 0..per_block {
+                        entries.push(TransportEntry {
+                            block: id,
+                            pixel: ((next() as u32) % (w * h / per_block)) * per_block + k,
+                            rgb: [0, 1, 2].map(|_| (next() % 1000) as f32 / 1000.0),
+                        });
+                    }
+                }
+                cam.push(LevelEntries {
+                    grid: *grid,
+                    entries,
+                });
+            }
+            t.cameras.push(cam);
+        }
+        assert!(t.cameras[2].levels[1].pixels.len() > 2 * RUN_ENTRIES);
+        let lights: Vec<Vec<Rgb>> = (0..t.cameras.len())
+            .map(|_| {
+                (0..w * h)
+                    .map(|_| [0, 1, 2].map(|_| (next() % 100) as f32 / 10.0))
+                    .collect()
+            })
+            .collect();
+        let on: Vec<Option<&[Rgb]>> = lights
+            .iter()
+            .enumerate()
+            .map(|(c, l)| (c != 1).then_some(&l[..]))
+            .collect();
+        for recon in [Reconstruction::Bicubic, Reconstruction::Box] {
+            let got = dual_image(&t, &on, recon);
+            let mut want = vec![[0.0f32; 3]; p.pixels()];
+            for (cam, light) in t.cameras.iter().zip(&on) {
+                let Some(light) = light else { continue };
+                for level in &cam.levels {
+                    let basis = LevelBasis::new(level.grid(), p, recon);
+                    let mut sums = vec![[0.0f32; 3]; basis.x.len() * basis.y.len()];
+                    for (i, &id) in level.blocks.iter().enumerate() {
+                        let (cx, cy) = basis.cell(id);
+                        let (pix, vals) = level.column(i);
+                        for (&k, v) in pix.iter().zip(vals) {
+                            for ch in 0..3 {
+                                sums[cy * basis.x.len() + cx][ch] += v[ch] * light[k as usize][ch];
+                            }
+                        }
+                    }
+                    basis.upsample_add(&sums, p, &mut want);
+                }
+            }
+            let err = rel_rmse(&got, &want);
+            assert!(err < 1e-5, "{recon:?}: {err}");
+            assert!(want.iter().any(|v| v[0] > 1.0));
         }
     }
 
