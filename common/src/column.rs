@@ -233,24 +233,32 @@ pub fn encode(entries: &[TransportEntry], opts: &EncodeOptions) -> Vec<u8> {
     // Three zstd frames: the index section, then each half of the value
     // section (f16: the low-byte plane, the high-byte plane). The index is
     // built and compressed beside the values, the halves side by side: zstd
-    // was two thirds of encoding on one core. The frames are the same
+    // was two thirds of encoding on one core. The index's side is the longer
+    // (on the bench's T: 2.0 ms to build, 3.3 to compress, against 2.6 for
+    // the values), so the values' thread compresses the high half itself and
+    // leaves the low half to be taken by the index's thread when it is done
+    // (the halves were compressed after both sides before: a pass over the
+    // bench's levels took 9.9-10.3 ms, now 8.9-9.5). The frames are the same
     // whether or not threads build them.
     let two = n >= PARALLEL_ENTRIES;
-    let ((index_len, columns, index_frame), (values, scale)) = both(
+    let ((index_len, columns, index_frame), (values_len, scale, first, second)) = both(
         two,
         || {
             let (index, columns) = index_section(order);
             (index.len(), columns, compress(&index, level, Part::Plain))
         },
-        || value_section(order, opts),
+        || {
+            let (values, scale) = value_section(order, opts);
+            let (low, high) = values.split_at(values.len() / 2);
+            let (second, first) = both(
+                two,
+                || compress(high, level, Part::HighBytes),
+                || compress(low, level, Part::Plain),
+            );
+            (values.len(), scale, first, second)
+        },
     );
-    let (first, second) = values.split_at(values.len() / 2);
-    let (first, second) = both(
-        two,
-        || compress(first, level, Part::Plain),
-        || compress(second, level, Part::HighBytes),
-    );
-    let payload_len = index_len + values.len();
+    let payload_len = index_len + values_len;
     // An empty blob is its header alone.
     let frames = if n == 0 {
         vec![]
@@ -335,29 +343,38 @@ const PARALLEL_ENTRIES: usize = 1 << 15;
 /// The index section of sorted `entries` (per column the block delta, the
 /// entry count, the pixel deltas) and the number of columns.
 fn index_section(entries: &[TransportEntry]) -> (Vec<u8>, u32) {
-    // About two bytes an entry.
-    let mut out = Vec::with_capacity(entries.len() * 2 + 16);
+    // About two bytes an entry. The varints go in by index, not by push, into
+    // room made ahead for each column's longest encoding (a push checks the
+    // capacity every byte: 2.0 ms against 2.5-2.9 for the bench's 316k
+    // entries, on the critical path of encoding).
     let n = entries.len();
+    let mut out = vec![0u8; n * 2 + 16];
+    let mut at = 0;
     let mut columns: u32 = 0;
     let mut prev_block = 0u32;
     let mut i = 0;
     while i < n {
         let block = entries[i].block;
-        let mut j = i;
-        while j < n && entries[j].block == block {
-            j += 1;
+        let len = entries[i..]
+            .iter()
+            .position(|e| e.block != block)
+            .unwrap_or(n - i);
+        let room = at + MAX_VARINT * (2 + len);
+        if room > out.len() {
+            out.resize(room.max(2 * out.len()), 0);
         }
-        put_varint(&mut out, block - prev_block);
-        put_varint(&mut out, count_u32(j - i));
+        at = put_varint_at(&mut out, at, block - prev_block);
+        at = put_varint_at(&mut out, at, count_u32(len));
         let mut prev_pixel = 0u32;
-        for e in &entries[i..j] {
-            put_varint(&mut out, e.pixel - prev_pixel);
+        for e in &entries[i..i + len] {
+            at = put_varint_at(&mut out, at, e.pixel - prev_pixel);
             prev_pixel = e.pixel;
         }
         prev_block = block;
         columns += 1;
-        i = j;
+        i += len;
     }
+    out.truncate(at);
     (out, columns)
 }
 
@@ -939,12 +956,19 @@ impl Reader<'_> {
     }
 }
 
-fn put_varint(out: &mut Vec<u8>, mut v: u32) {
+/// The most bytes a u32 takes as a varint.
+const MAX_VARINT: usize = 5;
+
+/// Writes `v` as a varint at `buf[at..]`; returns where it ends.
+#[inline(always)]
+fn put_varint_at(buf: &mut [u8], mut at: usize, mut v: u32) -> usize {
     while v >= 0x80 {
-        out.push((v as u8) | 0x80);
+        buf[at] = (v as u8) | 0x80;
         v >>= 7;
+        at += 1;
     }
-    out.push(v as u8);
+    buf[at] = v as u8;
+    at + 1
 }
 
 fn count_u32(n: usize) -> u32 {
