@@ -18,7 +18,8 @@ use crate::geometry::{quad, BlockGrid, ProjectorSize};
 use crate::hdr::MeasurementNoise;
 use crate::pattern::Pattern;
 use rayon::prelude::*;
-use std::collections::HashSet;
+use std::cmp::Reverse;
+use std::collections::{BinaryHeap, HashSet};
 
 /// Plans quad-tree levels from the cameras' summaries.
 pub struct AdaptivePlanner {
@@ -90,26 +91,20 @@ impl AdaptivePlanner {
             quad::children(parent_level, b, p, &mut kids);
             cliques.push(kids.iter().map(|&c| index_of(c)).collect());
         }
-        let mut seen: HashSet<&[u32]> = HashSet::new();
         // The largest conflict set and its camera, for the log: where a level's
         // colours come from.
         let mut widest: Option<(usize, &[u32])> = None;
-        for (camera, s) in summaries.iter().enumerate() {
-            for set in &s.conflict_sets {
-                if !seen.insert(&set[..]) {
-                    continue;
-                }
-                if widest.is_none_or(|(_, w)| set.len() > w.len()) {
-                    widest = Some((camera, &set[..]));
-                }
-                let mut c = Vec::with_capacity(set.len() * 4);
-                for &b in set {
-                    kids.clear();
-                    quad::children(parent_level, b, p, &mut kids);
-                    c.extend(kids.iter().map(|&k| index_of(k)));
-                }
-                cliques.push(c);
+        for (camera, set) in first_listed(summaries) {
+            if widest.is_none_or(|(_, w)| set.len() > w.len()) {
+                widest = Some((camera, set));
             }
+            let mut c = Vec::with_capacity(set.len() * 4);
+            for &b in set {
+                kids.clear();
+                quad::children(parent_level, b, p, &mut kids);
+                c.extend(kids.iter().map(|&k| index_of(k)));
+            }
+            cliques.push(c);
         }
         let work: u64 = cliques.iter().map(|c| (c.len() as u64).pow(2)).sum();
         let largest = cliques.iter().map(Vec::len).max().unwrap_or(0);
@@ -162,6 +157,61 @@ impl AdaptivePlanner {
         }
         frames
     }
+}
+
+/// Every camera's conflict sets that no camera before it listed, with the
+/// camera, in the cameras' order and each camera's own. Agents send their
+/// sets sorted and without repeats ([`AdaptiveTracker`]'s summaries): then
+/// the cameras' lists are merged (a heap of one cursor per camera, the
+/// lowest camera first among equal sets), reading each list in order. A
+/// hash set of every set seen was a fifth of the planner bench's 1 s (979k
+/// sets of 4 cameras: a hash and a cache miss in a 30 MB table each). Lists
+/// that are not sorted (another agent's) go through a hash set, with the
+/// same result.
+fn first_listed(summaries: &[LevelSummary]) -> Vec<(usize, &[u32])> {
+    let sorted = summaries
+        .iter()
+        .all(|s| s.conflict_sets.windows(2).all(|w| w[0] < w[1]));
+    if !sorted {
+        let mut seen: HashSet<&[u32]> = HashSet::new();
+        return summaries
+            .iter()
+            .enumerate()
+            .flat_map(|(c, s)| s.conflict_sets.iter().map(move |set| (c, &set[..])))
+            .filter(|(_, set)| seen.insert(set))
+            .collect();
+    }
+    let mut keep: Vec<Vec<bool>> = summaries
+        .iter()
+        .map(|s| vec![false; s.conflict_sets.len()])
+        .collect();
+    let mut heap: BinaryHeap<Reverse<(&[u32], usize, usize)>> = summaries
+        .iter()
+        .enumerate()
+        .filter_map(|(c, s)| s.conflict_sets.first().map(|set| Reverse((&set[..], c, 0))))
+        .collect();
+    let mut last: Option<&[u32]> = None;
+    while let Some(Reverse((set, c, i))) = heap.pop() {
+        if last != Some(set) {
+            keep[c][i] = true;
+            last = Some(set);
+        }
+        if let Some(next) = summaries[c].conflict_sets.get(i + 1) {
+            heap.push(Reverse((&next[..], c, i + 1)));
+        }
+    }
+    summaries
+        .iter()
+        .zip(&keep)
+        .enumerate()
+        .flat_map(|(c, (s, keep))| {
+            s.conflict_sets
+                .iter()
+                .zip(keep)
+                .filter(|(_, &k)| k)
+                .map(move |(set, _)| (c, &set[..]))
+        })
+        .collect()
 }
 
 impl Planner for AdaptivePlanner {
@@ -890,6 +940,62 @@ impl PixelTracker for AdaptiveTracker {
 mod tests {
     use super::*;
     use crate::sim::Rng;
+
+    /// The cameras' merged lists keep the same sets, with the same cameras,
+    /// in the same order as a hash set of every set seen: sets shared by
+    /// cameras (kept by the first), sets of other lengths and prefixes of
+    /// each other, cameras with no sets; and unsorted lists take the hash set.
+    #[test]
+    fn conflict_sets_first_listed_by_merging_as_by_a_hash_set() {
+        let mut rng = Rng::new(11);
+        for round in 0..40 {
+            let cameras = 1 + (rng.next_u64() % 6) as usize;
+            let mut summaries: Vec<LevelSummary> = (0..cameras)
+                .map(|_| {
+                    let n = if rng.next_u64().is_multiple_of(5) {
+                        0
+                    } else {
+                        rng.next_u64() % 60
+                    };
+                    let mut sets: Vec<Vec<u32>> = (0..n)
+                        .map(|_| {
+                            let len = 1 + (rng.next_u64() % 4) as usize;
+                            let mut set: Vec<u32> =
+                                (0..len).map(|_| (rng.next_u64() % 12) as u32).collect();
+                            set.sort_unstable();
+                            set.dedup();
+                            set
+                        })
+                        .collect();
+                    sets.sort_unstable();
+                    sets.dedup();
+                    LevelSummary {
+                        conflict_sets: sets,
+                        ..Default::default()
+                    }
+                })
+                .collect();
+            if round % 4 == 3 {
+                // Not sorted: the hash set's path.
+                for s in &mut summaries {
+                    s.conflict_sets.reverse();
+                }
+            }
+            let mut seen = HashSet::new();
+            let want: Vec<(usize, &[u32])> = summaries
+                .iter()
+                .enumerate()
+                .flat_map(|(c, s)| s.conflict_sets.iter().map(move |set| (c, &set[..])))
+                .filter(|(_, set)| seen.insert(*set))
+                .collect();
+            let got = first_listed(&summaries);
+            assert_eq!(got, want, "round {round}");
+            let listed: usize = summaries.iter().map(|s| s.conflict_sets.len()).sum();
+            if round == 0 {
+                assert!(want.len() < listed, "some sets are shared");
+            }
+        }
+    }
 
     /// Lit pixels of a pattern in a rectangle, counted on its raster: the
     /// reference the nested-quad leaks are checked against.
