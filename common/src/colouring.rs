@@ -595,11 +595,14 @@ impl ConflictGraph {
         // its saturation grows, stale entries are skipped). The first bucket
         // pops by degree, largest first; the others last-in first-out, which
         // keeps the colouring moving through neighbourhoods just touched.
-        let mut first: Vec<u32> = (0..n as u32)
+        let first: Vec<u32> = (0..n as u32)
             .filter(|&v| colour[v as usize] == u32::MAX)
             .collect();
-        // Cached: sort_by_key would walk a vertex's cliques per comparison.
-        first.sort_by_cached_key(|&v| (self.degree_bound(v as usize), std::cmp::Reverse(v)));
+        let degrees: Vec<u32> = first
+            .iter()
+            .map(|&v| self.degree_bound(v as usize))
+            .collect();
+        let first = by_degree(&first, &degrees, DegreeOrder::Counting);
         let mut buckets: Vec<Vec<u32>> = vec![first];
         for v in 0..n {
             if colour[v] == u32::MAX {
@@ -871,9 +874,84 @@ pub fn is_proper(graph: &ConflictGraph, colour: &[u32]) -> bool {
     })
 }
 
+/// How [`by_degree`] orders.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum DegreeOrder {
+    /// By counting, where the degrees are not much more than the vertices
+    /// (else by comparison).
+    Counting,
+    /// By comparison of `(degree, Reverse(vertex))`.
+    Comparison,
+}
+
+/// `vertices` (increasing) by increasing degree bound `degrees[i]`, the larger
+/// vertex first among equal degrees: DSATUR's first bucket, which it pops from
+/// the end. Counting takes two passes; sorting the million vertices of the
+/// planner bench by a cached key took a tenth of its planning.
+fn by_degree(vertices: &[u32], degrees: &[u32], how: DegreeOrder) -> Vec<u32> {
+    debug_assert!(vertices.windows(2).all(|w| w[0] < w[1]));
+    let max = degrees.iter().copied().max().unwrap_or(0) as usize;
+    if how == DegreeOrder::Comparison || max > 4 * vertices.len() + 1024 {
+        let mut keys: Vec<u64> = vertices
+            .iter()
+            .zip(degrees)
+            .map(|(&v, &d)| (u64::from(d) << 32) | u64::from(u32::MAX - v))
+            .collect();
+        keys.sort_unstable();
+        return keys.into_iter().map(|k| u32::MAX - k as u32).collect();
+    }
+    let mut start = vec![0usize; max + 2];
+    for &d in degrees {
+        start[d as usize + 1] += 1;
+    }
+    for d in 1..start.len() {
+        start[d] += start[d - 1];
+    }
+    let mut out = vec![0u32; vertices.len()];
+    // Larger vertices first within a degree: placed from the end of the input.
+    for (&v, &d) in vertices.iter().zip(degrees).rev() {
+        out[start[d as usize]] = v;
+        start[d as usize] += 1;
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// DSATUR's first bucket by counting is the order of sorting by
+    /// `(degree, Reverse(vertex))`: few and many distinct degrees, ties,
+    /// degrees past the counting's limit, no vertices.
+    #[test]
+    fn vertices_by_degree_count_as_they_sort() {
+        let mut rng = crate::sim::Rng::new(5);
+        for round in 0..50 {
+            let n = (rng.next_u64() % 300) as usize;
+            let spread = [1, 4, 50, 10_000, 1 << 30][round % 5];
+            let vertices: Vec<u32> = (0..n as u32)
+                .filter(|_| !rng.next_u64().is_multiple_of(3))
+                .collect();
+            let degrees: Vec<u32> = vertices
+                .iter()
+                .map(|_| (rng.next_u64() % spread) as u32)
+                .collect();
+            let mut want: Vec<(u32, std::cmp::Reverse<u32>)> = vertices
+                .iter()
+                .zip(&degrees)
+                .map(|(&v, &d)| (d, std::cmp::Reverse(v)))
+                .collect();
+            want.sort();
+            let want: Vec<u32> = want.into_iter().map(|(_, v)| v.0).collect();
+            for how in [DegreeOrder::Counting, DegreeOrder::Comparison] {
+                assert_eq!(
+                    by_degree(&vertices, &degrees, how),
+                    want,
+                    "round {round}, {how:?}"
+                );
+            }
+        }
+    }
 
     /// Over the budget, a level whose cliques cover most of it merges into
     /// one dense clique (a frame per vertex, as its cliques need anyway); a
