@@ -602,7 +602,7 @@ impl ConflictGraph {
             .iter()
             .map(|&v| self.degree_bound(v as usize))
             .collect();
-        let first = by_degree(&first, &degrees, DegreeOrder::Counting);
+        let first = by_degree(&first, &degrees);
         let mut buckets: Vec<Vec<u32>> = vec![first];
         for v in 0..n {
             if colour[v] == u32::MAX {
@@ -874,24 +874,16 @@ pub fn is_proper(graph: &ConflictGraph, colour: &[u32]) -> bool {
     })
 }
 
-/// How [`by_degree`] orders.
-#[derive(Clone, Copy, Debug, PartialEq)]
-enum DegreeOrder {
-    /// By counting, where the degrees are not much more than the vertices
-    /// (else by comparison).
-    Counting,
-    /// By comparison of `(degree, Reverse(vertex))`.
-    Comparison,
-}
-
 /// `vertices` (increasing) by increasing degree bound `degrees[i]`, the larger
 /// vertex first among equal degrees: DSATUR's first bucket, which it pops from
 /// the end. Counting takes two passes; sorting the million vertices of the
-/// planner bench by a cached key took a tenth of its planning.
-fn by_degree(vertices: &[u32], degrees: &[u32], how: DegreeOrder) -> Vec<u32> {
+/// planner bench by a cached key took a tenth of its planning. Degrees far
+/// above the vertex count are sorted instead, as `(degree, Reverse(vertex))`
+/// packed in a u64.
+fn by_degree(vertices: &[u32], degrees: &[u32]) -> Vec<u32> {
     debug_assert!(vertices.windows(2).all(|w| w[0] < w[1]));
     let max = degrees.iter().copied().max().unwrap_or(0) as usize;
-    if how == DegreeOrder::Comparison || max > 4 * vertices.len() + 1024 {
+    if max > 4 * vertices.len() + 1024 {
         let mut keys: Vec<u64> = vertices
             .iter()
             .zip(degrees)
@@ -920,9 +912,10 @@ fn by_degree(vertices: &[u32], degrees: &[u32], how: DegreeOrder) -> Vec<u32> {
 mod tests {
     use super::*;
 
-    /// DSATUR's first bucket by counting is the order of sorting by
-    /// `(degree, Reverse(vertex))`: few and many distinct degrees, ties,
-    /// degrees past the counting's limit, no vertices.
+    /// DSATUR's first bucket, by counting (or, for degrees past the
+    /// counting's limit, the packed sort), is the order of sorting by
+    /// `(degree, Reverse(vertex))`: few and many distinct degrees, ties, no
+    /// vertices.
     #[test]
     fn vertices_by_degree_count_as_they_sort() {
         let mut rng = crate::sim::Rng::new(5);
@@ -943,13 +936,7 @@ mod tests {
                 .collect();
             want.sort();
             let want: Vec<u32> = want.into_iter().map(|(_, v)| v.0).collect();
-            for how in [DegreeOrder::Counting, DegreeOrder::Comparison] {
-                assert_eq!(
-                    by_degree(&vertices, &degrees, how),
-                    want,
-                    "round {round}, {how:?}"
-                );
-            }
+            assert_eq!(by_degree(&vertices, &degrees), want, "round {round}");
         }
     }
 

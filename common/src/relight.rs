@@ -278,24 +278,17 @@ impl GridSums {
                 }
             }
         }
-        // Per grid, each block id's compact cell (`u32::MAX`: an empty row or column).
+        // Per grid, each block id's compact cell ([`LevelBasis::cell`] once
+        // per id, not per block and camera; `u32::MAX`: an empty row or column).
         let cells: Vec<Vec<u32>> = grids
             .iter()
             .map(|(g, basis, _)| {
-                let (cols, rows) = g.dims(p);
-                let nx = basis.x.len() as u32;
-                (0..rows)
-                    .flat_map(|by| {
-                        let cy = basis.y.compact[by as usize];
-                        basis.x.compact.iter().map(move |&cx| {
-                            if cx == u32::MAX || cy == u32::MAX {
-                                u32::MAX
-                            } else {
-                                cy * nx + cx
-                            }
-                        })
+                let nx = basis.x.len();
+                (0..g.id_count(p) as u32)
+                    .map(|id| match basis.cell(id) {
+                        (cx, cy) if cx < nx && cy < basis.y.len() => (cy * nx + cx) as u32,
+                        _ => u32::MAX,
                     })
-                    .take((cols * rows) as usize)
                     .collect()
             })
             .collect();
