@@ -624,7 +624,13 @@ fn merge_with(
     assert!(!frames.is_empty());
     let n = frames[0].data.len();
     assert_eq!(out.len(), n, "merge into a buffer of another size");
-    let top = response.lin(response.max_dn) - params.headroom_dn;
+    let shared = Shared {
+        top: response.lin(response.max_dn) - params.headroom_dn,
+        noise_offset: dark.noise.offset_dn2,
+        noise_per_dn: dark.noise.per_dn,
+        hat_share: response.hat_share(),
+        per_half_max: 2.0 / response.lin(response.max_dn),
+    };
     let inputs: Vec<Run> = frames
         .iter()
         .map(|f| {
@@ -636,12 +642,7 @@ fn merge_with(
                 raw: f.data.as_flattened(),
                 dark: mean,
                 scale,
-                top,
                 per_scale: 1.0 / scale,
-                noise_offset: dark.noise.offset_dn2,
-                noise_per_dn: dark.noise.per_dn,
-                hat_share: response.hat_share(),
-                per_half_max: 2.0 / response.lin(response.max_dn),
             }
         })
         .collect();
@@ -658,7 +659,7 @@ fn merge_with(
                         $($n => {
                             let runs: [Run; $n] =
                                 std::array::from_fn(|e| inputs[e].at(at, out.len()));
-                            return merge_fused(kernel, &runs, response, out);
+                            return merge_fused(kernel, &runs, &shared, response, out);
                         })+
                         _ => {}
                     }
@@ -671,7 +672,11 @@ fn merge_with(
                 for (z, r) in z.iter_mut().zip(&runs) {
                     *z = response.lin(r.raw[j]);
                 }
-                *o = merge_sample(&runs, &z, |e| runs[e].dark[j]);
+                *o = if shared.hat_share == 0.0 {
+                    merge_sample::<false>(&runs, &shared, &z, |e| runs[e].dark[j])
+                } else {
+                    merge_sample::<true>(&runs, &shared, &z, |e| runs[e].dark[j])
+                };
             }
         });
 }
@@ -684,17 +689,18 @@ fn merge_with(
 fn merge_fused<const N: usize>(
     kernel: Kernel,
     runs: &[Run; N],
+    shared: &Shared,
     response: &SensorResponse,
     out: &mut [f32],
 ) {
     match kernel {
-        Kernel::Plain => merge_fused_any(runs, response, out),
+        Kernel::Plain => merge_fused_any(runs, shared, response, out),
         // SAFETY (both): `Kernel::available` lists a kernel only where the
         // CPU has its instructions.
         #[cfg(target_arch = "x86_64")]
-        Kernel::Avx2 => unsafe { merge_fused_avx2(runs, response, out) },
+        Kernel::Avx2 => unsafe { merge_fused_avx2(runs, shared, response, out) },
         #[cfg(target_arch = "x86_64")]
-        Kernel::Avx512 => unsafe { merge_fused_avx512(runs, response, out) },
+        Kernel::Avx512 => unsafe { merge_fused_avx512(runs, shared, response, out) },
     }
 }
 
@@ -702,56 +708,93 @@ fn merge_fused<const N: usize>(
 #[target_feature(enable = "avx2")]
 unsafe fn merge_fused_avx2<const N: usize>(
     runs: &[Run; N],
+    shared: &Shared,
     response: &SensorResponse,
     out: &mut [f32],
 ) {
-    merge_fused_any(runs, response, out)
+    merge_fused_any(runs, shared, response, out)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512vl,avx2")]
 unsafe fn merge_fused_avx512<const N: usize>(
     runs: &[Run; N],
+    shared: &Shared,
     response: &SensorResponse,
     out: &mut [f32],
 ) {
-    merge_fused_any(runs, response, out)
+    merge_fused_any(runs, shared, response, out)
 }
 
 #[inline(always)]
-fn merge_fused_any<const N: usize>(runs: &[Run; N], response: &SensorResponse, out: &mut [f32]) {
-    if response.linearise.is_empty() {
-        fused_samples(runs, f32::from, out)
+fn merge_fused_any<const N: usize>(
+    runs: &[Run; N],
+    shared: &Shared,
+    response: &SensorResponse,
+    out: &mut [f32],
+) {
+    // A linear sensor's samples are their DN and take no hat.
+    if response.linearise.is_empty() && shared.hat_share == 0.0 {
+        fused_samples::<N, false>(runs, shared, f32::from, out)
     } else {
-        fused_samples(runs, |z| response.lin(z), out)
+        fused_samples::<N, true>(runs, shared, |z| response.lin(z), out)
     }
 }
 
 #[inline(always)]
-fn fused_samples<const N: usize>(runs: &[Run; N], lin: impl Fn(u16) -> f32, out: &mut [f32]) {
+fn fused_samples<const N: usize, const HAT: bool>(
+    runs: &[Run; N],
+    shared: &Shared,
+    lin: impl Fn(u16) -> f32,
+    out: &mut [f32],
+) {
     let len = out.len();
     let raw: [&[u16]; N] = std::array::from_fn(|e| &runs[e].raw[..len]);
     let dark: [&[f32]; N] = std::array::from_fn(|e| &runs[e].dark[..len]);
     for j in 0..len {
         let z: [f32; N] = std::array::from_fn(|e| lin(raw[e][j]));
-        out[j] = merge_sample(runs, &z, |e| dark[e][j]);
+        out[j] = merge_sample::<HAT>(runs, shared, &z, |e| dark[e][j]);
     }
 }
 
 /// One sample's merge from its exposures' runs, linear DN `z` and dark
-/// levels `d(e)` (one of each per run): [`FirstPass`], then [`SampleSums`].
+/// levels `d(e)` (one of each per run): [`FirstPass`], then [`SampleSums`]
+/// (with the hat where `HAT`; without, where the bracket's `hat_share` is 0,
+/// it would be exactly 1).
 #[inline(always)]
-fn merge_sample(runs: &[Run], z: &[f32], d: impl Fn(usize) -> f32) -> f32 {
+fn merge_sample<const HAT: bool>(
+    runs: &[Run],
+    shared: &Shared,
+    z: &[f32],
+    d: impl Fn(usize) -> f32,
+) -> f32 {
+    let first = first_pass(runs, shared, z, &d);
+    sample_sums::<HAT>(runs, shared, z, &d, first.black, first.light()).value(first.fallback())
+}
+
+#[inline(always)]
+fn first_pass(runs: &[Run], shared: &Shared, z: &[f32], d: impl Fn(usize) -> f32) -> FirstPass {
     let mut first = FirstPass::start(d(0));
     for e in 0..runs.len() {
-        first.add(&runs[e], z[e], d(e));
+        first.add(&runs[e], shared.top, z[e], d(e));
     }
-    let (black, light) = (first.black, first.light());
+    first
+}
+
+#[inline(always)]
+fn sample_sums<const HAT: bool>(
+    runs: &[Run],
+    shared: &Shared,
+    z: &[f32],
+    d: impl Fn(usize) -> f32,
+    black: f32,
+    light: f32,
+) -> SampleSums {
     let mut sums = SampleSums::default();
     for e in 0..runs.len() {
-        sums.add(&runs[e], z[e], d(e), black, light);
+        sums.add::<HAT>(&runs[e], shared, z[e], d(e), black, light);
     }
-    sums.value(&first)
+    sums
 }
 
 /// One sample's pass over its bracket, shortest exposure first, without a
@@ -781,8 +824,8 @@ impl FirstPass {
     }
 
     #[inline(always)]
-    fn add(&mut self, run: &Run, z: f32, d: f32) {
-        let saturated = z >= run.top;
+    fn add(&mut self, run: &Run, top: f32, z: f32, d: f32) {
+        let saturated = z >= top;
         // The last used one is the longest, the first saturated one the shortest.
         self.low_z = if saturated { self.low_z } else { z };
         self.low_per_scale = if saturated {
@@ -810,6 +853,17 @@ impl FirstPass {
     fn light(&self) -> f32 {
         (self.low_z - self.black).max(0.0) * self.low_per_scale
     }
+
+    /// The value of a sample no exposure of which is used: saturated in
+    /// every one, the shortest's.
+    #[inline(always)]
+    fn fallback(&self) -> f32 {
+        if self.has_high {
+            self.high
+        } else {
+            0.0
+        }
+    }
 }
 
 /// One sample's inverse-variance sums over its bracket: each unsaturated
@@ -829,28 +883,39 @@ impl SampleSums {
     /// Rust never fuses a multiply and an add, so vector and scalar code give
     /// the same bits.
     #[inline(always)]
-    fn add(&mut self, run: &Run, z: f32, d: f32, black: f32, light: f32) {
-        let Run {
-            scale,
+    fn add<const HAT: bool>(
+        &mut self,
+        run: &Run,
+        shared: &Shared,
+        z: f32,
+        d: f32,
+        black: f32,
+        light: f32,
+    ) {
+        let Shared {
             top,
             noise_offset,
             noise_per_dn,
             hat_share,
             per_half_max,
-            ..
-        } = *run;
+        } = *shared;
+        let scale = run.scale;
         let used = z < top;
         let var = (noise_offset + noise_per_dn * (black + scale * light)).max(MIN_VARIANCE);
-        let hat = 1.0 - hat_share * (z * per_half_max - 1.0).abs();
-        let w = scale / var * hat;
+        let w = if HAT {
+            let hat = 1.0 - hat_share * (z * per_half_max - 1.0).abs();
+            scale / var * hat
+        } else {
+            scale / var
+        };
         self.num += if used { w * (z - d) } else { 0.0 };
         self.den += if used { w * scale } else { 0.0 };
     }
 
-    /// The weighted mean; where every exposure saturated, the shortest's value.
+    /// The weighted mean; where no exposure is used, `fallback`
+    /// ([`FirstPass::fallback`]).
     #[inline(always)]
-    fn value(&self, first: &FirstPass) -> f32 {
-        let fallback = if first.has_high { first.high } else { 0.0 };
+    fn value(&self, fallback: f32) -> f32 {
         if self.den > 0.0 {
             self.num / self.den
         } else {
@@ -863,17 +928,24 @@ impl SampleSums {
 const MIN_VARIANCE: f32 = 1.0 / 12.0;
 
 /// One exposure's samples (R, G, B of each pixel, of the frame or of a run
-/// of it), and what the merge compares them with.
+/// of it), and its scale.
 #[derive(Clone, Copy)]
 struct Run<'a> {
     raw: &'a [u16],
     dark: &'a [f32],
     /// Radiometric units to DN: exposure x gain x the sensor's scale.
     scale: f32,
-    /// Linear DN from which a sample counts as saturated.
-    top: f32,
     /// `1 / scale`.
     per_scale: f32,
+}
+
+/// What every exposure of a bracket compares its samples with, held once
+/// (not per exposure: with 4 exposures, 28 loop constants had spilled out of
+/// AVX2's 16 registers, where 8 of [`Run`] and these 5 are left).
+#[derive(Clone, Copy)]
+struct Shared {
+    /// Linear DN from which a sample counts as saturated.
+    top: f32,
     /// The dark reference's noise line ([`DarkNoise`]).
     noise_offset: f32,
     noise_per_dn: f32,
