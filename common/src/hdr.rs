@@ -667,18 +667,28 @@ fn merge_with(
             }
             fused!(1 2 3 4 5 6 7 8);
             let runs: Vec<Run> = inputs.iter().map(|e| e.at(at, out.len())).collect();
-            let mut z = vec![0.0f32; runs.len()];
-            for (j, o) in out.iter_mut().enumerate() {
-                for (z, r) in z.iter_mut().zip(&runs) {
-                    *z = response.lin(r.raw[j]);
-                }
-                *o = if shared.hat_share == 0.0 {
-                    merge_sample::<false>(&runs, &shared, &z, |e| runs[e].dark[j])
-                } else {
-                    merge_sample::<true>(&runs, &shared, &z, |e| runs[e].dark[j])
-                };
+            if shared.hat_share == 0.0 {
+                merge_each::<false>(&runs, &shared, response, out)
+            } else {
+                merge_each::<true>(&runs, &shared, response, out)
             }
         });
+}
+
+/// The merge of a bracket too long for [`merge_fused`], sample by sample.
+fn merge_each<const HAT: bool>(
+    runs: &[Run],
+    shared: &Shared,
+    response: &SensorResponse,
+    out: &mut [f32],
+) {
+    let mut z = vec![0.0f32; runs.len()];
+    for (j, o) in out.iter_mut().enumerate() {
+        for (z, r) in z.iter_mut().zip(runs) {
+            *z = response.lin(r.raw[j]);
+        }
+        *o = merge_sample::<HAT>(runs, shared, &z, |e| runs[e].dark[j]);
+    }
 }
 
 /// The merge of `N` exposures' runs of samples into `out`, each sample's
@@ -768,33 +778,16 @@ fn merge_sample<const HAT: bool>(
     z: &[f32],
     d: impl Fn(usize) -> f32,
 ) -> f32 {
-    let first = first_pass(runs, shared, z, &d);
-    sample_sums::<HAT>(runs, shared, z, &d, first.black, first.light()).value(first.fallback())
-}
-
-#[inline(always)]
-fn first_pass(runs: &[Run], shared: &Shared, z: &[f32], d: impl Fn(usize) -> f32) -> FirstPass {
     let mut first = FirstPass::start(d(0));
     for e in 0..runs.len() {
         first.add(&runs[e], shared.top, z[e], d(e));
     }
-    first
-}
-
-#[inline(always)]
-fn sample_sums<const HAT: bool>(
-    runs: &[Run],
-    shared: &Shared,
-    z: &[f32],
-    d: impl Fn(usize) -> f32,
-    black: f32,
-    light: f32,
-) -> SampleSums {
+    let (black, light) = (first.black, first.light());
     let mut sums = SampleSums::default();
     for e in 0..runs.len() {
         sums.add::<HAT>(&runs[e], shared, z[e], d(e), black, light);
     }
-    sums
+    sums.value(first.fallback())
 }
 
 /// One sample's pass over its bracket, shortest exposure first, without a
