@@ -768,9 +768,11 @@ fn fused_samples<const N: usize, const HAT: bool>(
 }
 
 /// One sample's merge from its exposures' runs, linear DN `z` and dark
-/// levels `d(e)` (one of each per run): [`FirstPass`], then [`SampleSums`]
-/// (with the hat where `HAT`; without, where the bracket's `hat_share` is 0,
-/// it would be exactly 1).
+/// levels `d(e)` (one of each per run): the light its weights take the
+/// shot noise at ([`light`]), then the inverse-variance sums
+/// ([`SampleSums`], with the hat where `HAT`; without, where the bracket's
+/// `hat_share` is 0, it would be exactly 1), then the weighted mean or,
+/// where no exposure has weight, the [`fallback`].
 #[inline(always)]
 fn merge_sample<const HAT: bool>(
     runs: &[Run],
@@ -778,93 +780,80 @@ fn merge_sample<const HAT: bool>(
     z: &[f32],
     d: impl Fn(usize) -> f32,
 ) -> f32 {
-    let mut first = FirstPass::start(d(0));
-    for e in 0..runs.len() {
-        first.add(&runs[e], shared.top, z[e], d(e));
-    }
-    let (black, light) = (first.black, first.light());
+    let black = d(0);
+    let light = light(runs, shared.top, z, black);
+    let line = shared.noise_line(black, light);
     let mut sums = SampleSums::default();
     for e in 0..runs.len() {
-        sums.add::<HAT>(&runs[e], shared, z[e], d(e), black, light);
+        sums.add::<HAT>(&runs[e], shared, &line, z[e], d(e));
     }
-    sums.value(first.fallback())
+    sums.value(fallback(&runs[0], shared.top, z[0], d(0)))
 }
 
-/// One sample's pass over its bracket, shortest exposure first, without a
-/// branch (the loops over samples vectorise): the light the weights take its
-/// exposures' shot noise at, and the shortest saturated exposure's value.
-#[derive(Clone, Copy, Default)]
-struct FirstPass {
-    /// The first (shortest) exposure's dark level: the sensor's black and
-    /// next to none of the projector black's light.
-    black: f32,
-    /// The longest unsaturated exposure's linear DN and `1 / scale`.
-    low_z: f32,
-    low_per_scale: f32,
-    /// The shortest exposure's value where the sample was saturated (what a
-    /// sample saturated in every exposure takes).
-    high: f32,
-    has_high: bool,
+/// The light a sample's exposures see, signal and the projector black's
+/// alike, from its longest unsaturated exposure (the last, shortest
+/// first) over the black (the first exposure's dark level: the sensor's
+/// black and next to none of the projector black's light), in
+/// radiometric units, 0 below the black or where every exposure is
+/// saturated. Neither the light nor the black comes from the dark mean of
+/// a longer exposure: weights that did moved with the means' errors,
+/// which are in the values too, and biased dim pixels by 0.4 electrons at
+/// 64 ms with 2 dark repeats (amplified by the ratio of exposures in the
+/// short ones). Without a branch, so that the loops over samples
+/// vectorise.
+#[inline(always)]
+fn light(runs: &[Run], top: f32, z: &[f32], black: f32) -> f32 {
+    let (mut low_z, mut low_per_scale) = (0.0f32, 0.0f32);
+    for e in 0..runs.len() {
+        let saturated = z[e] >= top;
+        low_z = if saturated { low_z } else { z[e] };
+        low_per_scale = if saturated {
+            low_per_scale
+        } else {
+            runs[e].per_scale
+        };
+    }
+    (low_z - black).max(0.0) * low_per_scale
 }
 
-impl FirstPass {
-    #[inline(always)]
-    fn start(black: f32) -> FirstPass {
-        FirstPass {
-            black,
-            ..FirstPass::default()
-        }
+/// The value of a sample no exposure of which has weight: its first
+/// (shortest) exposure's where that is saturated (so is every exposure),
+/// else 0 (samples at the ends of a recovered curve, whose hat is 0).
+#[inline(always)]
+fn fallback(first: &Run, top: f32, z: f32, d: f32) -> f32 {
+    if z >= top {
+        (z - d) * first.per_scale
+    } else {
+        0.0
     }
+}
 
-    #[inline(always)]
-    fn add(&mut self, run: &Run, top: f32, z: f32, d: f32) {
-        let saturated = z >= top;
-        // The last used one is the longest, the first saturated one the shortest.
-        self.low_z = if saturated { self.low_z } else { z };
-        self.low_per_scale = if saturated {
-            self.low_per_scale
-        } else {
-            run.per_scale
-        };
-        let first_high = saturated & !self.has_high;
-        self.high = if first_high {
-            (z - d) * run.per_scale
-        } else {
-            self.high
-        };
-        self.has_high |= saturated;
-    }
+/// The noise line's variance at the DN each exposure of one sample reads
+/// of its light, `black + scale x light`, as `at_black + per_scale_dn x
+/// scale`: two operations per exposure (the exact line,
+/// [`DarkNoise::variance`], takes four; the two differ by rounding).
+#[derive(Clone, Copy)]
+struct NoiseLine {
+    at_black: f32,
+    per_scale_dn: f32,
+}
 
-    /// The light the sample's exposures see, signal and the projector
-    /// black's alike, from the longest unsaturated exposure over the black
-    /// (radiometric units, 0 below it). Neither the light nor the black
-    /// comes from the dark mean of a longer exposure: weights that did moved
-    /// with the means' errors, which are in the values too, and biased dim
-    /// pixels by 0.4 electrons at 64 ms with 2 dark repeats (amplified by
-    /// the ratio of exposures in the short ones).
+impl Shared {
     #[inline(always)]
-    fn light(&self) -> f32 {
-        (self.low_z - self.black).max(0.0) * self.low_per_scale
-    }
-
-    /// The value of a sample no exposure of which is used: saturated in
-    /// every one, the shortest's.
-    #[inline(always)]
-    fn fallback(&self) -> f32 {
-        if self.has_high {
-            self.high
-        } else {
-            0.0
+    fn noise_line(&self, black: f32, light: f32) -> NoiseLine {
+        NoiseLine {
+            at_black: self.noise_offset + self.noise_per_dn * black,
+            per_scale_dn: self.noise_per_dn * light,
         }
     }
 }
 
 /// One sample's inverse-variance sums over its bracket: each unsaturated
 /// exposure's value `(z - d) / scale` weighs `scale^2 / var`, `var` the
-/// noise line's variance ([`DarkNoise::variance`]) at the DN the exposure
-/// reads of the [`FirstPass::light`] (`black + scale x light`), times the
-/// hat of a recovered curve ([`SensorResponse::hat_share`]). Kept as
-/// `num += w (z - d)`, `den += w scale` with `w = scale / var x hat`.
+/// noise line's variance ([`NoiseLine`]) at the DN the exposure reads of
+/// the sample's [`light`], times the hat of a recovered curve
+/// ([`SensorResponse::hat_share`]). Kept as `num += w (z - d)`,
+/// `den += w scale` with `w = scale / var x hat`, 0 where saturated.
 #[derive(Clone, Copy, Default)]
 struct SampleSums {
     num: f32,
@@ -880,33 +869,24 @@ impl SampleSums {
         &mut self,
         run: &Run,
         shared: &Shared,
+        line: &NoiseLine,
         z: f32,
         d: f32,
-        black: f32,
-        light: f32,
     ) {
-        let Shared {
-            top,
-            noise_offset,
-            noise_per_dn,
-            hat_share,
-            per_half_max,
-        } = *shared;
         let scale = run.scale;
-        let used = z < top;
-        let var = (noise_offset + noise_per_dn * (black + scale * light)).max(MIN_VARIANCE);
+        let var = (line.at_black + line.per_scale_dn * scale).max(MIN_VARIANCE);
         let w = if HAT {
-            let hat = 1.0 - hat_share * (z * per_half_max - 1.0).abs();
+            let hat = 1.0 - shared.hat_share * (z * shared.per_half_max - 1.0).abs();
             scale / var * hat
         } else {
             scale / var
         };
-        self.num += if used { w * (z - d) } else { 0.0 };
-        self.den += if used { w * scale } else { 0.0 };
+        let w = if z < shared.top { w } else { 0.0 };
+        self.num += w * (z - d);
+        self.den += w * scale;
     }
 
-    /// The weighted mean; where no exposure is used, `fallback`
-    /// ([`FirstPass::fallback`]).
+    /// The weighted mean; where no exposure has weight, `fallback`.
     #[inline(always)]
     fn value(&self, fallback: f32) -> f32 {
         if self.den > 0.0 {
@@ -1066,35 +1046,34 @@ mod tests {
         }
     }
 
-    /// The merge as its definition reads, one sample at a time.
+    /// The merge as its definition reads, one sample at a time, and the
+    /// largest magnitude of the values it weighs (what the rounding of its
+    /// weights can move the mean by a fraction of).
     fn merge_one_at_a_time(
         frames: &[RawFrame],
         dark: &DarkReference,
         response: &SensorResponse,
         params: &MergeParams,
-    ) -> Vec<Rgb> {
+    ) -> Vec<([f32; 3], [f32; 3])> {
         let top = response.lin(response.max_dn) - params.headroom_dn;
         (0..frames[0].data.len())
             .map(|k| {
-                let mut out = [0.0f32; 3];
-                for (c, o) in out.iter_mut().enumerate() {
+                let (mut out, mut magnitude) = ([0.0f32; 3], [0.0f32; 3]);
+                for c in 0..3 {
                     let sample = |f: &RawFrame| {
                         let scale = f.exposure_us as f32 * f.gain * response.radiometric_scale;
                         let z = response.lin(f.data[k][c]);
                         let d = dark.for_exposure(f.exposure_us)[k][c];
                         (scale, z, d)
                     };
-                    // The first exposure's dark level (the black), the
-                    // longest unsaturated exposure's DN and the shortest
-                    // saturated one's value (reciprocals taken once, as
-                    // the merge does).
-                    let black = sample(&frames[0]).2;
-                    let (mut low, mut high) = ((0.0f32, 0.0f32), None);
+                    // The first exposure's dark level (the black) and the
+                    // longest unsaturated exposure's DN (reciprocals taken
+                    // once, as the merge does).
+                    let (_, z0, black) = sample(&frames[0]);
+                    let mut low = (0.0f32, 0.0f32);
                     for f in frames {
-                        let (scale, z, d) = sample(f);
-                        if z >= top {
-                            high.get_or_insert((z - d) * (1.0 / scale));
-                        } else {
+                        let (scale, z, _) = sample(f);
+                        if z < top {
                             low = (z, 1.0 / scale);
                         }
                     }
@@ -1115,35 +1094,49 @@ mod tests {
                             let w = scale / var * hat;
                             num += w * (z - d);
                             den += w * scale;
+                            magnitude[c] = magnitude[c].max(((z - d) / scale).abs());
                         }
                     }
-                    *o = if den > 0.0 {
+                    out[c] = if den > 0.0 {
                         num / den
+                    } else if z0 >= top {
+                        // Saturated in every exposure: the shortest's value.
+                        (z0 - black) * (1.0 / sample(&frames[0]).0)
                     } else {
-                        high.unwrap_or(0.0)
+                        0.0
                     };
                 }
-                out
+                (out, magnitude)
             })
             .collect()
     }
 
-    /// The vectorised merge gives the same bits as the definition, over
-    /// samples at 0 DN, near the dark level, saturated, in between, and every mix of them
-    /// across a bracket (in any order), for a linear and a non-linear sensor,
-    /// and over more pixels than one task takes.
+    /// The vectorised merge equals the definition, over samples at 0 DN,
+    /// near the dark level, saturated, in between, and every mix of them
+    /// across a bracket (in any order), for a linear and a non-linear
+    /// sensor, and over more pixels than one task takes: within the
+    /// rounding of its weights' variance (taken in two operations per
+    /// exposure, [`NoiseLine`]), and every kernel with the same bits.
     #[test]
     fn merge_equals_its_definition_sample_by_sample() {
         // Brackets of 1 to 8 exposures take the fused pass, longer ones the
         // per-sample sums.
-        for kernel in Kernel::available() {
-            for count in [1, 3, 4, 8, 9] {
-                merge_of_a_bracket_equals_its_definition(kernel, count);
+        for count in [1, 3, 4, 8, 9] {
+            let plain = merge_of_a_bracket_equals_its_definition(Kernel::Plain, count);
+            for kernel in Kernel::available() {
+                let merged = merge_of_a_bracket_equals_its_definition(kernel, count);
+                let bits = |m: &[Vec<Rgb>]| -> Vec<u32> {
+                    m.iter().flatten().flatten().map(|v| v.to_bits()).collect()
+                };
+                assert!(
+                    bits(&merged) == bits(&plain),
+                    "{kernel:?} and the plain kernel differ, {count} exposures"
+                );
             }
         }
     }
 
-    fn merge_of_a_bracket_equals_its_definition(kernel: Kernel, count: usize) {
+    fn merge_of_a_bracket_equals_its_definition(kernel: Kernel, count: usize) -> Vec<Vec<Rgb>> {
         let mut rng = crate::sim::Rng::new(11);
         let n = 3 * MERGE_CHUNK + 17;
         let exposures = &[4000u32, 250, 1000, 16000, 500, 64000, 2000, 8000, 125][..count];
@@ -1168,8 +1161,8 @@ mod tests {
         };
         // Per sample: two fifths uniform over the whole range in every
         // exposure (some saturate, some are dark), a fifth saturated in every
-        // exposure (only the fallback decides the value: the shortest
-        // saturated exposure's), a fifth at 0 DN in every one (below the
+        // exposure (only the fallback decides the value: the first
+        // exposure's, the shortest of a bracket in order), a fifth at 0 DN in every one (below the
         // dark level: no light), a fifth near the dark level.
         let modes: Vec<u32> = (0..3 * n).map(|_| (rng.uniform() * 5.0) as u32).collect();
         let frames: Vec<RawFrame> = exposures
@@ -1201,28 +1194,35 @@ mod tests {
                 .collect(),
             ..linear.clone()
         };
+        let mut merged = vec![];
         for response in [&linear, &gamma] {
             let mut fast = vec![[0.0f32; 3]; n];
             merge_with(kernel, &frames, &dark, response, &params, &mut fast);
             let slow = merge_one_at_a_time(&frames, &dark, response, &params);
-            let mismatches = fast
+            // The weights' relative rounding error is a few units in the last
+            // place of the noise line's terms (up to 68 x 0.34 DN^2) over the
+            // least variance (1/12 DN^2): under 1e-5.
+            let mismatches: Vec<_> = fast
                 .iter()
                 .flatten()
-                .zip(slow.iter().flatten())
-                .filter(|(a, b)| a.to_bits() != b.to_bits())
-                .count();
-            assert_eq!(
-                mismatches,
-                0,
-                "of {} samples, {count} exposures, {kernel:?}",
-                3 * n
+                .zip(slow.iter().flat_map(|(v, m)| v.iter().zip(m)))
+                .filter(|(a, (b, m))| (*a - *b).abs() > 1e-5 * m.max(b.abs()))
+                .collect();
+            assert!(
+                mismatches.is_empty(),
+                "{} of {} samples, {count} exposures, {kernel:?}, the first: {:?}",
+                mismatches.len(),
+                3 * n,
+                mismatches[0]
             );
             // Every branch of the definition was taken.
             let top = response.lin(4095) - params.headroom_dn;
             let all = frames.iter().flat_map(|f| f.data.iter().flatten());
             assert!(all.clone().any(|&z| response.lin(z) >= top));
             assert!(all.clone().any(|&z| z == 0));
+            merged.push(fast);
         }
+        merged
     }
 }
 
