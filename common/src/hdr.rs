@@ -1162,8 +1162,9 @@ mod tests {
         // Per sample: two fifths uniform over the whole range in every
         // exposure (some saturate, some are dark), a fifth saturated in every
         // exposure (only the fallback decides the value: the first
-        // exposure's, the shortest of a bracket in order), a fifth at 0 DN in every one (below the
-        // dark level: no light), a fifth near the dark level.
+        // exposure's, the shortest of a bracket in order), a fifth at 0 DN
+        // in every one (below the dark level: no light), a fifth near the
+        // dark level.
         let modes: Vec<u32> = (0..3 * n).map(|_| (rng.uniform() * 5.0) as u32).collect();
         let frames: Vec<RawFrame> = exposures
             .iter()
@@ -1199,9 +1200,14 @@ mod tests {
             let mut fast = vec![[0.0f32; 3]; n];
             merge_with(kernel, &frames, &dark, response, &params, &mut fast);
             let slow = merge_one_at_a_time(&frames, &dark, response, &params);
-            // The weights' relative rounding error is a few units in the last
-            // place of the noise line's terms (up to 68 x 0.34 DN^2) over the
-            // least variance (1/12 DN^2): under 1e-5.
+            // Only the rounding of the variance differs: a few units in the
+            // last place of its terms (up to 23 DN^2 here, 68 DN x 0.34),
+            // which near the least variance (1/12 DN^2) is up to 1e-4 of a
+            // weight, and the mean moves by at most that fraction of the
+            // values it weighs. On this input the largest difference is
+            // 1.8e-6 of them, so 1e-5 holds with room (another input may
+            // need up to 1e-4); a 0.1% error in the black's term of the line
+            // fails 15% of the samples.
             let mismatches: Vec<_> = fast
                 .iter()
                 .flatten()
