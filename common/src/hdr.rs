@@ -787,7 +787,7 @@ fn merge_sample<const HAT: bool>(
     for e in 0..runs.len() {
         sums.add::<HAT>(&runs[e], shared, &line, z[e], d(e));
     }
-    sums.value(fallback(&runs[0], shared.top, z[0], d(0)))
+    sums.value(fallback(&runs[0], shared.top, z[0], black))
 }
 
 /// The light a sample's exposures see, signal and the projector black's
@@ -1069,7 +1069,7 @@ mod tests {
                     // The first exposure's dark level (the black) and the
                     // longest unsaturated exposure's DN (reciprocals taken
                     // once, as the merge does).
-                    let (_, z0, black) = sample(&frames[0]);
+                    let (scale0, z0, black) = sample(&frames[0]);
                     let mut low = (0.0f32, 0.0f32);
                     for f in frames {
                         let (scale, z, _) = sample(f);
@@ -1100,8 +1100,9 @@ mod tests {
                     out[c] = if den > 0.0 {
                         num / den
                     } else if z0 >= top {
-                        // Saturated in every exposure: the shortest's value.
-                        (z0 - black) * (1.0 / sample(&frames[0]).0)
+                        // The first exposure saturated (in a bracket in
+                        // order, so is every one): its value.
+                        (z0 - black) * (1.0 / scale0)
                     } else {
                         0.0
                     };
@@ -1121,15 +1122,18 @@ mod tests {
     fn merge_equals_its_definition_sample_by_sample() {
         // Brackets of 1 to 8 exposures take the fused pass, longer ones the
         // per-sample sums.
+        let bits = |m: &[Vec<Rgb>]| -> Vec<u32> {
+            m.iter().flatten().flatten().map(|v| v.to_bits()).collect()
+        };
         for count in [1, 3, 4, 8, 9] {
-            let plain = merge_of_a_bracket_equals_its_definition(Kernel::Plain, count);
-            for kernel in Kernel::available() {
+            // The plain kernel first, the others against its bits.
+            let kernels = Kernel::available();
+            assert_eq!(kernels[0], Kernel::Plain);
+            let plain = bits(&merge_of_a_bracket_equals_its_definition(kernels[0], count));
+            for &kernel in &kernels[1..] {
                 let merged = merge_of_a_bracket_equals_its_definition(kernel, count);
-                let bits = |m: &[Vec<Rgb>]| -> Vec<u32> {
-                    m.iter().flatten().flatten().map(|v| v.to_bits()).collect()
-                };
                 assert!(
-                    bits(&merged) == bits(&plain),
+                    bits(&merged) == plain,
                     "{kernel:?} and the plain kernel differ, {count} exposures"
                 );
             }
