@@ -204,10 +204,17 @@ impl Processor {
     }
 
     fn begin_level(&mut self, plan: LevelPlan) -> Result<(), String> {
+        let t = std::time::Instant::now();
         check_plan(&plan, self.projector)?;
         for c in &mut self.cameras {
             c.pipeline.begin_level(&plan)?;
         }
+        tracing::debug!(
+            level = plan.index,
+            frames = plan.frames.len(),
+            s = t.elapsed().as_secs_f64(),
+            "level begun"
+        );
         self.plan = Some(plan);
         self.used.clear();
         self.ended = None;
@@ -388,6 +395,7 @@ impl Processor {
     }
 
     fn end_level(&mut self, level: u32, out: &UnboundedSender<Outgoing>) -> Result<(), String> {
+        let t = std::time::Instant::now();
         let mut results = Vec::new();
         for c in &mut self.cameras {
             if level == CALIBRATION_LEVEL {
@@ -497,6 +505,7 @@ impl Processor {
                 calibration,
             });
         }
+        tracing::debug!(level, s = t.elapsed().as_secs_f64(), "level ended");
         let _ = out.send(Outgoing::Control(AgentMessage::LevelDone {
             level,
             cameras,

@@ -407,26 +407,67 @@ impl AdaptiveTracker {
     /// the frame's lit pixels, light to subtract). The quad tree nests, so
     /// the share of a stored block that a frame lights is the area of its lit
     /// descendants over its own.
+    ///
+    /// The distinct stored blocks get dense indices, and every stored entry
+    /// its block's, once a level; a frame then writes its lit share of each
+    /// stored block it reaches into a table by that index, and a pixel's
+    /// entries read the table: a load an entry, where each had searched the
+    /// frame's lit blocks and taken the block's area. For the last level of
+    /// the orchestration bench's 16x12 camera (53,592 entries read) that is
+    /// 0.45-0.6 ms on one thread against 2.5 ms, which every agent spent at
+    /// once when the level began.
     fn leaks(&self) -> Vec<Vec<(u32, Rgb)>> {
         let frames = self.frames.len();
         if !self.leak_correction || self.stored.is_empty() {
             return vec![Vec::new(); frames];
         }
         let p = self.projector;
-        // The stored blocks, level by level, sorted.
+        // The distinct stored blocks, sorted, a block's dense index its place
+        // here; per level that has some, a table from block id to it.
         let mut keys: Vec<(u8, u32)> = self.stored.iter().map(|&(l, id, _)| (l, id)).collect();
         keys.par_sort_unstable();
         keys.dedup();
-        let mut by_level: Vec<(u8, Vec<u32>)> = Vec::new();
-        for (l, id) in keys {
-            match by_level.last_mut() {
-                Some((at, ids)) if *at == l => ids.push(id),
-                _ => by_level.push((l, vec![id])),
+        // (A block outside its grid, which only a damaged checkpoint could
+        // hold, gets the index past the last, which no frame reaches.)
+        let mut tables: Vec<(u8, Vec<u32>)> = Vec::new();
+        for (d, &(l, id)) in keys.iter().enumerate() {
+            if tables.last().is_none_or(|(at, _)| *at != l) {
+                let ids = BlockGrid::Quad { level: l }.id_count(p) as usize;
+                tables.push((l, vec![u32::MAX; ids]));
+            }
+            if let Some(slot) = tables.last_mut().expect("pushed").1.get_mut(id as usize) {
+                *slot = d as u32;
             }
         }
+        let none = keys.len() as u32;
+        let dense = |l: u8, id: u32| {
+            let table = &tables
+                .iter()
+                .find(|(at, _)| *at == l)
+                .expect("a stored level")
+                .1;
+            table.get(id as usize).copied().unwrap_or(none)
+        };
+        let area: Vec<f32> = keys
+            .par_iter()
+            .with_min_len(CHUNK)
+            .map(|&(l, id)| BlockGrid::Quad { level: l }.rect(id, p).area() as f32)
+            .collect();
+        let entry_dense: Vec<u32> = self
+            .stored
+            .par_iter()
+            .with_min_len(CHUNK)
+            .map(|&(l, id, _)| dense(l, id))
+            .collect();
+        // Per worker: the lit area and share per stored block (0: unlit), and
+        // the blocks written, to clear them for the next frame.
+        let scratch = || {
+            let n = keys.len() + 1;
+            (vec![0u64; n], vec![0f32; n], Vec::<u32>::new())
+        };
         (0..frames)
             .into_par_iter()
-            .map(|f| {
+            .map_init(scratch, |(lit_area, share, touched), f| {
                 let Pattern::Blocks {
                     grid: grid @ BlockGrid::Quad { level },
                     ids,
@@ -434,28 +475,27 @@ impl AdaptiveTracker {
                 else {
                     return Vec::new();
                 };
-                // Lit area per stored block this frame lights part of.
-                let mut lit: Vec<((u8, u32), u64)> = Vec::new();
                 for &b in ids {
                     let area = grid.rect(b, p).area();
-                    for (l, stored) in by_level.iter().filter(|(l, _)| l <= level) {
-                        let a = quad::ancestor(*level, b, *l);
-                        if stored.binary_search(&a).is_ok() {
-                            lit.push(((*l, a), area));
+                    for (l, table) in tables.iter().filter(|(l, _)| l <= level) {
+                        let d = table[quad::ancestor(*level, b, *l) as usize];
+                        if d != u32::MAX {
+                            let d = d as usize;
+                            if lit_area[d] == 0 {
+                                touched.push(d as u32);
+                            }
+                            lit_area[d] += area;
                         }
                     }
                 }
-                if lit.is_empty() {
+                if touched.is_empty() {
                     return Vec::new();
                 }
-                lit.sort_unstable_by_key(|x| x.0);
-                lit.dedup_by(|next, kept| {
-                    let same = next.0 == kept.0;
-                    if same {
-                        kept.1 += next.1;
-                    }
-                    same
-                });
+                // The share, lit area over area, of the blocks this frame reaches.
+                for &d in touched.iter() {
+                    let d = d as usize;
+                    share[d] = lit_area[d] as f32 / area[d];
+                }
                 let (from, to) = (
                     self.lit_offsets[f] as usize,
                     self.lit_offsets[f + 1] as usize,
@@ -463,14 +503,16 @@ impl AdaptiveTracker {
                 let mut out = Vec::new();
                 for (pos, &k) in self.lit_pixels[from..to].iter().enumerate() {
                     let k = k as usize;
-                    let stored = &self.stored
-                        [self.stored_offsets[k] as usize..self.stored_offsets[k + 1] as usize];
+                    let (a, b) = (
+                        self.stored_offsets[k] as usize,
+                        self.stored_offsets[k + 1] as usize,
+                    );
                     let mut leak = [0.0f32; 3];
                     let mut any = false;
-                    for &(l, id, v) in stored {
-                        if let Ok(i) = lit.binary_search_by_key(&(l, id), |x| x.0) {
-                            let r = BlockGrid::Quad { level: l }.rect(id, p);
-                            let share = lit[i].1 as f32 / r.area() as f32;
+                    for (&(_, _, v), &d) in self.stored[a..b].iter().zip(&entry_dense[a..b]) {
+                        // 0: a block this frame does not reach (a lit one's is > 0).
+                        let share = share[d as usize];
+                        if share != 0.0 {
                             for ch in 0..3 {
                                 leak[ch] += v[ch] * share;
                             }
@@ -481,6 +523,11 @@ impl AdaptiveTracker {
                         out.push((pos as u32, leak));
                     }
                 }
+                for &d in touched.iter() {
+                    lit_area[d as usize] = 0;
+                    share[d as usize] = 0.0;
+                }
+                touched.clear();
                 out
             })
             .collect()
@@ -1166,9 +1213,15 @@ mod tests {
     /// level).
     #[test]
     fn leaks_are_the_lit_share_of_the_stored_blocks_on_the_raster() {
-        let p = ProjectorSize::new(13, 7);
-        let pixels = 40;
-        let rows = glowing_rows(p, pixels, 3);
+        // Small, and large enough that a frame's pixels have stored blocks
+        // that other frames reach and it does not.
+        for (w, h, pixels, seed) in [(13, 7, 40, 3), (40, 29, 120, 5), (64, 48, 200, 9)] {
+            leaks_match_the_raster(ProjectorSize::new(w, h), pixels, seed);
+        }
+    }
+
+    fn leaks_match_the_raster(p: ProjectorSize, pixels: usize, seed: u64) {
+        let rows = glowing_rows(p, pixels, seed);
         let render = |raster: &[u8]| render(&rows, raster);
         let floor = 0.01;
         let rule = StoreRule::threshold(8.0);
