@@ -35,7 +35,7 @@ use serde::Serialize;
 use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
 use std::net::SocketAddr;
 use std::path::Path;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use tokio::sync::{mpsc, oneshot};
@@ -138,6 +138,9 @@ struct Shared {
     /// Link ids, one per admitted connection: events of a superseded
     /// connection are told apart from the current one's.
     links: AtomicU64,
+    /// Set when the capture has finished and `Finish` goes out: the agents'
+    /// disconnections that follow are the expected end, not news.
+    finished: AtomicBool,
 }
 
 /// A joined agent (or projector host), as the session sees it.
@@ -309,6 +312,7 @@ pub async fn capture(
         session_id: net::now_ns(),
         joined: Mutex::new(HashMap::new()),
         links: AtomicU64::new(1),
+        finished: AtomicBool::new(false),
         cfg,
     });
     let (ev_tx, ev_rx) = mpsc::unbounded_channel();
@@ -324,7 +328,10 @@ pub async fn capture(
     let mut session = Session::new(shared, ev_rx, store, first_camera);
     let result = session.run().await;
     match &result {
-        Ok(_) => session.broadcast(CoordinatorMessage::Finish),
+        Ok(_) => {
+            session.shared.finished.store(true, Ordering::Relaxed);
+            session.broadcast(CoordinatorMessage::Finish)
+        }
         Err(e) => session.broadcast(CoordinatorMessage::Abort {
             reason: format!("{e:#}"),
         }),
@@ -667,7 +674,11 @@ async fn serve(
         conn.close_reason(),
         Some(quinn::ConnectionError::ApplicationClosed(ref a)) if u64::from(a.error_code) == u64::from(close::DONE)
     );
-    if clean {
+    if shared.finished.load(Ordering::Relaxed) {
+        // The capture is over: each agent closes as it reads `Finish` (and
+        // which of the connection's ends reports it first varies).
+        debug!(agent = %name, "disconnected after the capture: {reason}");
+    } else if clean {
         info!(agent = %name, "disconnected: {reason}");
     } else {
         warn!(agent = %name, "connection closed: {reason}");
@@ -1483,8 +1494,10 @@ impl Session {
     }
 
     /// Shows `frames` in order, at most `pipeline_depth` ahead of the slowest
-    /// agent, retaking a frame for an agent that missed its window. Returns
-    /// per frame whether some camera saturated.
+    /// agent, retaking a frame for an agent that missed its window. The first
+    /// `new_patterns` of them show patterns not shown before (the rest repeat
+    /// one: the darks after the first). Returns per frame whether some
+    /// camera saturated.
     ///
     /// While an agent is lost no new frame is scheduled (the others would
     /// capture it for nothing); one that rejoins is shown every frame of the
@@ -1493,7 +1506,7 @@ impl Session {
     async fn show(
         &mut self,
         frames: Vec<(FrameKind, Option<Pattern>, Vec<u32>)>,
-        new_patterns: bool,
+        new_patterns: usize,
     ) -> Result<Vec<bool>> {
         let depth = self.cfg().timing.pipeline_depth as usize;
         let max_retakes = self.cfg().timing.max_retakes;
@@ -1548,7 +1561,7 @@ impl Session {
                         exposures_us: exposures.clone(),
                     });
                     self.stats.frames += exposures.len() as u64;
-                    self.stats.patterns += new_patterns as u64;
+                    self.stats.patterns += (next < new_patterns) as u64;
                     flight.push_back(f);
                     next += 1;
                 } else {
@@ -1763,7 +1776,7 @@ impl Session {
             let sat = self
                 .show(
                     vec![(FrameKind::Flood, Some(Pattern::Flood), exposures.clone())],
-                    first,
+                    first as usize,
                 )
                 .await?[0];
             first = false;
@@ -1783,9 +1796,10 @@ impl Session {
         let darks: Vec<_> = (0..repeats)
             .map(|_| (FrameKind::Dark, Some(Pattern::Dark), flood.clone()))
             .collect();
-        // Only the first dark bracket is a new pattern.
-        self.show(darks[..1].to_vec(), true).await?;
-        self.show(darks[1..].to_vec(), false).await?;
+        // Only the first dark bracket is a new pattern. (Shown in one call,
+        // the repeats follow it back to back: as two, the second waited for
+        // the first's reports, 6-8 ms at 16 agents.)
+        self.show(darks, 1).await?;
         let level = self
             .end_level(CALIBRATION_LEVEL, BlockGrid::Quad { level: 0 })
             .await?;
@@ -1984,7 +1998,7 @@ impl Session {
                 brackets_s = (t.elapsed() - planned).as_secs_f64(),
                 "level and brackets planned"
             );
-            let frames = exposures
+            let frames: Vec<_> = exposures
                 .into_iter()
                 .enumerate()
                 .map(|(i, e)| {
@@ -1998,7 +2012,8 @@ impl Session {
                     )
                 })
                 .collect();
-            self.show(frames, true).await?;
+            let new = frames.len();
+            self.show(frames, new).await?;
             let cams = self.end_level(plan.index, plan.grid).await?;
             let nnz = cams.iter().map(|c| c.entries as usize).sum();
             self.entries_stored += nnz as u64;
@@ -2051,7 +2066,7 @@ impl Session {
         loop {
             if !self.away.is_empty() || !self.rejoined.is_empty() {
                 // Wait for the lost agents and show them the level again.
-                self.show(Vec::new(), false).await?;
+                self.show(Vec::new(), 0).await?;
                 deadline = Instant::now() + timeout;
             }
             for (name, a) in &self.agents {
