@@ -325,6 +325,54 @@ pub fn client_config(
     Ok(cfg)
 }
 
+/// The receive and send buffer every QUIC socket of the rig asks the kernel
+/// for. At the end of a level every agent sends its columns at once, and the
+/// coordinator's one socket takes all of them: with Linux's default 208 KB,
+/// 16 agents' bursts overflowed it (about 200 datagrams dropped a bench run,
+/// `RcvbufErrors` in `/proc/net/snmp`), and each loss cost QUIC a
+/// retransmission timeout, tens of milliseconds, on a level's results or a
+/// frame's schedule.
+pub const SOCKET_BUFFER_BYTES: usize = 4 << 20;
+
+/// A QUIC endpoint on a UDP socket bound to `bind`, its buffers raised to
+/// [`SOCKET_BUFFER_BYTES`] where the kernel allows (Linux caps a request at
+/// `net.core.rmem_max` and `wmem_max`; below it, this says so once, and the
+/// endpoint works with what it got). `server`: the coordinator's config;
+/// `None` for an agent, which only connects.
+pub fn endpoint(
+    bind: std::net::SocketAddr,
+    server: Option<quinn::ServerConfig>,
+) -> std::io::Result<quinn::Endpoint> {
+    let socket = std::net::UdpSocket::bind(bind)?;
+    let (recv, send) = raise_buffers(&socket);
+    // Linux reports twice what it grants (the other half is its bookkeeping).
+    if recv.min(send) < SOCKET_BUFFER_BYTES {
+        tracing::info!(
+            recv_bytes = recv,
+            send_bytes = send,
+            wanted = SOCKET_BUFFER_BYTES,
+            "the UDP socket's buffers are below what the rig asks (raise net.core.rmem_max and net.core.wmem_max): bursts of columns may be dropped and resent"
+        );
+    } else {
+        tracing::debug!(recv_bytes = recv, send_bytes = send, "UDP socket buffers");
+    }
+    let runtime = quinn::default_runtime()
+        .ok_or_else(|| std::io::Error::other("no async runtime for the QUIC endpoint"))?;
+    quinn::Endpoint::new(quinn::EndpointConfig::default(), server, socket, runtime)
+}
+
+/// Asks for [`SOCKET_BUFFER_BYTES`] each way; returns the receive and send
+/// buffer sizes the kernel then reports.
+fn raise_buffers(socket: &std::net::UdpSocket) -> (usize, usize) {
+    let s = socket2::SockRef::from(socket);
+    let _ = s.set_recv_buffer_size(SOCKET_BUFFER_BYTES);
+    let _ = s.set_send_buffer_size(SOCKET_BUFFER_BYTES);
+    (
+        s.recv_buffer_size().unwrap_or(0),
+        s.send_buffer_size().unwrap_or(0),
+    )
+}
+
 /// Checks that the peer's (already CA-verified) certificate names `name`.
 pub fn peer_is(conn: &quinn::Connection, name: &str) -> Result<(), NetError> {
     let certs = conn
@@ -433,6 +481,27 @@ pub fn now_ns() -> u64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The kernel's cap on a socket buffer request (`net.core.<name>`).
+    fn sysctl(name: &str) -> usize {
+        std::fs::read_to_string(format!("/proc/sys/net/core/{name}"))
+            .unwrap()
+            .trim()
+            .parse()
+            .unwrap()
+    }
+
+    #[test]
+    fn sockets_get_the_buffers_the_kernel_allows() {
+        let plain = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+        let default = socket2::SockRef::from(&plain).recv_buffer_size().unwrap();
+        let raised = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+        let (recv, send) = raise_buffers(&raised);
+        // Linux grants min(request, cap) and reports twice that.
+        assert_eq!(recv, 2 * SOCKET_BUFFER_BYTES.min(sysctl("rmem_max")));
+        assert_eq!(send, 2 * SOCKET_BUFFER_BYTES.min(sysctl("wmem_max")));
+        assert!(recv >= default, "{recv} < the default {default}");
+    }
 
     #[test]
     fn pki_files_and_key_permissions() {

@@ -299,8 +299,8 @@ pub async fn capture(
     )
     .with_context(|| format!("the rig PKI in {}", pki.dir.display()))?;
     let listen: SocketAddr = cfg.network.listen.parse()?;
-    let endpoint = quinn::Endpoint::server(server, listen)
-        .with_context(|| format!("listening on {listen}"))?;
+    let endpoint =
+        net::endpoint(listen, Some(server)).with_context(|| format!("listening on {listen}"))?;
     let addr = endpoint.local_addr()?;
     info!("listening on {addr} for agents {:?}", agent_names(&cfg));
     if let Some(tx) = listening {

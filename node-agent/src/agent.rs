@@ -65,7 +65,7 @@ pub async fn run_as(cfg: AgentConfig, once: bool, role: Role) -> Result<()> {
     } else {
         "[::]:0".parse()?
     };
-    let mut endpoint = quinn::Endpoint::client(bind).context("opening a UDP socket")?;
+    let mut endpoint = net::endpoint(bind, None).context("opening a UDP socket")?;
     endpoint.set_default_client_config(client);
     let first = Duration::from_millis(100);
     let mut backoff = first;
