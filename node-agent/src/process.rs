@@ -526,10 +526,18 @@ impl Processor {
     ) -> u32 {
         let chunks: Vec<&[TransportEntry]> = entries.chunks(MAX_ENTRIES_PER_BLOB / 4).collect();
         let parts = chunks.len() as u32;
-        let blobs: Vec<Vec<u8>> = chunks
-            .par_iter()
-            .map(|c| column::encode(c, &opts))
-            .collect();
+        // One part (every level of a small camera) is encoded here: handed to
+        // a rayon thread, the last level's 6,034 entries of the orchestration
+        // bench's camera took 2.1 ms, waking a pool thread that then made its
+        // own zstd contexts; here 1.0-1.3 ms, this thread's contexts kept.
+        let blobs: Vec<Vec<u8>> = if chunks.len() == 1 {
+            vec![column::encode(chunks[0], &opts)]
+        } else {
+            chunks
+                .par_iter()
+                .map(|c| column::encode(c, &opts))
+                .collect()
+        };
         for (part, (blob, c)) in blobs.into_iter().zip(&chunks).enumerate() {
             let header = ColumnHeader {
                 session_id: self.session_id,
