@@ -459,76 +459,83 @@ impl AdaptiveTracker {
             .with_min_len(CHUNK)
             .map(|&(l, id, _)| dense(l, id))
             .collect();
-        // Per worker: the lit area and share per stored block (0: unlit), and
-        // the blocks written, to clear them for the next frame.
-        let scratch = || {
-            let n = keys.len() + 1;
-            (vec![0u64; n], vec![0f32; n], Vec::<u32>::new())
-        };
-        (0..frames)
+        // The frames in a few runs, one per task, each with its tables: the
+        // lit area and share per stored block (0: unlit), and the blocks
+        // written, to clear them for the next frame. (A table per rayon split
+        // could be hundreds of them on a level of 100k frames, 12 bytes per
+        // distinct stored block each.)
+        let run = frames.div_ceil(4 * rayon::current_num_threads()).max(1);
+        let (tables, area, entry_dense) = (&tables, &area, &entry_dense);
+        (0..frames.div_ceil(run))
             .into_par_iter()
-            .map_init(scratch, |(lit_area, share, touched), f| {
-                let Pattern::Blocks {
-                    grid: grid @ BlockGrid::Quad { level },
-                    ids,
-                } = &self.frames[f]
-                else {
-                    return Vec::new();
-                };
-                for &b in ids {
-                    let area = grid.rect(b, p).area();
-                    for (l, table) in tables.iter().filter(|(l, _)| l <= level) {
-                        let d = table[quad::ancestor(*level, b, *l) as usize];
-                        if d != u32::MAX {
-                            let d = d as usize;
-                            if lit_area[d] == 0 {
-                                touched.push(d as u32);
+            .flat_map_iter(|r| {
+                let n = keys.len() + 1;
+                let (mut lit_area, mut share) = (vec![0u64; n], vec![0f32; n]);
+                let mut touched = Vec::<u32>::new();
+                (r * run..((r + 1) * run).min(frames)).map(move |f| {
+                    let (lit_area, share, touched) = (&mut lit_area, &mut share, &mut touched);
+                    let Pattern::Blocks {
+                        grid: grid @ BlockGrid::Quad { level },
+                        ids,
+                    } = &self.frames[f]
+                    else {
+                        return Vec::new();
+                    };
+                    for &b in ids {
+                        let area = grid.rect(b, p).area();
+                        for (l, table) in tables.iter().filter(|(l, _)| l <= level) {
+                            let d = table[quad::ancestor(*level, b, *l) as usize];
+                            if d != u32::MAX {
+                                let d = d as usize;
+                                if lit_area[d] == 0 {
+                                    touched.push(d as u32);
+                                }
+                                lit_area[d] += area;
                             }
-                            lit_area[d] += area;
                         }
                     }
-                }
-                if touched.is_empty() {
-                    return Vec::new();
-                }
-                // The share, lit area over area, of the blocks this frame reaches.
-                for &d in touched.iter() {
-                    let d = d as usize;
-                    share[d] = lit_area[d] as f32 / area[d];
-                }
-                let (from, to) = (
-                    self.lit_offsets[f] as usize,
-                    self.lit_offsets[f + 1] as usize,
-                );
-                let mut out = Vec::new();
-                for (pos, &k) in self.lit_pixels[from..to].iter().enumerate() {
-                    let k = k as usize;
-                    let (a, b) = (
-                        self.stored_offsets[k] as usize,
-                        self.stored_offsets[k + 1] as usize,
+                    if touched.is_empty() {
+                        return Vec::new();
+                    }
+                    // The share, lit area over area, of the blocks this frame reaches.
+                    for &d in touched.iter() {
+                        let d = d as usize;
+                        share[d] = lit_area[d] as f32 / area[d];
+                    }
+                    let (from, to) = (
+                        self.lit_offsets[f] as usize,
+                        self.lit_offsets[f + 1] as usize,
                     );
-                    let mut leak = [0.0f32; 3];
-                    let mut any = false;
-                    for (&(_, _, v), &d) in self.stored[a..b].iter().zip(&entry_dense[a..b]) {
-                        // 0: a block this frame does not reach (a lit one's is > 0).
-                        let share = share[d as usize];
-                        if share != 0.0 {
-                            for ch in 0..3 {
-                                leak[ch] += v[ch] * share;
+                    let mut out = Vec::new();
+                    for (pos, &k) in self.lit_pixels[from..to].iter().enumerate() {
+                        let k = k as usize;
+                        let (a, b) = (
+                            self.stored_offsets[k] as usize,
+                            self.stored_offsets[k + 1] as usize,
+                        );
+                        let mut leak = [0.0f32; 3];
+                        let mut any = false;
+                        for (&(_, _, v), &d) in self.stored[a..b].iter().zip(&entry_dense[a..b]) {
+                            // 0: a block this frame does not reach (a lit one's is > 0).
+                            let share = share[d as usize];
+                            if share != 0.0 {
+                                for ch in 0..3 {
+                                    leak[ch] += v[ch] * share;
+                                }
+                                any = true;
                             }
-                            any = true;
+                        }
+                        if any {
+                            out.push((pos as u32, leak));
                         }
                     }
-                    if any {
-                        out.push((pos as u32, leak));
+                    for &d in touched.iter() {
+                        lit_area[d as usize] = 0;
+                        share[d as usize] = 0.0;
                     }
-                }
-                for &d in touched.iter() {
-                    lit_area[d as usize] = 0;
-                    share[d as usize] = 0.0;
-                }
-                touched.clear();
-                out
+                    touched.clear();
+                    out
+                })
             })
             .collect()
     }
