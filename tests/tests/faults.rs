@@ -110,8 +110,11 @@ fn an_agent_cut_off_for_10_s_pauses_the_schedule_and_the_capture_resumes_when_it
     // A deployed agent: reconnects by itself when its connection dies.
     procs.0.push(rig.start_persistent_agent("agent-1"));
     wait_for_levels(&rig, &mut procs.0[0], 3, Duration::from_millis(60));
-    let cut_ns = now_ns();
     net.cut("agent-1");
+    // In effect once the rules are in (two `nft` runs, which on a loaded
+    // 2-core CI host took long enough that frames scheduled while they ran
+    // started 0.5 s after the clock had been read before them).
+    let cut_ns = now_ns();
     std::thread::sleep(Duration::from_secs(10));
     let heal_ns = now_ns();
     net.heal("agent-1");
@@ -134,11 +137,22 @@ fn an_agent_cut_off_for_10_s_pauses_the_schedule_and_the_capture_resumes_when_it
     // Paused: nothing shown from shortly after the cut until the agent was
     // back (the frames in flight at the cut were shown before it).
     let frames = e2e::read_timing(&rig.timing());
-    let during = frames
+    let during: Vec<String> = frames
         .iter()
         .filter(|f| f.start_ns > cut_ns + 500_000_000 && f.start_ns < heal_ns)
-        .count();
-    assert_eq!(during, 0, "{during} frames shown while agent-1 was cut off");
+        .map(|f| {
+            format!(
+                "attempt {} at cut + {:.3} s",
+                f.attempt,
+                (f.start_ns - cut_ns) as f64 * 1e-9
+            )
+        })
+        .collect();
+    assert!(
+        during.is_empty(),
+        "{} frames shown while agent-1 was cut off: {during:?}",
+        during.len()
+    );
     let first_after = frames
         .iter()
         .filter(|f| f.start_ns >= heal_ns)
