@@ -413,9 +413,10 @@ impl AdaptiveTracker {
     /// stored block it reaches into a table by that index, and a pixel's
     /// entries read the table: a load an entry, where each had searched the
     /// frame's lit blocks and taken the block's area. For the last level of
-    /// the orchestration bench's 16x12 camera (53,592 entries read) that is
+    /// the orchestration bench's 16x12 camera (53,592 entries read) that was
     /// 0.45-0.6 ms on one thread against 2.5 ms, which every agent spent at
-    /// once when the level began.
+    /// once when the level began (measured with a table per rayon split;
+    /// the runs below were checked for equal bits, not timed again).
     fn leaks(&self) -> Vec<Vec<(u32, Rgb)>> {
         let frames = self.frames.len();
         if !self.leak_correction || self.stored.is_empty() {
@@ -462,8 +463,8 @@ impl AdaptiveTracker {
         // The frames in a few runs, one per task, each with its tables: the
         // lit area and share per stored block (0: unlit), and the blocks
         // written, to clear them for the next frame. (A table per rayon split
-        // could be hundreds of them on a level of 100k frames, 12 bytes per
-        // distinct stored block each.)
+        // bounds their number only by rayon's splitting, 12 bytes per
+        // distinct stored block each, on levels of up to 100k frames.)
         let run = frames.div_ceil(4 * rayon::current_num_threads()).max(1);
         let (tables, area, entry_dense) = (&tables, &area, &entry_dense);
         (0..frames.div_ceil(run))
