@@ -300,13 +300,6 @@ impl ConflictGraph {
         // Otherwise the loop below runs on the same conditions, so what is
         // computed here is computed only where it may.)
         if *count > lower && n * (*count as usize) <= MAX_TABLE {
-            // The listed cliques' union can hold a larger clique (a level whose
-            // blocks all conflict, each pair through some camera, is complete):
-            // one found here ends searches that cannot succeed. (An eighth of
-            // the budget on top of it: the search keeps its whole budget.)
-            let (grown, used) = self.grown_clique(colour, budget / 8);
-            lower = lower.max(grown.len() as u32);
-            clique_work = used;
             // A drop's table of neighbour colours visits every vertex's cliques
             // first: with less budget left than that, not one move would follow.
             table_work = (0..self.clique_count() as u32)
@@ -315,6 +308,18 @@ impl ConflictGraph {
                     s * (s - 1)
                 })
                 .sum();
+        }
+        if *count > lower && n * (*count as usize) <= MAX_TABLE && table_work < budget {
+            // The listed cliques' union can hold a larger clique (a level whose
+            // blocks all conflict, each pair through some camera, is complete):
+            // one found here ends searches that cannot succeed. (An eighth of
+            // the budget on top of it: the search keeps its whole budget.)
+            // Not grown where no move could follow (it took 5.7 ms of the
+            // orchestration bench's level of 3066 blocks, whose table alone
+            // is past the budget).
+            let (grown, used) = self.grown_clique(colour, budget / 8);
+            lower = lower.max(grown.len() as u32);
+            clique_work = used;
         }
         let mut rng = crate::sim::rng::Rng::new(0x07ab_0c01);
         let from = *count;
