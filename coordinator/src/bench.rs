@@ -57,6 +57,16 @@ pub struct BenchArgs {
     /// configuration's default).
     #[arg(long, value_parser = clap::value_parser!(u32).range(1..))]
     pub pipeline_depth: Option<u32>,
+    /// Projector of the orchestration captures, WxH (64x48: 6 levels, about
+    /// 250 frames, 3.4 s of camera time; a larger one has more frames per
+    /// level transition).
+    #[arg(long, value_parser = demo::parse_size, default_value = "64x48")]
+    pub orchestration_projector: (u32, u32),
+    /// Captures per agent count of the orchestration figure: the row is the
+    /// run of median ratio, with every run's ratio beside it (on a shared VM
+    /// consecutive runs of one build differ by up to 20%).
+    #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u32).range(1..))]
+    pub orchestration_runs: u32,
     /// The best frame-count row's store rule: a measurement below this many
     /// times its noise floor does not subdivide its block (12: the paper's
     /// threshold; with the levels combined it is the closest to the paper's
@@ -164,6 +174,8 @@ struct OrchestrationRow {
     wall_s: f64,
     camera_bound_s: f64,
     ratio: f64,
+    /// Every run's ratio, in the order run (`ratio` is their median's run).
+    ratios: Vec<f64>,
     retakes: usize,
     overhead: demo::Overhead,
 }
@@ -619,26 +631,42 @@ fn codec() -> CodecRow {
 fn orchestration(a: &BenchArgs, n: usize) -> Result<OrchestrationRow> {
     let mut cfg = RigConfig::demo();
     cfg.scene.kind = SceneKind::Plane;
-    cfg.projector.width = 64;
-    cfg.projector.height = 48;
+    (cfg.projector.width, cfg.projector.height) = a.orchestration_projector;
     cfg.set_cameras(n, 16, 12);
     cfg.capture.bracket.exposures_us = vec![2500, 10000];
     cfg.timing.simulate_exposure_time = true;
     if let Some(d) = a.pipeline_depth {
         cfg.timing.pipeline_depth = d;
     }
-    let out = a.out.join(format!("orchestration-{n}"));
-    std::fs::create_dir_all(&out)?;
-    let net = demo::capture_networked_figures(&cfg, &out)?;
-    eprintln!(
-        "  orchestration, {n} agents: wall {:.2} s / camera-bound {:.2} s = {:.3}, {} retakes",
-        net.session_wall_s, net.camera_bound_s, net.wall_over_camera_bound, net.retakes
-    );
+    let mut runs = Vec::new();
+    for run in 0..a.orchestration_runs {
+        let out = a.out.join(format!("orchestration-{n}-{run}"));
+        std::fs::create_dir_all(&out)?;
+        let net = demo::capture_networked_figures(&cfg, &out)?;
+        let t = &net.overhead.trigger_late_us;
+        eprintln!(
+            "  orchestration, {n} agents, run {}: wall {:.2} s / camera-bound {:.2} s = {:.3}, {} retakes; triggers late by {:.0} us (median), {:.0} (p99), {:.0} (worst)",
+            run + 1,
+            net.session_wall_s,
+            net.camera_bound_s,
+            net.wall_over_camera_bound,
+            net.retakes,
+            t[0],
+            t[1],
+            t[2]
+        );
+        runs.push(net);
+    }
+    let ratios: Vec<f64> = runs.iter().map(|r| r.wall_over_camera_bound).collect();
+    let mut order: Vec<usize> = (0..runs.len()).collect();
+    order.sort_by(|&i, &j| ratios[i].total_cmp(&ratios[j]));
+    let net = runs.swap_remove(order[order.len() / 2]);
     Ok(OrchestrationRow {
         agents: n,
         wall_s: net.session_wall_s,
         camera_bound_s: net.camera_bound_s,
         ratio: net.wall_over_camera_bound,
+        ratios,
         retakes: net.retakes,
         overhead: net.overhead,
     })
@@ -782,14 +810,30 @@ fn print_table(b: &Bench) {
         );
     }
     for o in &b.orchestration {
+        let runs = o
+            .ratios
+            .iter()
+            .map(|r| format!("{r:.3}"))
+            .collect::<Vec<_>>()
+            .join(", ");
         println!(
-            "orchestration {} agents: wall {:.2} s / camera-bound {:.2} s = {:.3} ({} retakes; target <= 1.05 at 16)",
-            o.agents, o.wall_s, o.camera_bound_s, o.ratio, o.retakes
+            "orchestration {} agents: wall {:.2} s / camera-bound {:.2} s = {:.3}, the median of {} runs ({runs}) ({} retakes; target <= 1.05 at 16)",
+            o.agents,
+            o.wall_s,
+            o.camera_bound_s,
+            o.ratio,
+            o.ratios.len(),
+            o.retakes
         );
         let h = &o.overhead;
         println!(
             "  beyond camera-bound: slack {:.3} s, shown again {:.3} s, between windows {:.3} s (between levels {:.3} s), before the first and after the last {:.3} s",
             h.slack_s, h.shown_again_s, h.between_windows_s, h.between_levels_s, h.before_and_after_s
+        );
+        let t = &h.trigger_late_us;
+        println!(
+            "  triggers late by {:.0} us (median), {:.0} us (p99), {:.0} us (worst): this host's wake-up latency, which the slack and the windows shown again pay for",
+            t[0], t[1], t[2]
         );
     }
     if let Some(r) = &b.relight {

@@ -110,6 +110,12 @@ pub struct Overhead {
     pub between_levels_s: f64,
     /// Before the first window and after the last (the last level's store).
     pub before_and_after_s: f64,
+    /// How late the cameras' exposures started after their window's start
+    /// (and the pattern's settling), over every exposure of every showing,
+    /// microseconds: the median, the 99th percentile and the worst. This is
+    /// the host's wake-up latency for the simulated triggers, which is what the
+    /// slack and the windows shown again pay for.
+    pub trigger_late_us: [f64; 3],
 }
 
 impl Overhead {
@@ -118,9 +124,23 @@ impl Overhead {
     pub fn of(
         frames: &[crate::session::FrameTiming],
         busy_ns: impl Fn(&[u32]) -> u64,
+        settle_ns: u64,
         wall_s: f64,
     ) -> Overhead {
         let mut o = Overhead::default();
+        let mut late: Vec<u64> = frames
+            .iter()
+            .flat_map(|f| {
+                f.exposures
+                    .iter()
+                    .map(move |e| e.start_ns.saturating_sub(f.display_start_ns + settle_ns))
+            })
+            .collect();
+        late.sort_unstable();
+        if let Some(&worst) = late.last() {
+            let at = |q: f64| late[((late.len() - 1) as f64 * q).round() as usize] as f64 * 1e-3;
+            o.trigger_late_us = [at(0.5), at(0.99), worst as f64 * 1e-3];
+        }
         let mut shown: Vec<&crate::session::FrameTiming> = frames.iter().collect();
         shown.sort_by_key(|f| f.display_start_ns);
         let missed: std::collections::HashSet<u64> = frames
@@ -425,6 +445,7 @@ fn capture_networked(cfg: &RigConfig, out: &Path) -> Result<Captured> {
         overhead: Overhead::of(
             &outcome.frames,
             |e| cfg.timing.busy_ns(e, false),
+            cfg.timing.settle_us * 1000,
             outcome.stats.wall_s,
         ),
         frame_showings: outcome.frames.len(),

@@ -427,6 +427,7 @@ impl Processor {
                 results.push((c.rig_index, c.pipeline.end_level()?, None, None));
             }
         }
+        let decided = t.elapsed();
         let mut cameras = Vec::new();
         for (camera, output, calibration, flood) in results {
             let mut parts = 0;
@@ -505,7 +506,12 @@ impl Processor {
                 calibration,
             });
         }
-        tracing::debug!(level, s = t.elapsed().as_secs_f64(), "level ended");
+        tracing::debug!(
+            level,
+            s = t.elapsed().as_secs_f64(),
+            decide_s = decided.as_secs_f64(),
+            "level ended (decide_s: the trackers' decisions, the rest encoding and checkpoints)"
+        );
         let _ = out.send(Outgoing::Control(AgentMessage::LevelDone {
             level,
             cameras,
