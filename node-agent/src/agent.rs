@@ -332,12 +332,30 @@ async fn run_capture(
         .zip(&cfg.cameras)
         .map(|(&i, c)| (i, c.driver == "sim"))
         .collect();
-    let mut threads: Vec<CameraThread> = Vec::new();
-    for c in &cfg.cameras {
-        let driver = crate::camera::driver_for(c, rig.sensor.bits, timing.simulate_exposure_time)
-            .map_err(|e| SessionError::Lost(format!("camera '{}': {e}", c.name)))?;
-        threads.push(CameraThread::spawn(c.name.clone(), driver, clock.clone()));
-    }
+    // Opening a device blocks (GenICam discovery and register reads can take
+    // seconds): off the runtime's one thread, which keeps the connection alive.
+    let (cameras, bits, real_time) = (
+        cfg.cameras.clone(),
+        rig.sensor.bits,
+        timing.simulate_exposure_time,
+    );
+    let drivers = tokio::task::spawn_blocking(move || {
+        cameras
+            .iter()
+            .map(|c| {
+                crate::camera::driver_for(c, bits, real_time)
+                    .map(|d| (c.name.clone(), d))
+                    .map_err(|e| format!("camera '{}': {e}", c.name))
+            })
+            .collect::<Result<Vec<_>, String>>()
+    })
+    .await
+    .map_err(|e| SessionError::Lost(format!("opening the cameras: {e}")))?
+    .map_err(SessionError::Lost)?;
+    let threads: Vec<CameraThread> = drivers
+        .into_iter()
+        .map(|(name, driver)| CameraThread::spawn(name, driver, clock.clone()))
+        .collect();
 
     // Control messages out, in order, and column streams. One task writes
     // both, control first: a control message queued before a column stream

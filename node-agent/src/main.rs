@@ -74,7 +74,16 @@ fn main() {
     let result = match cli.command {
         Command::Run { config, once } => common::config::AgentConfig::load(&config)
             .map_err(anyhow::Error::from)
-            .and_then(|cfg| tokio::runtime::Runtime::new()?.block_on(agent::run(cfg, once))),
+            .and_then(|cfg| {
+                // One thread: an agent's network work is a few messages a
+                // frame, and a second worker only woke the first (2-3 runs
+                // at 16 agents on 2 cores: 13% less CPU, 0.5-2% less wall).
+                // Cameras and processing have threads of their own.
+                tokio::runtime::Builder::new_current_thread()
+                    .enable_all()
+                    .build()?
+                    .block_on(agent::run(cfg, once))
+            }),
         Command::ListCameras { address } => list_cameras(address),
         Command::TestCamera {
             config,
