@@ -641,3 +641,85 @@ pub fn run(args: DemoArgs) -> Result<()> {
     );
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::session::{ExposureTiming, FrameTiming};
+
+    fn showing(
+        frame_id: u64,
+        attempt: u32,
+        level: u32,
+        start_ms: u64,
+        late_us: &[u64],
+        missed_by: &[&str],
+    ) -> FrameTiming {
+        let display_start_ns = start_ms * 1_000_000;
+        FrameTiming {
+            frame_id,
+            attempt,
+            kind: "level".into(),
+            level: Some(level),
+            index: Some(0),
+            display_start_ns,
+            window_ns: 10_000_000,
+            exposures_us: vec![4000, 4000],
+            exposures: late_us
+                .iter()
+                .enumerate()
+                .map(|(i, &l)| ExposureTiming {
+                    agent: format!("agent-{i}"),
+                    camera: i as u32,
+                    start_ns: display_start_ns + l * 1000,
+                    end_ns: display_start_ns + l * 1000 + 8_000_000,
+                    device_timestamps_ns: Vec::new(),
+                })
+                .collect(),
+            missed_by: missed_by.iter().map(|a| a.to_string()).collect(),
+            presented_ns: None,
+        }
+    }
+
+    /// Three showings by hand: frame 1 (missed by one agent), its retake 2 ms
+    /// after it, frame 2 of the next level 8 ms after that; windows of 10 ms
+    /// for brackets of 8 ms; 45 ms of wall time.
+    #[test]
+    fn overhead_splits_the_wall_time_beyond_the_cameras_by_cause() {
+        let frames = vec![
+            showing(1, 0, 0, 0, &[100, 300], &["agent-1"]),
+            showing(2, 0, 1, 30, &[50], &[]),
+            showing(1, 1, 0, 12, &[200], &[]),
+        ];
+        let busy = |e: &[u32]| e.iter().map(|&x| x as u64 * 1000).sum();
+        let o = Overhead::of(&frames, busy, 0, 0.045);
+        let close = |a: f64, b: f64| (a - b).abs() < 1e-9;
+        assert!(close(o.slack_s, 0.006), "slack {}", o.slack_s);
+        assert!(
+            close(o.shown_again_s, 0.008),
+            "shown again {}",
+            o.shown_again_s
+        );
+        assert!(
+            close(o.between_windows_s, 0.010),
+            "between {}",
+            o.between_windows_s
+        );
+        assert!(
+            close(o.between_levels_s, 0.008),
+            "levels {}",
+            o.between_levels_s
+        );
+        assert!(
+            close(o.before_and_after_s, 0.005),
+            "{}",
+            o.before_and_after_s
+        );
+        // Lateness 50, 100, 200, 300 us: the median is the sample at rank
+        // round(3 / 2) = 2, the 99th percentile at round(2.97) = 3.
+        assert_eq!(o.trigger_late_us, [200.0, 300.0, 300.0]);
+        // Measured from the pattern's settling: 100 us of it leaves 0, 0, 100, 200.
+        let o = Overhead::of(&frames, busy, 100_000, 0.045);
+        assert_eq!(o.trigger_late_us, [100.0, 200.0, 200.0]);
+    }
+}

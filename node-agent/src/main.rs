@@ -76,9 +76,10 @@ fn main() {
             .map_err(anyhow::Error::from)
             .and_then(|cfg| {
                 // One thread: an agent's network work is a few messages a
-                // frame, and a second worker only woke the first (2-3 runs
-                // at 16 agents on 2 cores: 13% less CPU, 0.5-2% less wall).
-                // Cameras and processing have threads of their own.
+                // frame, and a second worker mostly woke the first (16 agents
+                // on 2 cores: 13% less CPU in three pairs, the wall time lower
+                // in 8 of 11, by less than the VM's spread). Cameras and
+                // processing have threads of their own.
                 tokio::runtime::Builder::new_current_thread()
                     .enable_all()
                     .build()?
