@@ -308,8 +308,6 @@ impl ConflictGraph {
                     s * (s - 1)
                 })
                 .sum();
-        }
-        if *count > lower && n * (*count as usize) <= MAX_TABLE && table_work < budget {
             // The listed cliques' union can hold a larger clique (a level whose
             // blocks all conflict, each pair through some camera, is complete):
             // one found here ends searches that cannot succeed. (An eighth of
@@ -317,9 +315,11 @@ impl ConflictGraph {
             // Not grown where no move could follow (it took 5.7 ms of the
             // orchestration bench's level of 3066 blocks, whose table alone
             // is past the budget).
-            let (grown, used) = self.grown_clique(colour, budget / 8);
-            lower = lower.max(grown.len() as u32);
-            clique_work = used;
+            if table_work < budget {
+                let (grown, used) = self.grown_clique(colour, budget / 8);
+                lower = lower.max(grown.len() as u32);
+                clique_work = used;
+            }
         }
         let mut rng = crate::sim::rng::Rng::new(0x07ab_0c01);
         let from = *count;

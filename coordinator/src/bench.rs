@@ -658,9 +658,12 @@ fn orchestration(a: &BenchArgs, n: usize) -> Result<OrchestrationRow> {
         runs.push(net);
     }
     let ratios: Vec<f64> = runs.iter().map(|r| r.wall_over_camera_bound).collect();
-    let mut order: Vec<usize> = (0..runs.len()).collect();
-    order.sort_by(|&i, &j| ratios[i].total_cmp(&ratios[j]));
-    let net = runs.swap_remove(order[order.len() / 2]);
+    // The median run, as `median` takes it.
+    runs.sort_by(|a, b| {
+        a.wall_over_camera_bound
+            .total_cmp(&b.wall_over_camera_bound)
+    });
+    let net = runs.swap_remove(runs.len() / 2);
     Ok(OrchestrationRow {
         agents: n,
         wall_s: net.session_wall_s,

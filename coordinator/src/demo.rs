@@ -693,28 +693,18 @@ mod tests {
         ];
         let busy = |e: &[u32]| e.iter().map(|&x| x as u64 * 1000).sum();
         let o = Overhead::of(&frames, busy, 0, 0.045);
-        let close = |a: f64, b: f64| (a - b).abs() < 1e-9;
-        assert!(close(o.slack_s, 0.006), "slack {}", o.slack_s);
-        assert!(
-            close(o.shown_again_s, 0.008),
-            "shown again {}",
-            o.shown_again_s
-        );
-        assert!(
-            close(o.between_windows_s, 0.010),
-            "between {}",
-            o.between_windows_s
-        );
-        assert!(
-            close(o.between_levels_s, 0.008),
-            "levels {}",
-            o.between_levels_s
-        );
-        assert!(
-            close(o.before_and_after_s, 0.005),
-            "{}",
-            o.before_and_after_s
-        );
+        for (what, got, want) in [
+            ("slack", o.slack_s, 0.006),
+            ("shown again", o.shown_again_s, 0.008),
+            ("between windows", o.between_windows_s, 0.010),
+            ("between levels", o.between_levels_s, 0.008),
+            ("before and after", o.before_and_after_s, 0.005),
+        ] {
+            assert!(
+                (got - want).abs() < 1e-9,
+                "{what}: {got} s, {want} s by hand"
+            );
+        }
         // Lateness 50, 100, 200, 300 us: the median is the sample at rank
         // round(3 / 2) = 2, the 99th percentile at round(2.97) = 3.
         assert_eq!(o.trigger_late_us, [200.0, 300.0, 300.0]);
