@@ -205,9 +205,39 @@ pub struct TimingConfig {
     /// tests and benchmarks); otherwise they expose instantly.
     #[serde(default)]
     pub simulate_exposure_time: bool,
+    /// How simulated cameras are triggered (devices are always triggered in
+    /// software): `software` or `scheduled`. See [`SimTrigger`]. Left out of
+    /// the welcome's config when `software`, which agents that predate it
+    /// take as theirs.
+    #[serde(default, skip_serializing_if = "SimTrigger::is_software")]
+    pub simulated_trigger: SimTrigger,
     /// Retakes of a frame missed by an agent before the capture stops.
     #[serde(default = "default_retakes")]
     pub max_retakes: u32,
+}
+
+/// How a simulated camera's exposure is started.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SimTrigger {
+    /// The camera's thread sleeps until the display window and starts the
+    /// bracket when it wakes, as a software trigger does: late by this host's
+    /// wake-up latency, which the coordinator's slack and retakes pay for.
+    #[default]
+    Software,
+    /// The camera is armed ahead and the sensor starts at the window's start
+    /// on its own clock, as with a hardware trigger from the projector's sync
+    /// or a GigE Vision scheduled action command on PTP time: late only when
+    /// the command reached the camera after that time, or the bracket before
+    /// it had not ended. The host's wake-up latency then delays only the
+    /// frame's readout to the agent.
+    Scheduled,
+}
+
+impl SimTrigger {
+    fn is_software(&self) -> bool {
+        *self == SimTrigger::Software
+    }
 }
 
 fn default_lead() -> u64 {
@@ -236,6 +266,7 @@ impl Default for TimingConfig {
             min_slack_us: default_min_slack(),
             pipeline_depth: default_depth(),
             simulate_exposure_time: false,
+            simulated_trigger: SimTrigger::Software,
             max_retakes: default_retakes(),
         }
     }
@@ -1012,6 +1043,23 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("r.toml: network.listen"), "{e}");
+    }
+
+    #[test]
+    fn the_simulated_trigger_round_trips_and_is_left_out_when_software() {
+        let mut c = RigConfig::demo();
+        assert_eq!(c.timing.simulated_trigger, SimTrigger::Software);
+        // Agents that predate the key (deny_unknown_fields) still read the default.
+        assert!(!c.to_toml().contains("simulated_trigger"));
+        c.timing.simulated_trigger = SimTrigger::Scheduled;
+        let text = c.to_toml();
+        assert!(text.contains("simulated_trigger = \"scheduled\""), "{text}");
+        assert_eq!(RigConfig::parse(&text, Path::new("x")).unwrap(), c);
+        let bad = DEMO_CONFIG.to_string() + "\n[timing]\nsimulated_trigger = \"hardware\"\n";
+        let e = RigConfig::parse(&bad, Path::new("r.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("r.toml") && e.contains("hardware"), "{e}");
     }
 
     #[test]

@@ -10,7 +10,7 @@ use common::benchdata;
 use common::capture::{capture_in_process, evaluate, CaptureEvent, CaptureSettings};
 use common::colouring::Colouring;
 use common::column::{self, DecodeLimits, EncodeOptions};
-use common::config::RigConfig;
+use common::config::{RigConfig, SimTrigger};
 use common::relight::{self, Reconstruction};
 use common::sim::{SceneKind, SimCamera, SimScene};
 use rayon::prelude::*;
@@ -67,6 +67,13 @@ pub struct BenchArgs {
     /// consecutive runs of one build differ by up to 20%).
     #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u32).range(1..))]
     pub orchestration_runs: u32,
+    /// Agent counts of the orchestration figure taken again with scheduled
+    /// triggers (`timing.simulated_trigger = "scheduled"`: each camera starts
+    /// at its window's start on its own clock, as with a hardware trigger),
+    /// which parts this host's wake-up latency from the orchestration's own
+    /// overhead. 0: none.
+    #[arg(long, value_delimiter = ',', default_value = "16")]
+    pub scheduled_agents: Vec<usize>,
     /// The best frame-count row's store rule: a measurement below this many
     /// times its noise floor does not subdivide its block (12: the paper's
     /// threshold; with the levels combined it is the closest to the paper's
@@ -171,6 +178,8 @@ struct CodecRow {
 #[derive(Serialize)]
 struct OrchestrationRow {
     agents: usize,
+    /// The simulated cameras' trigger: `software` or `scheduled`.
+    trigger: SimTrigger,
     wall_s: f64,
     camera_bound_s: f64,
     ratio: f64,
@@ -266,7 +275,12 @@ pub fn run(a: BenchArgs) -> Result<()> {
     }
     if wanted(&a, "orchestration") {
         for &n in &a.agents {
-            b.orchestration.push(orchestration(&a, n)?);
+            b.orchestration
+                .push(orchestration(&a, n, SimTrigger::Software)?);
+        }
+        for &n in a.scheduled_agents.iter().filter(|&&n| n > 0) {
+            b.orchestration
+                .push(orchestration(&a, n, SimTrigger::Scheduled)?);
         }
     }
     print_table(&b);
@@ -627,25 +641,30 @@ fn codec() -> CodecRow {
 
 /// Wall time over camera-bound time for `n` agents whose simulated cameras
 /// take real exposure time (tiny sensors, so that the camera, not the CPU of
-/// this shared machine, is what the agents wait for).
-fn orchestration(a: &BenchArgs, n: usize) -> Result<OrchestrationRow> {
+/// this shared machine, is what the agents wait for), triggered as `trigger`.
+fn orchestration(a: &BenchArgs, n: usize, trigger: SimTrigger) -> Result<OrchestrationRow> {
     let mut cfg = RigConfig::demo();
     cfg.scene.kind = SceneKind::Plane;
     (cfg.projector.width, cfg.projector.height) = a.orchestration_projector;
     cfg.set_cameras(n, 16, 12);
     cfg.capture.bracket.exposures_us = vec![2500, 10000];
     cfg.timing.simulate_exposure_time = true;
+    cfg.timing.simulated_trigger = trigger;
     if let Some(d) = a.pipeline_depth {
         cfg.timing.pipeline_depth = d;
     }
     let mut runs = Vec::new();
     for run in 0..a.orchestration_runs {
-        let out = a.out.join(format!("orchestration-{n}-{run}"));
+        let out = a.out.join(match trigger {
+            SimTrigger::Software => format!("orchestration-{n}-{run}"),
+            SimTrigger::Scheduled => format!("orchestration-{n}-scheduled-{run}"),
+        });
         std::fs::create_dir_all(&out)?;
         let net = demo::capture_networked_figures(&cfg, &out)?;
         let t = &net.overhead.trigger_late_us;
         eprintln!(
-            "  orchestration, {n} agents, run {}: wall {:.2} s / camera-bound {:.2} s = {:.3}, {} retakes; triggers late by {:.0} us (median), {:.0} (p99), {:.0} (worst)",
+            "  orchestration, {n} agents{}, run {}: wall {:.2} s / camera-bound {:.2} s = {:.3}, {} retakes; triggers late by {:.0} us (median), {:.0} (p99), {:.0} (worst)",
+            trigger_label(trigger),
             run + 1,
             net.session_wall_s,
             net.camera_bound_s,
@@ -666,6 +685,7 @@ fn orchestration(a: &BenchArgs, n: usize) -> Result<OrchestrationRow> {
     let net = runs.swap_remove(runs.len() / 2);
     Ok(OrchestrationRow {
         agents: n,
+        trigger,
         wall_s: net.session_wall_s,
         camera_bound_s: net.camera_bound_s,
         ratio: net.wall_over_camera_bound,
@@ -673,6 +693,14 @@ fn orchestration(a: &BenchArgs, n: usize) -> Result<OrchestrationRow> {
         retakes: net.retakes,
         overhead: net.overhead,
     })
+}
+
+/// How a row's triggers are named after its agent count.
+fn trigger_label(trigger: SimTrigger) -> &'static str {
+    match trigger {
+        SimTrigger::Software => "",
+        SimTrigger::Scheduled => " (scheduled triggers)",
+    }
 }
 
 /// A dual image from a 16-camera T (a 4x4 mirror array), against a read of
@@ -820,8 +848,9 @@ fn print_table(b: &Bench) {
             .collect::<Vec<_>>()
             .join(", ");
         println!(
-            "orchestration {} agents: wall {:.2} s / camera-bound {:.2} s = {:.3}, the median of {} runs ({runs}) ({} retakes; target <= 1.05 at 16)",
+            "orchestration {} agents{}: wall {:.2} s / camera-bound {:.2} s = {:.3}, the median of {} runs ({runs}) ({} retakes; target <= 1.05 at 16)",
             o.agents,
+            trigger_label(o.trigger),
             o.wall_s,
             o.camera_bound_s,
             o.ratio,
@@ -834,8 +863,16 @@ fn print_table(b: &Bench) {
             h.slack_s, h.shown_again_s, h.between_windows_s, h.between_levels_s, h.before_and_after_s
         );
         let t = &h.trigger_late_us;
+        let why = match o.trigger {
+            SimTrigger::Software => {
+                "this host's wake-up latency, which the slack and the windows shown again pay for"
+            }
+            SimTrigger::Scheduled => {
+                "late only where a command reached its camera after its window's start"
+            }
+        };
         println!(
-            "  triggers late by {:.0} us (median), {:.0} us (p99), {:.0} us (worst): this host's wake-up latency, which the slack and the windows shown again pay for",
+            "  triggers late by {:.0} us (median), {:.0} us (p99), {:.0} us (worst): {why}",
             t[0], t[1], t[2]
         );
     }

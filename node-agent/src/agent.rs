@@ -334,16 +334,26 @@ async fn run_capture(
         .collect();
     // Opening a device blocks (GenICam discovery and register reads can take
     // seconds): off the runtime's one thread, which keeps the connection alive.
-    let (cameras, bits, real_time) = (
+    let (cameras, bits, real_time, trigger) = (
         cfg.cameras.clone(),
         rig.sensor.bits,
         timing.simulate_exposure_time,
+        timing.simulated_trigger,
     );
+    if trigger == common::config::SimTrigger::Scheduled {
+        for c in cfg.cameras.iter().filter(|c| c.driver != "sim") {
+            warn!(
+                camera = %c.name,
+                driver = %c.driver,
+                "timing.simulated_trigger = \"scheduled\" is for simulated cameras: this one is triggered in software"
+            );
+        }
+    }
     let drivers = tokio::task::spawn_blocking(move || {
         cameras
             .iter()
             .map(|c| {
-                crate::camera::driver_for(c, bits, real_time)
+                crate::camera::driver_for(c, bits, real_time, trigger)
                     .map(|d| (c.name.clone(), d))
                     .map_err(|e| format!("camera '{}': {e}", c.name))
             })
@@ -575,6 +585,7 @@ async fn run_capture(
                     settle_us: timing.settle_us,
                     readout_us: timing.readout_us,
                     gain: f.gain,
+                    armed_ns: clock.now(),
                 };
                 let pending = threads.iter().map(|t| t.submit(cmd.clone())).collect();
                 let _ = stage_tx.send(Stage::Frame(f, pending));

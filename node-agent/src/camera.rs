@@ -3,6 +3,7 @@
 //! bracket inside the frame's display window and reports when, on the
 //! coordinator's clock. Drivers never process pixels beyond reading them out.
 
+use common::config::SimTrigger;
 use common::net::now_ns;
 use std::sync::atomic::{AtomicI64, AtomicU64, Ordering};
 use std::sync::Arc;
@@ -18,6 +19,9 @@ pub struct ExposeCommand {
     pub settle_us: u64,
     pub readout_us: u64,
     pub gain: f32,
+    /// When the command reached the camera (coordinator clock): a camera
+    /// armed ahead ([`SimTrigger::Scheduled`]) cannot start before it.
+    pub armed_ns: u64,
 }
 
 /// What a camera captured.
@@ -124,11 +128,10 @@ pub fn driver_for(
     c: &common::config::AgentCamera,
     sensor_bits: u8,
     simulate_exposure_time: bool,
+    trigger: SimTrigger,
 ) -> Result<Box<dyn CameraDriver>, String> {
     match c.driver.as_str() {
-        "sim" => Ok(Box::new(SimShutter {
-            real_time: simulate_exposure_time,
-        })),
+        "sim" => Ok(Box::new(SimShutter::new(simulate_exposure_time, trigger))),
         #[cfg(feature = "aravis")]
         "aravis" => Ok(Box::new(crate::gige::AravisCamera::new(c, sensor_bits)?)),
         other => Err(format!(
@@ -140,15 +143,36 @@ pub fn driver_for(
 /// The simulated camera's shutter: waits for the display window and, when the
 /// rig says so, takes the exposure and readout time for real.
 pub struct SimShutter {
-    pub real_time: bool,
+    real_time: bool,
+    trigger: SimTrigger,
+    /// Scheduled triggers: when the sensor's last bracket ends.
+    free_ns: u64,
+}
+
+impl SimShutter {
+    pub fn new(real_time: bool, trigger: SimTrigger) -> SimShutter {
+        SimShutter {
+            real_time,
+            trigger,
+            free_ns: 0,
+        }
+    }
 }
 
 impl CameraDriver for SimShutter {
     fn expose(&mut self, cmd: &ExposeCommand, clock: &Clock) -> Result<Exposed, String> {
-        // The trigger: this thread wakes for the display window (late if the OS
-        // is slow to schedule it, as with a software trigger).
-        clock.sleep_until(cmd.display_start_ns + cmd.settle_us * 1000);
-        let start_ns = clock.now();
+        let trigger_ns = cmd.display_start_ns + cmd.settle_us * 1000;
+        let start_ns = match self.trigger {
+            // This thread wakes for the display window (late if the OS is
+            // slow to schedule it) and starts the bracket.
+            SimTrigger::Software => {
+                clock.sleep_until(trigger_ns);
+                clock.now()
+            }
+            // The sensor was armed when the command came and starts on its
+            // own clock, once its previous bracket is over.
+            SimTrigger::Scheduled => trigger_ns.max(cmd.armed_ns).max(self.free_ns),
+        };
         // The sensor times the bracket itself (a hardware-timed sequence), so
         // the exposures end when the bracket's time has passed since the
         // trigger, however late this thread comes back for the frames.
@@ -162,6 +186,7 @@ impl CameraDriver for SimShutter {
         } else {
             start_ns
         };
+        self.free_ns = end_ns;
         clock.sleep_until(end_ns);
         Ok(Exposed::new(start_ns, end_ns, Pixels::Simulated))
     }
@@ -222,3 +247,79 @@ fn trigger_priority(camera: &str) {
 
 #[cfg(not(target_os = "linux"))]
 fn trigger_priority(_camera: &str) {}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A bracket for the window starting at `display_start_ns`, which reached
+    /// the camera at `armed_ns`: 100 us of settling, 50 us of readout.
+    fn command(display_start_ns: u64, armed_ns: u64, exposures_us: Vec<u32>) -> ExposeCommand {
+        ExposeCommand {
+            exposures_us,
+            display_start_ns,
+            settle_us: 100,
+            readout_us: 50,
+            gain: 1.0,
+            armed_ns,
+        }
+    }
+
+    #[test]
+    fn a_scheduled_trigger_starts_at_the_window_however_late_the_thread_comes() {
+        let clock = Clock::default();
+        let mut shutter = SimShutter::new(true, SimTrigger::Scheduled);
+        // Armed ahead: the bracket starts at the window's start and its
+        // settling, to the nanosecond, and takes its time for real.
+        let t0 = clock.now() + 2_000_000;
+        // The next window, armed too, starts before this bracket is over.
+        let next = command(t0 + 1_000_000, clock.now(), vec![500]);
+        let e = shutter
+            .expose(&command(t0, clock.now(), vec![1000, 2000]), &clock)
+            .unwrap();
+        assert_eq!(e.start_ns, t0 + 100_000);
+        assert_eq!(e.end_ns, e.start_ns + (1000 + 50 + 2000 + 50) * 1000);
+        assert!(clock.now() >= e.end_ns);
+        // It starts when the sensor is done.
+        let e2 = shutter.expose(&next, &clock).unwrap();
+        assert_eq!(e2.start_ns, e.end_ns);
+        assert_eq!(e2.end_ns, e2.start_ns + 550_000);
+        // Armed 2 ms ago for a window that started 0.9 ms ago (the sensor idle
+        // since 2 ms before), and this thread only gets to it now: the
+        // sensor started on time all the same.
+        std::thread::sleep(Duration::from_millis(3));
+        let now = clock.now();
+        let late_thread = command(now - 1_000_000, now - 2_000_000, vec![500]);
+        let e3 = shutter.expose(&late_thread, &clock).unwrap();
+        assert_eq!(e3.start_ns, now - 900_000);
+        // A command that reached the camera after its window's start can only
+        // start when it came.
+        let now = clock.now();
+        let e4 = shutter
+            .expose(&command(now - 1_000_000, now, vec![500]), &clock)
+            .unwrap();
+        assert_eq!(e4.start_ns, now);
+    }
+
+    #[test]
+    fn a_software_trigger_starts_when_the_thread_wakes() {
+        let clock = Clock::default();
+        let mut shutter = SimShutter::new(true, SimTrigger::Software);
+        // The same late thread as above: this trigger fires only now.
+        let now = clock.now();
+        let e = shutter
+            .expose(
+                &command(now - 1_000_000, now - 2_000_000, vec![500]),
+                &clock,
+            )
+            .unwrap();
+        assert!(e.start_ns >= now, "{} < {now}", e.start_ns);
+        assert_eq!(e.end_ns - e.start_ns, 550_000);
+        // One ahead starts at its window, late by this host's wake-up only.
+        let t0 = clock.now() + 1_000_000;
+        let e = shutter
+            .expose(&command(t0, clock.now(), vec![500]), &clock)
+            .unwrap();
+        assert!(e.start_ns >= t0 + 100_000);
+    }
+}

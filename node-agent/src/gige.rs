@@ -438,6 +438,7 @@ pub fn test_camera(spec: &AgentCamera, exposures: &[u32], sensor_bits: u8) -> an
         settle_us: 0,
         readout_us: 0,
         gain: 1.0,
+        armed_ns: clock.now(),
     };
     let e = cam.expose(&cmd, &clock).map_err(anyhow::Error::msg)?;
     for (ok, s) in &e.status {
@@ -535,6 +536,7 @@ mod tests {
             settle_us: 0,
             readout_us: 0,
             gain: 1.0,
+            armed_ns: clock.now(),
         };
         let whole = |e: &Exposed| match &e.pixels {
             Pixels::Raw(f) => {
