@@ -3,6 +3,7 @@
 //! the store and held against the simulated scene's ground truth.
 
 use common::capture::evaluate;
+use common::config::SimTrigger;
 use common::geometry::BlockGrid;
 use common::net::{self, Liveness, RigPki};
 use common::relight::Reconstruction;
@@ -68,6 +69,44 @@ fn four_agents_capture_the_truth_and_match_the_in_process_capture() {
     assert!(
         exposures >= 4 * showings,
         "{exposures} exposures for {showings} frames"
+    );
+}
+
+#[test]
+fn scheduled_triggers_start_every_bracket_at_its_window_and_measure_the_same_t() {
+    let mut cfg = real_time_rig(2);
+    cfg.timing.simulated_trigger = SimTrigger::Scheduled;
+    cfg.timing.settle_us = 300;
+    let rig = Rig::new("scheduled", cfg);
+    e2e::run_capture(&rig, 2);
+    let scene = Arc::new(SimScene::build(rig.cfg.scene_params()).unwrap());
+    let t = Store::open(&rig.store()).unwrap().read_transport().unwrap();
+    assert_same_transport(&t, &in_process(&rig.cfg, &scene));
+    // A camera armed ahead starts at its window's start and the pattern's
+    // settling, to the nanosecond, whenever its thread wakes; only a command
+    // that reached it after that time starts later (a software trigger
+    // starts on time only by chance: the thread wakes microseconds late).
+    let (mut on_time, mut used) = (0, 0);
+    for f in e2e::read_timing(&rig.timing()) {
+        let bracket_ns: u64 = f.exposures_us.iter().map(|e| (e + 100) * 1000).sum();
+        for x in &f.used {
+            let trigger = f.start_ns + 300_000;
+            assert!(
+                x.start_ns >= trigger && x.end_ns <= f.end_ns,
+                "exposure {}..{} of trigger {trigger} in {}..{}",
+                x.start_ns,
+                x.end_ns,
+                f.start_ns,
+                f.end_ns
+            );
+            assert_eq!(x.end_ns - x.start_ns, bracket_ns);
+            on_time += (x.start_ns == trigger) as usize;
+            used += 1;
+        }
+    }
+    assert!(
+        on_time * 10 >= used * 9,
+        "{on_time} of {used} exposures started at their trigger"
     );
 }
 
