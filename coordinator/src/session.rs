@@ -973,6 +973,11 @@ struct Session {
     plan_ready: HashSet<String>,
     /// When the current level's plan was sent.
     plan_sent: Instant,
+    /// Agents that get the current level's plan right behind its first
+    /// frame's schedule (no projector host needs the plan before the first
+    /// window): the first frame is not held back for the plan's bytes or its
+    /// `LevelReady`. Empty once sent.
+    plan_owed: HashSet<String>,
     /// Showings of each frame so far (retakes and replays count up).
     attempts: HashMap<u64, u32>,
     progress: crate::progress::Progress,
@@ -1021,6 +1026,7 @@ impl Session {
             end_sent: HashSet::new(),
             plan_ready: HashSet::new(),
             plan_sent: Instant::now(),
+            plan_owed: HashSet::new(),
             attempts: HashMap::new(),
             progress: Default::default(),
             entries_stored: 0,
@@ -1221,6 +1227,7 @@ impl Session {
             self.restore_agent(&a)?;
             if let Some(plan) = &self.plan {
                 let _ = a.tx.send(CoordinatorMessage::Level(plan.clone()));
+                self.plan_owed.remove(&a.name);
             }
             let away_s = away.since.elapsed().as_secs_f64();
             info!(
@@ -1405,6 +1412,18 @@ impl Session {
         }
     }
 
+    /// Sends the current level's plan to the agents still owed it.
+    fn send_owed_plan(&mut self) {
+        if let Some(plan) = &self.plan {
+            for name in self.plan_owed.drain() {
+                if let Some(a) = self.agents.get(&name) {
+                    let _ = a.tx.send(CoordinatorMessage::Level(plan.clone()));
+                }
+            }
+        }
+        self.plan_owed.clear();
+    }
+
     /// Whether every agent and projector host has the current level's plan:
     /// a level's first frame waits for it (a schedule that arrives behind a
     /// big plan misses its window: at 16 agents on 2 cores the plan of 121
@@ -1548,7 +1567,10 @@ impl Session {
                 } else if next < frames.len()
                     && self.away.is_empty()
                     && self.rejoined.is_empty()
-                    && (next > 0 || !level_frames || self.plan_everywhere())
+                    && (next > 0
+                        || !level_frames
+                        || !self.plan_owed.is_empty()
+                        || self.plan_everywhere())
                 {
                     let (kind, pattern, exposures) = frames[next].clone();
                     let everyone: Vec<String> = self.agents.keys().cloned().collect();
@@ -1564,6 +1586,9 @@ impl Session {
                     self.stats.patterns += (next < new_patterns) as u64;
                     flight.push_back(f);
                     next += 1;
+                    // The plan right behind the first frame's schedule: the
+                    // agents need it only to process that frame.
+                    self.send_owed_plan();
                 } else {
                     break;
                 }
@@ -1586,7 +1611,11 @@ impl Session {
                     }
                 }
                 _ => {
-                    let what = if next == 0 && level_frames && !self.plan_everywhere() {
+                    let what = if next == 0
+                        && level_frames
+                        && self.plan_owed.is_empty()
+                        && !self.plan_everywhere()
+                    {
                         "the level's plan to reach every agent"
                     } else {
                         "frame reports"
@@ -1985,7 +2014,15 @@ impl Session {
                 .sum();
             self.progress
                 .begin(format!("level {}", plan.index), plan.frames.len(), lit);
-            self.broadcast(CoordinatorMessage::Level(plan.clone()));
+            if self.watchers.is_empty() {
+                // The agents' copies go behind the level's first frame.
+                self.to_projectors(CoordinatorMessage::Level(plan.clone()));
+                self.plan_owed = self.agents.keys().cloned().collect();
+            } else {
+                // A projector host shows the first frame from the plan: it
+                // must have it before that window.
+                self.broadcast(CoordinatorMessage::Level(plan.clone()));
+            }
             self.plan_sent = Instant::now();
             // Planned per frame, or the whole calibrated bracket for every frame.
             let exposures = match &brackets {
@@ -2059,6 +2096,8 @@ impl Session {
     /// Ends a level on every agent, collects summaries and columns, stores
     /// them durably and acknowledges. Returns the cameras' reports by rig index.
     async fn end_level(&mut self, level: u32, grid: BlockGrid) -> Result<Vec<CameraLevel>> {
+        // (A level whose first frame was never scheduled still owes its plan.)
+        self.send_owed_plan();
         self.to_projectors(CoordinatorMessage::EndLevel { level });
         let started = Instant::now();
         let timeout = Duration::from_secs_f64(self.cfg().network.level_timeout_s);

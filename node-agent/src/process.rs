@@ -75,7 +75,15 @@ pub struct Processor {
     /// The level whose results were sent as soon as every camera had used
     /// every frame of it (the coordinator's end of it then asks for nothing).
     ended: Option<u32>,
+    /// Frames of a level whose plan has not come yet: the coordinator sends
+    /// a level's first frame ahead of its plan (protocol 7), so that the
+    /// camera is armed without waiting for the plan's bytes.
+    early: Vec<Work>,
 }
+
+/// Frames of a level kept until its plan comes, at most (a coordinator sends
+/// one).
+const MAX_EARLY_FRAMES: usize = 8;
 
 /// A camera this agent drives: one sensor, one or more views (sub-views of a
 /// mirror array) that the store keeps as cameras of their own.
@@ -157,6 +165,7 @@ impl Processor {
             plan: None,
             used: HashSet::new(),
             ended: None,
+            early: Vec::new(),
             raster: vec![0; projector.pixels()],
         })
     }
@@ -165,7 +174,22 @@ impl Processor {
     pub fn run(mut self, work: mpsc::Receiver<Work>, out: UnboundedSender<Outgoing>) {
         for w in work {
             let r = match w {
-                Work::Level(plan) => self.begin_level(plan),
+                Work::Level(plan) => self.begin_level(plan).and_then(|()| {
+                    std::mem::take(&mut self.early)
+                        .into_iter()
+                        .try_for_each(|w| self.early_frame(w, &out))
+                }),
+                Work::Frame { ref schedule, .. } if self.before_its_plan(schedule) => {
+                    if self.early.len() == MAX_EARLY_FRAMES {
+                        Err(format!(
+                            "frame {}: more than {MAX_EARLY_FRAMES} frames of a level before its plan ({:?})",
+                            schedule.frame_id, schedule.kind
+                        ))
+                    } else {
+                        self.early.push(w);
+                        Ok(())
+                    }
+                }
                 Work::Frame {
                     schedule,
                     exposures,
@@ -184,6 +208,26 @@ impl Processor {
                 let _ = out.send(Outgoing::Failed(e));
                 return;
             }
+        }
+    }
+
+    /// A frame of a level whose plan is not here yet.
+    fn before_its_plan(&self, schedule: &FrameSchedule) -> bool {
+        match schedule.kind {
+            FrameKind::Level { level, .. } => self.plan.as_ref().is_none_or(|p| p.index < level),
+            _ => false,
+        }
+    }
+
+    /// A frame kept until its level's plan came.
+    fn early_frame(&mut self, w: Work, out: &UnboundedSender<Outgoing>) -> Result<(), String> {
+        match w {
+            Work::Frame {
+                schedule,
+                exposures,
+                pixels,
+            } => self.frame(schedule, exposures, pixels, out),
+            _ => unreachable!("only frames are kept"),
         }
     }
 
@@ -601,4 +645,61 @@ fn check_plan(plan: &LevelPlan, p: ProjectorSize) -> Result<(), String> {
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use common::wire::FrameKind;
+
+    fn level_frame(level: u32, index: u32) -> Work {
+        Work::Frame {
+            schedule: FrameSchedule {
+                frame_id: 100 + index as u64,
+                attempt: 0,
+                kind: FrameKind::Level { level, index },
+                pattern: None,
+                exposures_us: vec![1000],
+                gain: 1.0,
+                display_start_ns: 0,
+                window_ns: 2_000_000,
+            },
+            exposures: Vec::new(),
+            pixels: vec![Pixels::Simulated],
+        }
+    }
+
+    /// What the processing stage sends for `work`, in order.
+    fn run(work: Vec<Work>) -> Vec<Outgoing> {
+        let rig = RigConfig::demo();
+        let p = Processor::new(1, &rig, &[(0, true)], ValueFormat::F16).unwrap();
+        let (tx, rx) = mpsc::channel();
+        for w in work {
+            tx.send(w).unwrap();
+        }
+        drop(tx);
+        let (out, mut got) = tokio::sync::mpsc::unbounded_channel();
+        p.run(rx, out);
+        std::iter::from_fn(|| got.try_recv().ok()).collect()
+    }
+
+    #[test]
+    fn frames_ahead_of_their_plan_wait_for_it_up_to_a_bound() {
+        // A level's first frames before its plan: kept, nothing sent.
+        let early: Vec<Work> = (0..MAX_EARLY_FRAMES as u32)
+            .map(|i| level_frame(0, i))
+            .collect();
+        assert!(run(early).is_empty());
+        // One more and the stage stops, naming why.
+        let early: Vec<Work> = (0..=MAX_EARLY_FRAMES as u32)
+            .map(|i| level_frame(0, i))
+            .collect();
+        match run(early).as_slice() {
+            [Outgoing::Failed(e)] => assert!(
+                e.contains("frame 108: more than 8 frames of a level before its plan"),
+                "{e}"
+            ),
+            other => panic!("{} messages", other.len()),
+        }
+    }
 }
