@@ -1424,11 +1424,14 @@ impl Session {
         self.plan_owed.clear();
     }
 
-    /// Whether every agent and projector host has the current level's plan:
-    /// a level's first frame waits for it (a schedule that arrives behind a
-    /// big plan misses its window: at 16 agents on 2 cores the plan of 121
-    /// frames reached the last agent 15 ms after it was sent, after the first
-    /// display start, and most agents missed the level's first two frames).
+    /// Whether every agent and projector host has the current level's plan.
+    /// With projector hosts connected, a level's first frame waits for it (a
+    /// schedule that arrives behind a big plan misses its window: at 16
+    /// agents on 2 cores the plan of 121 frames reached the last agent 15 ms
+    /// after it was sent, after the first display start, and most agents
+    /// missed the level's first two frames). Without, the agents get the plan
+    /// behind the first frame (`plan_owed`), and only a plan sent otherwise
+    /// (to an agent that rejoined before the first frame) is waited for.
     fn plan_everywhere(&self) -> bool {
         self.agents
             .keys()
