@@ -35,6 +35,30 @@ pub struct ConflictGraph {
     clique_members: Vec<u32>,
     member_offsets: Vec<u32>,
     memberships: Vec<u32>,
+    /// Groups of vertices that every clique holds whole ([`Self::with_groups`]).
+    groups: Option<Groups>,
+}
+
+/// Vertex groups, and each clique as a run of groups.
+#[derive(Clone, Debug, Default)]
+struct Groups {
+    /// Each group's members, in the order every clique holds them.
+    offsets: Vec<u32>,
+    members: Vec<u32>,
+    /// Each clique's groups, in its order.
+    clique_offsets: Vec<u32>,
+    clique_groups: Vec<u32>,
+}
+
+impl Groups {
+    fn of_clique(&self, c: u32) -> &[u32] {
+        &self.clique_groups
+            [self.clique_offsets[c as usize] as usize..self.clique_offsets[c as usize + 1] as usize]
+    }
+
+    fn members(&self, g: u32) -> &[u32] {
+        &self.members[self.offsets[g as usize] as usize..self.offsets[g as usize + 1] as usize]
+    }
 }
 
 impl ConflictGraph {
@@ -70,7 +94,67 @@ impl ConflictGraph {
             clique_members,
             member_offsets,
             memberships,
+            groups: None,
         }
+    }
+
+    /// Declares groups of vertices (disjoint) that every clique holds whole,
+    /// each as one run in the group's order, as a level's cliques hold each
+    /// parent block's children ([`crate::acquisition::adaptive`]). DSATUR's
+    /// walk over a vertex's cliques then passes a group met before in one
+    /// step instead of member by member. Its first visits, and so the
+    /// colouring, are the same: a vertex is first met with its group. (On
+    /// the orchestration bench's level of 3066 blocks, 5.0M member visits,
+    /// 4.3M of them to neighbours met before, take about a third as many
+    /// group visits.) A graph some clique of which holds part of a group,
+    /// or a group out of order, is returned as it is.
+    pub fn with_groups<'a>(mut self, groups: impl Iterator<Item = &'a [u32]>) -> Self {
+        let n = self.n;
+        let mut group_of = vec![u32::MAX; n];
+        let (mut offsets, mut members) = (vec![0u32], Vec::with_capacity(n));
+        for g in groups {
+            let id = offsets.len() as u32 - 1;
+            for &v in g {
+                match group_of.get_mut(v as usize) {
+                    Some(slot) if *slot == u32::MAX => *slot = id,
+                    _ => return self,
+                }
+            }
+            members.extend_from_slice(g);
+            offsets.push(members.len() as u32);
+        }
+        // A vertex of no group is a group of its own.
+        for (v, slot) in group_of.iter_mut().enumerate() {
+            if *slot == u32::MAX {
+                *slot = offsets.len() as u32 - 1;
+                members.push(v as u32);
+                offsets.push(members.len() as u32);
+            }
+        }
+        let mut clique_offsets = Vec::with_capacity(self.clique_offsets.len());
+        clique_offsets.push(0u32);
+        let mut clique_groups = Vec::new();
+        for c in 0..self.clique_count() {
+            let clique = self.clique(c as u32);
+            let mut i = 0;
+            while i < clique.len() {
+                let g = group_of[clique[i] as usize] as usize;
+                let whole = &members[offsets[g] as usize..offsets[g + 1] as usize];
+                if clique.get(i..i + whole.len()) != Some(whole) {
+                    return self;
+                }
+                clique_groups.push(g as u32);
+                i += whole.len();
+            }
+            clique_offsets.push(clique_groups.len() as u32);
+        }
+        self.groups = Some(Groups {
+            offsets,
+            members,
+            clique_offsets,
+            clique_groups,
+        });
+        self
     }
 
     pub fn vertex_count(&self) -> usize {
@@ -102,14 +186,50 @@ impl ConflictGraph {
 
     /// Calls `f` once for every neighbour of `v`, in the order of
     /// [`Self::for_each_neighbour`]'s first visits; `met` (one entry per
-    /// vertex, none of them `v` before the call) marks those met.
-    fn for_each_distinct_neighbour(&self, v: usize, met: &mut [u32], mut f: impl FnMut(u32)) {
+    /// vertex, none of them `v` before the call) marks those met (their
+    /// groups, where the graph has groups).
+    #[cfg(test)]
+    fn for_each_distinct_neighbour(&self, v: usize, met: &mut [u32], f: impl FnMut(u32)) {
+        match &self.groups {
+            Some(groups) => self.distinct_by_group(groups, v, met, f),
+            None => self.distinct_by_member(v, met, f),
+        }
+    }
+
+    /// [`Self::for_each_distinct_neighbour`] member by member.
+    #[inline]
+    fn distinct_by_member(&self, v: usize, met: &mut [u32], mut f: impl FnMut(u32)) {
         self.for_each_neighbour(v, |u| {
             if met[u as usize] != v as u32 {
                 met[u as usize] = v as u32;
                 f(u);
             }
         });
+    }
+
+    /// [`Self::for_each_distinct_neighbour`] group by group (`met` by group).
+    #[inline]
+    fn distinct_by_group(
+        &self,
+        groups: &Groups,
+        v: usize,
+        met: &mut [u32],
+        mut f: impl FnMut(u32),
+    ) {
+        for &c in
+            &self.memberships[self.member_offsets[v] as usize..self.member_offsets[v + 1] as usize]
+        {
+            for &g in groups.of_clique(c) {
+                if met[g as usize] != v as u32 {
+                    met[g as usize] = v as u32;
+                    for &u in groups.members(g) {
+                        if u as usize != v {
+                            f(u);
+                        }
+                    }
+                }
+            }
+        }
     }
 
     /// Every vertex's distinct neighbours with the number of cliques it shares
@@ -568,14 +688,31 @@ impl ConflictGraph {
         // of 120 colours), others one (half the memory traffic on the largest
         // levels, which colour in few).
         let largest = self.largest_clique() as usize;
-        if largest.max(dense.len()) > 32 {
-            self.dsatur_with::<2>(colour, dense)
-        } else {
-            self.dsatur_with::<1>(colour, dense)
+        // (The walk, by member or by group, is chosen here once: a branch in
+        // the walk itself cost the planner bench's level 20-30%.)
+        match (largest.max(dense.len()) > 32, self.groups.is_some()) {
+            (true, true) => self.dsatur_with::<2, true>(colour, dense),
+            (true, false) => self.dsatur_with::<2, false>(colour, dense),
+            (false, true) => self.dsatur_with::<1, true>(colour, dense),
+            (false, false) => self.dsatur_with::<1, false>(colour, dense),
         }
     }
 
-    fn dsatur_with<const W: usize>(&self, mut colour: Vec<u32>, dense: &[u32]) -> (Vec<u32>, u32) {
+    /// The walk of DSATUR's vertex `v`: by group (`GROUPED`, the graph has
+    /// groups) or by member.
+    #[inline(always)]
+    fn walk<const GROUPED: bool>(&self, v: usize, met: &mut [u32], f: impl FnMut(u32)) {
+        match (GROUPED, &self.groups) {
+            (true, Some(groups)) => self.distinct_by_group(groups, v, met, f),
+            _ => self.distinct_by_member(v, met, f),
+        }
+    }
+
+    fn dsatur_with<const W: usize, const GROUPED: bool>(
+        &self,
+        mut colour: Vec<u32>,
+        dense: &[u32],
+    ) -> (Vec<u32>, u32) {
         let n = self.vertex_count();
         // A neighbour met again through another clique changes nothing (its
         // colour is already seen), so each vertex's walk skips those it met
@@ -590,7 +727,7 @@ impl ConflictGraph {
         let mut seen = SeenColours::<W>::new(n);
         for &v in dense {
             let c = colour[v as usize];
-            self.for_each_distinct_neighbour(v as usize, &mut met, |u| {
+            self.walk::<GROUPED>(v as usize, &mut met, |u| {
                 if colour[u as usize] == u32::MAX {
                     seen.insert(u as usize, c);
                 }
@@ -636,7 +773,7 @@ impl ConflictGraph {
             let c = seen.smallest_free(v);
             colour[v] = c;
             count = count.max(c + 1);
-            self.for_each_distinct_neighbour(v, &mut met, |u| {
+            self.walk::<GROUPED>(v, &mut met, |u| {
                 let u = u as usize;
                 if colour[u] == u32::MAX && seen.insert(u, c) {
                     let sat = seen.count(u) as usize;
@@ -916,6 +1053,79 @@ fn by_degree(vertices: &[u32], degrees: &[u32]) -> Vec<u32> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A level's shape: groups of 1-4 vertices (a parent's children, in a
+    /// shuffled vertex order), each group a clique, and cliques that are runs
+    /// of whole groups (the parents a pixel wants subdivided together).
+    fn grouped_level(rng: &mut crate::sim::Rng, n: usize) -> (Vec<Vec<u32>>, Vec<Vec<u32>>) {
+        let mut order: Vec<u32> = (0..n as u32).collect();
+        for i in (1..n).rev() {
+            order.swap(i, (rng.next_u64() % (i as u64 + 1)) as usize);
+        }
+        let mut groups = Vec::new();
+        let mut rest = &order[..];
+        while !rest.is_empty() {
+            let k = (1 + rng.next_u64() % 4).min(rest.len() as u64) as usize;
+            groups.push(rest[..k].to_vec());
+            rest = &rest[k..];
+        }
+        let mut cliques: Vec<Vec<u32>> = groups.clone();
+        for _ in 0..n / 2 {
+            let k = 2 + (rng.next_u64() % 12) as usize;
+            let at = (rng.next_u64() % groups.len() as u64) as usize;
+            let mut c = Vec::new();
+            for j in 0..k {
+                // Mostly nearby groups, as a pixel's parents are.
+                let g = (at + j * (1 + (rng.next_u64() % 3) as usize)) % groups.len();
+                c.extend_from_slice(&groups[g]);
+            }
+            cliques.push(c);
+        }
+        (groups, cliques)
+    }
+
+    #[test]
+    fn grouped_walks_colour_exactly_as_member_walks() {
+        let mut rng = crate::sim::Rng::new(11);
+        let mut grouped_levels = 0;
+        for round in 0..60 {
+            let n = 20 + (rng.next_u64() % 600) as usize;
+            let (groups, cliques) = grouped_level(&mut rng, n);
+            let plain = ConflictGraph::from_cliques(n, cliques.iter().map(|c| &c[..]));
+            let grouped = plain.clone().with_groups(groups.iter().map(|g| &g[..]));
+            assert!(grouped.groups.is_some(), "round {round}");
+            grouped_levels += 1;
+            // DSATUR alone, DSATUR then the tabu search, and around a dense
+            // clique: the same colours, vertex by vertex.
+            let dense: Vec<u32> = groups.iter().take(3).flatten().copied().collect();
+            for (d, budget) in [(&[][..], 0), (&[][..], TABU_WORK_BUDGET), (&dense[..], 0)] {
+                let a = plain.colour_within(d, Colouring::Dsatur, budget);
+                let b = grouped.colour_within(d, Colouring::Dsatur, budget);
+                assert_eq!(a, b, "round {round}, dense {}", d.len());
+                assert!(is_proper(&grouped, &b.0));
+            }
+        }
+        assert_eq!(grouped_levels, 60);
+        // A clique holding part of a group, or a group out of its order:
+        // the graph keeps its member walk.
+        let g = ConflictGraph::from_cliques(4, [&[0u32, 1][..], &[1, 2, 3][..]].into_iter());
+        assert!(g
+            .clone()
+            .with_groups([&[0u32, 1][..]].into_iter())
+            .groups
+            .is_none());
+        assert!(g
+            .clone()
+            .with_groups([&[1u32, 0][..]].into_iter())
+            .groups
+            .is_none());
+        assert!(g
+            .clone()
+            .with_groups([&[2u32, 3][..]].into_iter())
+            .groups
+            .is_some());
+        assert!(g.with_groups([&[2u32, 2][..]].into_iter()).groups.is_none());
+    }
 
     /// DSATUR's first bucket, by counting (or, for degrees past the
     /// counting's limit, the packed sort), is the order of sorting by

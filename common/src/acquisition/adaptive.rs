@@ -85,11 +85,17 @@ impl AdaptivePlanner {
                 .expect("child of a subdivided block") as u32,
         };
         // Cliques: the children of each parent, and the children of each conflict set.
+        // (Each parent's children are a group that every clique holds whole,
+        // in this order: the colouring's walk passes them in one step.)
         let mut cliques: Vec<Vec<u32>> = Vec::new();
+        let (mut sibling_offsets, mut siblings) = (vec![0u32], Vec::with_capacity(children.len()));
         for &b in &parents {
             kids.clear();
             quad::children(parent_level, b, p, &mut kids);
-            cliques.push(kids.iter().map(|&c| index_of(c)).collect());
+            let from = siblings.len();
+            siblings.extend(kids.iter().map(|&c| index_of(c)));
+            cliques.push(siblings[from..].to_vec());
+            sibling_offsets.push(siblings.len() as u32);
         }
         // The largest conflict set and its camera, for the log: where a level's
         // colours come from.
@@ -107,6 +113,7 @@ impl AdaptivePlanner {
             cliques.push(c);
         }
         let work: u64 = cliques.iter().map(|c| (c.len() as u64).pow(2)).sum();
+        let members: u64 = cliques.iter().map(|c| c.len() as u64).sum();
         let largest = cliques.iter().map(Vec::len).max().unwrap_or(0);
         let count = cliques.len();
         let (cliques, dense) = split_dense(cliques, children.len(), CLIQUE_WORK_BUDGET);
@@ -135,6 +142,7 @@ impl AdaptivePlanner {
             level = parent_level + 1,
             children = children.len(),
             cliques = count,
+            members,
             largest,
             work,
             dense = dense.len(),
@@ -143,7 +151,16 @@ impl AdaptivePlanner {
             widest_box,
             "conflict cliques (work: sum of squared sizes; the widest conflict set's camera, parent blocks and their bounds in projector pixels)"
         );
-        let graph = ConflictGraph::from_cliques(children.len(), cliques.iter().map(|c| &c[..]));
+        let mut graph = ConflictGraph::from_cliques(children.len(), cliques.iter().map(|c| &c[..]));
+        // Grouped where the cliques overlap enough that the walk's saving
+        // (most of `work`) outweighs building the groups (about `members`).
+        if work >= GROUPED_WALK_OVERLAP * members {
+            graph = graph.with_groups(
+                sibling_offsets
+                    .windows(2)
+                    .map(|w| &siblings[w[0] as usize..w[1] as usize]),
+            );
+        }
         let (colour, count) = graph.colour_within(&dense, self.colouring, self.search);
         tracing::debug!(
             level = parent_level + 1,
@@ -158,6 +175,16 @@ impl AdaptivePlanner {
         frames
     }
 }
+
+/// The cliques' overlap (sum of squared sizes over sum of sizes) from which
+/// a level's colouring walks its cliques by parent block
+/// ([`ConflictGraph::with_groups`]). On the orchestration bench's 16-camera
+/// level of 3066 blocks (an overlap of 60) that takes its planning from
+/// 17.4-19.8 to 11.6-14.4 ms (medians of 15, three alternating runs, the
+/// same frames); on the planner bench's level of 1M blocks (an overlap of
+/// 13.6) the groups' 19 MB bought no clear time (0.47-0.64 s against
+/// 0.58-0.61), so below this a level keeps the member walk.
+const GROUPED_WALK_OVERLAP: u64 = 24;
 
 /// Every camera's conflict sets that no camera before it listed, with the
 /// camera, in the cameras' order and each camera's own. Agents send their
