@@ -105,8 +105,9 @@ impl ConflictGraph {
     /// step instead of member by member. Its first visits, and so the
     /// colouring, are the same: a vertex is first met with its group. (On
     /// the orchestration bench's level of 3066 blocks, 5.0M member visits,
-    /// 4.3M of them to neighbours met before, take about a third as many
-    /// group visits.) A graph some clique of which holds part of a group,
+    /// 4.3M of them to neighbours met before, become group visits: about
+    /// a third as many at its 3 children a parent, an estimate; its planning
+    /// was measured, `adaptive::GROUPED_WALK_OVERLAP`.) A graph some clique of which holds part of a group,
     /// or a group out of order, is returned as it is.
     pub fn with_groups<'a>(mut self, groups: impl Iterator<Item = &'a [u32]>) -> Self {
         let n = self.n;

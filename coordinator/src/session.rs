@@ -1421,7 +1421,6 @@ impl Session {
                 }
             }
         }
-        self.plan_owed.clear();
     }
 
     /// Whether every agent and projector host has the current level's plan.

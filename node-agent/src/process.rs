@@ -78,7 +78,7 @@ pub struct Processor {
     /// Frames of a level whose plan has not come yet: the coordinator sends
     /// a level's first frame ahead of its plan (protocol 7), so that the
     /// camera is armed without waiting for the plan's bytes.
-    early: Vec<Work>,
+    early: Vec<(FrameSchedule, Vec<CameraExposure>, Vec<Pixels>)>,
 }
 
 /// Frames of a level kept until its plan comes, at most (a coordinator sends
@@ -177,16 +177,20 @@ impl Processor {
                 Work::Level(plan) => self.begin_level(plan).and_then(|()| {
                     std::mem::take(&mut self.early)
                         .into_iter()
-                        .try_for_each(|w| self.early_frame(w, &out))
+                        .try_for_each(|(s, e, p)| self.frame(s, e, p, &out))
                 }),
-                Work::Frame { ref schedule, .. } if self.before_its_plan(schedule) => {
+                Work::Frame {
+                    schedule,
+                    exposures,
+                    pixels,
+                } if self.before_its_plan(&schedule) => {
                     if self.early.len() == MAX_EARLY_FRAMES {
                         Err(format!(
                             "frame {}: more than {MAX_EARLY_FRAMES} frames of a level before its plan ({:?})",
                             schedule.frame_id, schedule.kind
                         ))
                     } else {
-                        self.early.push(w);
+                        self.early.push((schedule, exposures, pixels));
                         Ok(())
                     }
                 }
@@ -216,18 +220,6 @@ impl Processor {
         match schedule.kind {
             FrameKind::Level { level, .. } => self.plan.as_ref().is_none_or(|p| p.index < level),
             _ => false,
-        }
-    }
-
-    /// A frame kept until its level's plan came.
-    fn early_frame(&mut self, w: Work, out: &UnboundedSender<Outgoing>) -> Result<(), String> {
-        match w {
-            Work::Frame {
-                schedule,
-                exposures,
-                pixels,
-            } => self.frame(schedule, exposures, pixels, out),
-            _ => unreachable!("only frames are kept"),
         }
     }
 
