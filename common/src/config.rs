@@ -194,7 +194,12 @@ pub struct TimingConfig {
     /// missed window (up to 50 ms), and never goes below `min_slack_us`.
     #[serde(default = "default_slack")]
     pub slack_us: u64,
-    /// The least slack the coordinator chooses.
+    /// The least slack the coordinator chooses (50 us by default: the choice
+    /// already prices every overrun it has seen, and one more beyond them,
+    /// against a retake; the floor keeps a margin where none was seen, as
+    /// with triggers on the sensor's clock, where 200 us had been all of the
+    /// slack and 2% of the bench's capture). Raise it for cameras whose
+    /// latency has rare long tails.
     #[serde(default = "default_min_slack")]
     pub min_slack_us: u64,
     /// Frames scheduled ahead of the slowest agent: 2 lets agents process frame f
@@ -247,7 +252,7 @@ fn default_slack() -> u64 {
     2000
 }
 fn default_min_slack() -> u64 {
-    200
+    50
 }
 fn default_depth() -> u32 {
     2

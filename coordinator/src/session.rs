@@ -1734,8 +1734,18 @@ impl Session {
             while let Some(pos) = flight.iter().position(|f| f.waiting.is_empty()) {
                 let f = flight.remove(pos).unwrap();
                 let id = f.schedule.frame_id;
-                self.slack
-                    .showing(f.overrun_us, f.schedule.window_ns / 1000);
+                // What a retake costs: its window, and at least its lead
+                // (a retake is scheduled at least twice the lead ahead, and
+                // where windows are shorter than that, as with instant
+                // exposures, whose window is only the slack, the frames
+                // behind it wait for it). Priced at the window alone, a miss
+                // there cost less than any slack above the floor, which then
+                // stayed at the floor however often windows were missed: at
+                // a 50 us floor the demo's brute force retook 176 of 770
+                // frames and failed on one missed 6 times.
+                let retake_us =
+                    (f.schedule.window_ns / 1000).max(2 * self.cfg().timing.schedule_lead_us);
+                self.slack.showing(f.overrun_us, retake_us);
                 if !f.missed.is_empty() {
                     // One showing again for every agent that missed this one;
                     // it stands in for their share of the frame.

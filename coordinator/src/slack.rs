@@ -68,9 +68,9 @@ impl Slack {
     }
 
     /// A showing every agent has reported: the latest of its agents' overruns
-    /// against the bracket's planned end (microseconds), and how long a
-    /// window (a retake) is.
-    pub fn showing(&mut self, overrun_us: u64, window_us: u64) {
+    /// against the bracket's planned end (microseconds), and how much time a
+    /// retake of it would cost (its window, or more: see `Session::show`).
+    pub fn showing(&mut self, overrun_us: u64, retake_us: u64) {
         if self.overruns_us.len() == SAMPLES {
             self.overruns_us.pop_front();
         }
@@ -78,18 +78,18 @@ impl Slack {
         self.until_choice -= 1;
         if self.until_choice == 0 {
             self.until_choice = EVERY;
-            self.slack_us = self.best(window_us);
+            self.slack_us = self.best(retake_us);
         }
     }
 
-    /// The slack `s` that minimises `s + P(overrun > s) * window`, P from the
+    /// The slack `s` that minimises `s + P(overrun > s) * retake`, P from the
     /// kept showings with one unseen overrun beyond every slack (so the
     /// largest one seen is not taken for a sure thing).
-    fn best(&self, window_us: u64) -> u64 {
+    fn best(&self, retake_us: u64) -> u64 {
         let mut v: Vec<u64> = self.overruns_us.iter().copied().collect();
         v.sort_unstable();
         let n = v.len() as f64;
-        let retake = window_us as f64;
+        let retake = retake_us as f64;
         let max = self.max_us();
         let mut best = (f64::INFINITY, max);
         // Candidates: the floor and every overrun seen (k of them are no larger).
