@@ -105,10 +105,11 @@ impl ConflictGraph {
     /// step instead of member by member. Its first visits, and so the
     /// colouring, are the same: a vertex is first met with its group. (On
     /// the orchestration bench's level of 3066 blocks, 5.0M member visits,
-    /// 4.3M of them to neighbours met before, become group visits: about
-    /// a third as many at its 3 children a parent, an estimate; its planning
-    /// was measured, `adaptive::GROUPED_WALK_OVERLAP`.) A graph some clique of which holds part of a group,
-    /// or a group out of order, is returned as it is.
+    /// 4.3M of them to neighbours met before, become group visits, about a
+    /// third as many at its 3 children a parent: an estimate; the planning
+    /// time measured is at `adaptive::GROUPED_WALK_OVERLAP`.) A graph some
+    /// clique of which holds part of a group, or a group out of order, is
+    /// returned as it is.
     pub fn with_groups<'a>(mut self, groups: impl Iterator<Item = &'a [u32]>) -> Self {
         let n = self.n;
         let mut group_of = vec![u32::MAX; n];
@@ -185,19 +186,7 @@ impl ConflictGraph {
         }
     }
 
-    /// Calls `f` once for every neighbour of `v`, in the order of
-    /// [`Self::for_each_neighbour`]'s first visits; `met` (one entry per
-    /// vertex, none of them `v` before the call) marks those met (their
-    /// groups, where the graph has groups).
-    #[cfg(test)]
-    fn for_each_distinct_neighbour(&self, v: usize, met: &mut [u32], f: impl FnMut(u32)) {
-        match &self.groups {
-            Some(groups) => self.distinct_by_group(groups, v, met, f),
-            None => self.distinct_by_member(v, met, f),
-        }
-    }
-
-    /// [`Self::for_each_distinct_neighbour`] member by member.
+    /// [`Self::walk`] member by member.
     #[inline]
     fn distinct_by_member(&self, v: usize, met: &mut [u32], mut f: impl FnMut(u32)) {
         self.for_each_neighbour(v, |u| {
@@ -208,7 +197,7 @@ impl ConflictGraph {
         });
     }
 
-    /// [`Self::for_each_distinct_neighbour`] group by group (`met` by group).
+    /// [`Self::walk`] group by group (`met` by group).
     #[inline]
     fn distinct_by_group(
         &self,
@@ -699,8 +688,10 @@ impl ConflictGraph {
         }
     }
 
-    /// The walk of DSATUR's vertex `v`: by group (`GROUPED`, the graph has
-    /// groups) or by member.
+    /// Calls `f` once for every neighbour of `v`, in the order of
+    /// [`Self::for_each_neighbour`]'s first visits; `met` (one entry per
+    /// vertex, none of them `v` before the call) marks those met: by group
+    /// where `GROUPED` and the graph has groups, else by member.
     #[inline(always)]
     fn walk<const GROUPED: bool>(&self, v: usize, met: &mut [u32], f: impl FnMut(u32)) {
         match (GROUPED, &self.groups) {
@@ -1088,14 +1079,12 @@ mod tests {
     #[test]
     fn grouped_walks_colour_exactly_as_member_walks() {
         let mut rng = crate::sim::Rng::new(11);
-        let mut grouped_levels = 0;
         for round in 0..60 {
             let n = 20 + (rng.next_u64() % 600) as usize;
             let (groups, cliques) = grouped_level(&mut rng, n);
             let plain = ConflictGraph::from_cliques(n, cliques.iter().map(|c| &c[..]));
             let grouped = plain.clone().with_groups(groups.iter().map(|g| &g[..]));
             assert!(grouped.groups.is_some(), "round {round}");
-            grouped_levels += 1;
             // DSATUR alone, DSATUR then the tabu search, and around a dense
             // clique: the same colours, vertex by vertex.
             let dense: Vec<u32> = groups.iter().take(3).flatten().copied().collect();
@@ -1106,7 +1095,6 @@ mod tests {
                 assert!(is_proper(&grouped, &b.0));
             }
         }
-        assert_eq!(grouped_levels, 60);
         // A clique holding part of a group, or a group out of its order:
         // the graph keeps its member walk.
         let g = ConflictGraph::from_cliques(4, [&[0u32, 1][..], &[1, 2, 3][..]].into_iter());
@@ -1400,7 +1388,7 @@ mod tests {
                     .collect();
                 assert_eq!(lists.of(v as usize), &want[..], "round {round}, vertex {v}");
                 let mut distinct = Vec::new();
-                g.for_each_distinct_neighbour(v as usize, &mut met, |u| distinct.push(u));
+                g.walk::<false>(v as usize, &mut met, |u| distinct.push(u));
                 assert_eq!(distinct, first, "round {round}, vertex {v}");
             }
             let (colour, count) = g.colour_within(&[], Colouring::Dsatur, 0);

@@ -996,7 +996,12 @@ impl Session {
         first_camera: usize,
     ) -> Session {
         let timing = &shared.cfg.timing;
-        let slack = crate::slack::Slack::new(timing.slack_us, timing.min_slack_us);
+        // A retake goes at least twice the lead ahead (`schedule`'s lead_shift).
+        let slack = crate::slack::Slack::new(
+            timing.slack_us,
+            timing.min_slack_us,
+            2 * timing.schedule_lead_us,
+        );
         Session {
             shared,
             events,
@@ -1734,18 +1739,8 @@ impl Session {
             while let Some(pos) = flight.iter().position(|f| f.waiting.is_empty()) {
                 let f = flight.remove(pos).unwrap();
                 let id = f.schedule.frame_id;
-                // What a retake costs: its window, and at least its lead
-                // (a retake is scheduled at least twice the lead ahead, and
-                // where windows are shorter than that, as with instant
-                // exposures, whose window is only the slack, the frames
-                // behind it wait for it). Priced at the window alone, a miss
-                // there cost less than any slack above the floor, which then
-                // stayed at the floor however often windows were missed: at
-                // a 50 us floor the demo's brute force retook 176 of 770
-                // frames and failed on one missed 6 times.
-                let retake_us =
-                    (f.schedule.window_ns / 1000).max(2 * self.cfg().timing.schedule_lead_us);
-                self.slack.showing(f.overrun_us, retake_us);
+                self.slack
+                    .showing(f.overrun_us, f.schedule.window_ns / 1000);
                 if !f.missed.is_empty() {
                     // One showing again for every agent that missed this one;
                     // it stands in for their share of the frame.

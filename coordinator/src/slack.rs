@@ -29,6 +29,8 @@ pub const MAX_SLACK_US: u64 = 50_000;
 pub struct Slack {
     slack_us: u64,
     min_us: u64,
+    /// The least a retake costs, whatever its window: its schedule's lead.
+    retake_lead_us: u64,
     overruns_us: VecDeque<u64>,
     /// Showings until the next choice.
     until_choice: u64,
@@ -36,11 +38,19 @@ pub struct Slack {
 
 impl Slack {
     /// Starts at `initial_us` (the rig config's `slack_us`) and never goes
-    /// below `min_us`.
-    pub fn new(initial_us: u64, min_us: u64) -> Slack {
+    /// below `min_us`. A retake costs its window, and at least
+    /// `retake_lead_us`: a retake is scheduled that far ahead, and where
+    /// windows are shorter (instant exposures, whose window is only the
+    /// slack) the frames behind it wait for it. Priced at the window alone, a
+    /// miss there cost less than any slack above the floor, which then stayed
+    /// at the floor however often windows were missed: at a 50 us floor the
+    /// demo's brute force retook 176 of its 768 frames and failed on one
+    /// missed 6 times.
+    pub fn new(initial_us: u64, min_us: u64, retake_lead_us: u64) -> Slack {
         Slack {
             slack_us: initial_us.clamp(min_us, MAX_SLACK_US.max(min_us)),
             min_us,
+            retake_lead_us,
             overruns_us: VecDeque::with_capacity(SAMPLES),
             until_choice: FIRST,
         }
@@ -68,9 +78,9 @@ impl Slack {
     }
 
     /// A showing every agent has reported: the latest of its agents' overruns
-    /// against the bracket's planned end (microseconds), and how much time a
-    /// retake of it would cost (its window, or more: see `Session::show`).
-    pub fn showing(&mut self, overrun_us: u64, retake_us: u64) {
+    /// against the bracket's planned end (microseconds), and how long its
+    /// window is.
+    pub fn showing(&mut self, overrun_us: u64, window_us: u64) {
         if self.overruns_us.len() == SAMPLES {
             self.overruns_us.pop_front();
         }
@@ -78,7 +88,7 @@ impl Slack {
         self.until_choice -= 1;
         if self.until_choice == 0 {
             self.until_choice = EVERY;
-            self.slack_us = self.best(retake_us);
+            self.slack_us = self.best(window_us.max(self.retake_lead_us));
         }
     }
 
@@ -113,7 +123,7 @@ mod tests {
 
     #[test]
     fn keeps_the_configured_slack_until_it_has_measured_enough() {
-        let mut s = Slack::new(2000, 200);
+        let mut s = Slack::new(2000, 200, 0);
         for _ in 0..FIRST - 1 {
             s.showing(10, 12_500);
         }
@@ -126,12 +136,12 @@ mod tests {
     fn narrows_to_what_the_overruns_need_and_no_lower_than_the_floor() {
         // Every showing overruns by 300 us: a slack of 300 misses nothing;
         // below it every frame would be retaken.
-        let mut s = Slack::new(2000, 200);
+        let mut s = Slack::new(2000, 200, 0);
         for _ in 0..EVERY * 2 {
             s.showing(300, 12_500);
         }
         assert_eq!(s.current_us(), 300);
-        let mut s = Slack::new(2000, 500);
+        let mut s = Slack::new(2000, 500, 0);
         for _ in 0..EVERY * 2 {
             s.showing(300, 12_500);
         }
@@ -146,7 +156,7 @@ mod tests {
         // late 1 time in 128, independently: the latest of them is late in
         // 54% of showings) it costs ~6 ms, and 5 ms of slack is cheaper.
         let feed = |every| {
-            let mut s = Slack::new(2000, 50);
+            let mut s = Slack::new(2000, 50, 0);
             for i in 0..SAMPLES as u64 {
                 let late = if i % every == every - 1 { 5000 } else { 100 };
                 s.showing(late, 12_500);
@@ -160,7 +170,7 @@ mod tests {
     #[test]
     fn a_miss_widens_the_slack_at_once_for_a_few_showings_then_the_burst_is_weighed() {
         let burst = |late: usize| {
-            let mut s = Slack::new(1000, 200);
+            let mut s = Slack::new(1000, 200, 0);
             for _ in 0..FIRST {
                 s.showing(100, 12_500);
             }
@@ -186,10 +196,27 @@ mod tests {
         assert_eq!(burst(0), 200);
         assert_eq!(burst(2), 200);
         // Past a few late showings in the sample, covering them pays.
-        let mut s = Slack::new(1000, 200);
+        let mut s = Slack::new(1000, 200, 0);
         for i in 0..FIRST + EVERY {
             s.showing(if i % 3 == 0 { 3000 } else { 100 }, 12_500);
         }
         assert_eq!(s.current_us(), 3000);
+    }
+
+    #[test]
+    fn a_retake_costs_at_least_its_lead_where_windows_are_shorter() {
+        // Windows of 250 us (instant exposures: the slack alone), and one
+        // showing in 8 overruns by 400 us. Priced at the window, covering
+        // it (400 us a showing) costs more than retaking 1 in 8 (~31 us);
+        // priced at a 10 ms lead, the retakes cost ~1.3 ms a showing.
+        let feed = |lead| {
+            let mut s = Slack::new(2000, 50, lead);
+            for i in 0..(FIRST + 4 * EVERY) {
+                s.showing(if i % 8 == 0 { 400 } else { 100 }, 250);
+            }
+            s.current_us()
+        };
+        assert_eq!(feed(0), 100);
+        assert_eq!(feed(10_000), 400);
     }
 }
