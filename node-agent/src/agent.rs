@@ -474,6 +474,7 @@ async fn run_capture(
             let mut exposures = Vec::new();
             let mut pixels = Vec::new();
             let mut lost = Vec::new();
+            let mut late = Vec::new();
             for ((rx, &camera), views) in pending
                 .into_iter()
                 .zip(&welcome.camera_indices)
@@ -493,6 +494,9 @@ async fn run_capture(
                 if let Some(why) = &e.lost {
                     lost.push(format!("camera {camera}: {why}"));
                 }
+                if let Some(why) = &e.not_exposed {
+                    late.push(format!("camera {camera}: {why}"));
+                }
                 // Every view of a camera was exposed with it.
                 for &view in views {
                     exposures.push(CameraExposure {
@@ -509,19 +513,26 @@ async fn run_capture(
             let outside = exposures
                 .iter()
                 .any(|e| e.start_ns < schedule.display_start_ns || e.end_ns > end);
-            if outside || !lost.is_empty() {
-                if lost.is_empty() {
-                    warn!(
-                        frame = schedule.frame_id,
-                        attempt = schedule.attempt,
-                        "exposure outside the display window; the frame will be retaken"
-                    );
-                } else {
+            if outside || !lost.is_empty() || !late.is_empty() {
+                if !lost.is_empty() {
                     warn!(
                         frame = schedule.frame_id,
                         attempt = schedule.attempt,
                         "frame not captured whole ({}); it will be retaken",
                         lost.join("; ")
+                    );
+                } else if !late.is_empty() {
+                    warn!(
+                        frame = schedule.frame_id,
+                        attempt = schedule.attempt,
+                        "bracket not exposed, too late for its display window ({}); the frame will be retaken",
+                        late.join("; ")
+                    );
+                } else {
+                    warn!(
+                        frame = schedule.frame_id,
+                        attempt = schedule.attempt,
+                        "exposure outside the display window; the frame will be retaken"
                     );
                 }
                 let _ = ctl.send(AgentMessage::FrameDone(FrameDone {
@@ -586,6 +597,7 @@ async fn run_capture(
                     readout_us: timing.readout_us,
                     gain: f.gain,
                     armed_ns: clock.now(),
+                    window_end_ns: f.display_start_ns + f.window_ns,
                 };
                 let pending = threads.iter().map(|t| t.submit(cmd.clone())).collect();
                 let _ = stage_tx.send(Stage::Frame(f, pending));

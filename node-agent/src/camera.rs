@@ -22,6 +22,16 @@ pub struct ExposeCommand {
     /// When the command reached the camera (coordinator clock): a camera
     /// armed ahead ([`SimTrigger::Scheduled`]) cannot start before it.
     pub armed_ns: u64,
+    /// The end of the frame's display window (coordinator clock). A bracket
+    /// that cannot end by then is not exposed (see [`Exposed::not_exposed`]).
+    pub window_end_ns: u64,
+}
+
+impl ExposeCommand {
+    /// When the bracket is triggered: the window's start and its settling.
+    pub fn trigger_ns(&self) -> u64 {
+        self.display_start_ns + self.settle_us * 1000
+    }
 }
 
 /// What a camera captured.
@@ -43,6 +53,9 @@ pub struct Exposed {
     /// The bracket could not be captured whole (a frame lost or incomplete,
     /// the camera gone): nothing of it is used, the frame is taken again.
     pub lost: Option<String>,
+    /// The bracket was not exposed: it could not have ended inside its
+    /// window (see [`Exposed::not_exposed`]); the frame is taken again.
+    pub not_exposed: Option<String>,
     /// The camera's own timestamp of each frame (its clock), when it has one.
     pub device_timestamps_ns: Vec<u64>,
     /// The camera went away (false) or came back (true) during this command.
@@ -56,9 +69,30 @@ impl Exposed {
             end_ns,
             pixels,
             lost: None,
+            not_exposed: None,
             device_timestamps_ns: Vec::new(),
             status: Vec::new(),
         }
+    }
+
+    /// A bracket that could start no earlier than `start_ns` and then takes
+    /// at least `span_ns` cannot end inside its window: it is not exposed,
+    /// and reported with the times it would have taken (which the
+    /// coordinator's slack learns from). Exposed anyway, it would only hold
+    /// the camera into the next window and make that frame late too: a
+    /// level's first schedule that came late cost two retakes, not one.
+    pub fn not_exposed(cmd: &ExposeCommand, start_ns: u64, span_ns: u64) -> Option<Exposed> {
+        let end_ns = start_ns + span_ns;
+        if end_ns <= cmd.window_end_ns {
+            return None;
+        }
+        let mut e = Exposed::new(start_ns, end_ns, Pixels::Raw(Vec::new()));
+        e.not_exposed = Some(format!(
+            "it could start only {} us into its window and end {} us after it",
+            start_ns.saturating_sub(cmd.display_start_ns) / 1000,
+            (end_ns - cmd.window_end_ns) / 1000
+        ));
+        Some(e)
     }
 }
 
@@ -161,7 +195,7 @@ impl SimShutter {
 
 impl CameraDriver for SimShutter {
     fn expose(&mut self, cmd: &ExposeCommand, clock: &Clock) -> Result<Exposed, String> {
-        let trigger_ns = cmd.display_start_ns + cmd.settle_us * 1000;
+        let trigger_ns = cmd.trigger_ns();
         let start_ns = match self.trigger {
             // This thread wakes for the display window (late if the OS is
             // slow to schedule it) and starts the bracket.
@@ -181,11 +215,12 @@ impl CameraDriver for SimShutter {
             .iter()
             .map(|&e| (e as u64 + cmd.readout_us) * 1000)
             .sum();
-        let end_ns = if self.real_time {
-            start_ns + bracket_ns
-        } else {
-            start_ns
-        };
+        let span_ns = if self.real_time { bracket_ns } else { 0 };
+        // (The sensor stays free for the next window.)
+        if let Some(e) = Exposed::not_exposed(cmd, start_ns, span_ns) {
+            return Ok(e);
+        }
+        let end_ns = start_ns + span_ns;
         self.free_ns = end_ns;
         clock.sleep_until(end_ns);
         Ok(Exposed::new(start_ns, end_ns, Pixels::Simulated))
@@ -262,6 +297,8 @@ mod tests {
             readout_us: 50,
             gain: 1.0,
             armed_ns,
+            // No window to fit unless a test gives one.
+            window_end_ns: u64::MAX,
         }
     }
 
@@ -299,6 +336,63 @@ mod tests {
             .expose(&command(now - 1_000_000, now, vec![500]), &clock)
             .unwrap();
         assert_eq!(e4.start_ns, now);
+    }
+
+    /// A schedule that reached the camera after its window had started, by
+    /// more than the window's spare time: the bracket is not exposed, and the
+    /// next window's bracket starts on time. (Exposed, it had ended 0.9 ms
+    /// into the next window and made that frame late too.)
+    #[test]
+    fn a_bracket_that_cannot_end_in_its_window_is_not_exposed_and_holds_up_nothing() {
+        let clock = Clock::default();
+        let mut shutter = SimShutter::new(true, SimTrigger::Scheduled);
+        // Windows of 100 us settling, 550 us of bracket and 100 us of slack.
+        let window = |start: u64, armed: u64| {
+            let mut c = command(start, armed, vec![500]);
+            c.window_end_ns = start + 750_000;
+            c
+        };
+        let t0 = clock.now() + 5_000_000;
+        // Armed 1 ms into its window: it would end 0.9 ms after it.
+        let late = window(t0, t0 + 1_000_000);
+        let e = shutter.expose(&late, &clock).unwrap();
+        let why = e.not_exposed.as_deref().expect("not exposed");
+        assert!(
+            why.contains("1000 us into its window and end 800 us after"),
+            "{why}"
+        );
+        assert!(e.lost.is_none());
+        assert_eq!(
+            (e.start_ns, e.end_ns),
+            (t0 + 1_000_000, t0 + 1_550_000),
+            "as it would have been"
+        );
+        assert!(
+            clock.now() < t0,
+            "it did not wait for a bracket it did not take"
+        );
+        // The next window, armed in time, starts at its start: nothing held
+        // the sensor (exposed, the bracket above would have, 0.7 ms longer).
+        let t1 = t0 + 750_000;
+        let e = shutter.expose(&window(t1, clock.now()), &clock).unwrap();
+        assert!(e.not_exposed.is_none());
+        assert_eq!(e.start_ns, t1 + 100_000);
+        // One that just fits (armed 200 us in: its settling and all of the
+        // slack) is exposed, late, and ends with its window.
+        let t2 = t1 + 750_000;
+        let tight = window(t2, t2 + 200_000);
+        let e = shutter.expose(&tight, &clock).unwrap();
+        assert!(e.not_exposed.is_none());
+        assert_eq!(e.start_ns, t2 + 200_000);
+        assert_eq!(e.end_ns, tight.window_end_ns);
+        // A software trigger whose thread wakes too late does not expose either.
+        let mut shutter = SimShutter::new(true, SimTrigger::Software);
+        let now = clock.now();
+        let e = shutter
+            .expose(&window(now - 1_000_000, now - 2_000_000), &clock)
+            .unwrap();
+        assert!(e.not_exposed.is_some() && e.lost.is_none());
+        assert!(e.start_ns >= now);
     }
 
     #[test]

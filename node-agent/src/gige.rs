@@ -340,7 +340,13 @@ impl CameraDriver for AravisCamera {
             e.status = status;
             return Ok(e);
         }
-        clock.sleep_until(cmd.display_start_ns + cmd.settle_us * 1000);
+        clock.sleep_until(cmd.trigger_ns());
+        // The exposures alone are the least the bracket takes.
+        let span_ns = cmd.exposures_us.iter().map(|&t| t as u64 * 1000).sum();
+        if let Some(mut e) = Exposed::not_exposed(cmd, clock.now(), span_ns) {
+            e.status = status;
+            return Ok(e);
+        }
         let mut frames = Vec::new();
         let mut stamps = Vec::new();
         let mut start = None;
@@ -439,6 +445,8 @@ pub fn test_camera(spec: &AgentCamera, exposures: &[u32], sensor_bits: u8) -> an
         readout_us: 0,
         gain: 1.0,
         armed_ns: clock.now(),
+        // One bracket now, with no window to fit.
+        window_end_ns: u64::MAX,
     };
     let e = cam.expose(&cmd, &clock).map_err(anyhow::Error::msg)?;
     for (ok, s) in &e.status {
@@ -537,6 +545,7 @@ mod tests {
             readout_us: 0,
             gain: 1.0,
             armed_ns: clock.now(),
+            window_end_ns: u64::MAX,
         };
         let whole = |e: &Exposed| match &e.pixels {
             Pixels::Raw(f) => {
