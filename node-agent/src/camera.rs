@@ -340,8 +340,8 @@ mod tests {
 
     /// A schedule that reached the camera after its window had started, by
     /// more than the window's spare time: the bracket is not exposed, and the
-    /// next window's bracket starts on time. (Exposed, it had ended 0.9 ms
-    /// into the next window and made that frame late too.)
+    /// next window's bracket starts on time. (Exposed, it would have ended
+    /// 0.8 ms into the next window and started that bracket 0.7 ms late.)
     #[test]
     fn a_bracket_that_cannot_end_in_its_window_is_not_exposed_and_holds_up_nothing() {
         let clock = Clock::default();
@@ -353,7 +353,7 @@ mod tests {
             c
         };
         let t0 = clock.now() + 5_000_000;
-        // Armed 1 ms into its window: it would end 0.9 ms after it.
+        // Armed 1 ms into its window: it would end 0.8 ms after it.
         let late = window(t0, t0 + 1_000_000);
         let e = shutter.expose(&late, &clock).unwrap();
         let why = e.not_exposed.as_deref().expect("not exposed");
@@ -371,8 +371,9 @@ mod tests {
             clock.now() < t0,
             "it did not wait for a bracket it did not take"
         );
-        // The next window, armed in time, starts at its start: nothing held
-        // the sensor (exposed, the bracket above would have, 0.7 ms longer).
+        // The next window, armed in time, starts at its trigger: nothing
+        // held the sensor (the bracket above, exposed, would have until
+        // 0.7 ms past it).
         let t1 = t0 + 750_000;
         let e = shutter.expose(&window(t1, clock.now()), &clock).unwrap();
         assert!(e.not_exposed.is_none());
