@@ -2222,6 +2222,7 @@ impl Session {
         let job = std::thread::Builder::new()
             .name("store".into())
             .spawn(move || {
+                background_priority();
                 let t = Instant::now();
                 let levels: Vec<_> = levels
                     .into_iter()
@@ -2311,3 +2312,27 @@ impl Session {
         Ok(())
     }
 }
+
+/// Lowers the calling thread's priority (nice 10, Linux; the threads it
+/// starts inherit it): the store's writing thread, which encodes, writes and
+/// syncs a level while the next one is planned and captured. At a level's
+/// transition the agents finishing their levels and the planning of the next
+/// are what the cameras wait for; at normal priority the writing took a
+/// sixth of this host's CPU there (two cores, 16 agents). Nothing waits for
+/// it before the next level's end, and the capture's end, where nothing else
+/// runs. Without the permission it keeps its priority.
+#[cfg(target_os = "linux")]
+fn background_priority() {
+    // SAFETY: a plain system call on the calling thread (`who` 0: on Linux
+    // the nice value is per thread).
+    let r = unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, 10) };
+    if r != 0 {
+        debug!(
+            "the store's thread keeps its priority: {}",
+            std::io::Error::last_os_error()
+        );
+    }
+}
+
+#[cfg(not(target_os = "linux"))]
+fn background_priority() {}
