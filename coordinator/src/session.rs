@@ -850,6 +850,15 @@ struct Storing {
     acks: Vec<(String, u32, u32)>,
 }
 
+/// What a showing again gets beyond a first showing: its lead doubled
+/// `lead_shift` times (a late schedule is the usual cause of a miss), and
+/// at least `least_slack_us` of slack.
+#[derive(Clone, Copy, Default)]
+struct Room {
+    lead_shift: u32,
+    least_slack_us: u64,
+}
+
 /// A frame on its way: shown, waiting for the agents' reports.
 struct InFlight {
     schedule: FrameSchedule,
@@ -1449,14 +1458,14 @@ impl Session {
         pattern: Option<Pattern>,
         exposures_us: &[u32],
         frame_id: Option<(u64, u32)>,
-        lead_shift: u32,
+        room: Room,
         to: &[String],
     ) -> InFlight {
         let timing = &self.shared.cfg.timing;
         let busy_ns = timing.busy_ns(exposures_us, self.real_cameras);
-        let window_ns = busy_ns + self.slack.current_us() * 1000;
+        let window_ns = busy_ns + self.slack.current_us().max(room.least_slack_us) * 1000;
         // A retake gets a longer lead: a late schedule is the usual cause of a miss.
-        let attempt_lead = timing.schedule_lead_us << lead_shift.min(6);
+        let attempt_lead = timing.schedule_lead_us << room.lead_shift.min(6);
         let lead = net::now_ns() + attempt_lead * 1000;
         let display_start_ns = lead.max(self.last_end_ns);
         self.last_end_ns = display_start_ns + window_ns;
@@ -1566,7 +1575,7 @@ impl Session {
                         l.pattern,
                         &l.exposures_us,
                         Some((l.frame_id, attempt)),
-                        0,
+                        Room::default(),
                         &[agent],
                     );
                     self.stats.frames += l.exposures_us.len() as u64;
@@ -1581,7 +1590,14 @@ impl Session {
                 {
                     let (kind, pattern, exposures) = frames[next].clone();
                     let everyone: Vec<String> = self.agents.keys().cloned().collect();
-                    let f = self.schedule(kind, pattern.clone(), &exposures, None, 0, &everyone);
+                    let f = self.schedule(
+                        kind,
+                        pattern.clone(),
+                        &exposures,
+                        None,
+                        Room::default(),
+                        &everyone,
+                    );
                     self.camera_bound_s += self.bracket_s(&exposures);
                     self.level_log.push(Logged {
                         frame_id: f.schedule.frame_id,
@@ -1710,7 +1726,7 @@ impl Session {
                                 s.pattern.clone(),
                                 &ladder,
                                 Some((s.frame_id, attempt)),
-                                0,
+                                Room::default(),
                                 std::slice::from_ref(&agent),
                             );
                             self.stats.frames += ladder.len() as u64;
@@ -1749,12 +1765,18 @@ impl Session {
                     let agents: Vec<String> = f.missed.into_iter().map(|(a, _)| a).collect();
                     debug!(frame = id, attempt, ?agents, "showing a missed frame again");
                     let s = f.schedule;
+                    // More lead and slack on every miss of it (see
+                    // `retake_slack_us`).
+                    let room = Room {
+                        lead_shift: misses,
+                        least_slack_us: crate::slack::retake_slack_us(f.overrun_us, misses),
+                    };
                     let retake = self.schedule(
                         s.kind,
                         s.pattern,
                         &s.exposures_us,
                         Some((id, attempt)),
-                        misses,
+                        room,
                         &agents,
                     );
                     flight.push_back(retake);

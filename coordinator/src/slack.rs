@@ -117,9 +117,36 @@ impl Slack {
     }
 }
 
+/// The least slack of a frame's showing again after its `misses`-th miss,
+/// when the showing it missed overran by `overrun_us`: that overrun and a
+/// quarter, doubled for every miss after the first (at most
+/// [`MAX_SLACK_US`]). The slack chosen for every frame may rightly prefer a
+/// retake now and then to more slack on all of them; but a host that keeps
+/// waking late for one frame's windows would miss it until the capture
+/// fails (at `max_retakes`), each retake as short of room as the last.
+/// Seen on the fake-GigE cameras in a stalling stretch of CI: a frame
+/// missed 26 times, by 0.1-4 ms each time, its retakes given 1.25 times the
+/// miss before.
+pub fn retake_slack_us(overrun_us: u64, misses: u32) -> u64 {
+    (overrun_us + overrun_us / 4)
+        .saturating_mul(1 << misses.saturating_sub(1).min(16))
+        .min(MAX_SLACK_US)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_frame_missed_again_gets_more_room_each_time() {
+        assert_eq!(retake_slack_us(1000, 1), 1250);
+        assert_eq!(retake_slack_us(1000, 2), 2500);
+        assert_eq!(retake_slack_us(1000, 4), 10_000);
+        assert_eq!(retake_slack_us(1000, 10), MAX_SLACK_US);
+        assert_eq!(retake_slack_us(u64::MAX / 2, 40), MAX_SLACK_US);
+        // A miss that did not overrun (a lost frame) asks for nothing more.
+        assert_eq!(retake_slack_us(0, 3), 0);
+    }
 
     #[test]
     fn keeps_the_configured_slack_until_it_has_measured_enough() {
