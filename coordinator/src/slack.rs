@@ -72,7 +72,7 @@ impl Slack {
     pub fn missed(&mut self, overrun_us: u64) {
         self.slack_us = self
             .slack_us
-            .max(overrun_us + overrun_us / 4)
+            .max(covering(overrun_us))
             .clamp(self.min_us, self.max_us());
         self.until_choice = self.until_choice.min(AFTER_MISS);
     }
@@ -128,9 +128,14 @@ impl Slack {
 /// missed 26 times, by 0.1-4 ms each time, its retakes given 1.25 times the
 /// miss before.
 pub fn retake_slack_us(overrun_us: u64, misses: u32) -> u64 {
-    (overrun_us + overrun_us / 4)
+    covering(overrun_us)
         .saturating_mul(1 << misses.saturating_sub(1).min(16))
         .min(MAX_SLACK_US)
+}
+
+/// The slack a miss by `overrun_us` asks for: that overrun and a quarter.
+fn covering(overrun_us: u64) -> u64 {
+    overrun_us.saturating_add(overrun_us / 4)
 }
 
 #[cfg(test)]
