@@ -37,6 +37,9 @@ pub struct ConflictGraph {
     memberships: Vec<u32>,
     /// Groups of vertices that every clique holds whole ([`Self::with_groups`]).
     groups: Option<Groups>,
+    /// DSATUR walks the cliques even where bitset rows would pay (tests of
+    /// the walks).
+    walk_only: bool,
 }
 
 /// Vertex groups, and each clique as a run of groups.
@@ -95,6 +98,7 @@ impl ConflictGraph {
             member_offsets,
             memberships,
             groups: None,
+            walk_only: false,
         }
     }
 
@@ -678,6 +682,12 @@ impl ConflictGraph {
         // of 120 colours), others one (half the memory traffic on the largest
         // levels, which colour in few).
         let largest = self.largest_clique() as usize;
+        if let Some(rows) = Rows::paying(self).filter(|_| !self.walk_only) {
+            return match largest.max(dense.len()) > 32 {
+                true => self.dsatur_by_rows::<2>(colour, dense, &rows),
+                false => self.dsatur_by_rows::<1>(colour, dense, &rows),
+            };
+        }
         // (The walk, by member or by group, is chosen here once: a branch in
         // the walk itself cost the planner bench's level 20-30%.)
         match (largest.max(dense.len()) > 32, self.groups.is_some()) {
@@ -779,6 +789,184 @@ impl ConflictGraph {
         }
         (colour, count)
     }
+
+    /// [`Self::dsatur_with`] on bitset rows: the same rule (most distinct
+    /// neighbour colours first, then the largest degree, then the largest
+    /// vertex; last-in first-out among equal saturations), with the true
+    /// degree for the walk's bound and each neighbour met once, in vertex
+    /// order (so its colourings can differ from the walk's, as ties fall).
+    fn dsatur_by_rows<const W: usize>(
+        &self,
+        mut colour: Vec<u32>,
+        dense: &[u32],
+        rows: &Rows,
+    ) -> (Vec<u32>, u32) {
+        let n = self.vertex_count();
+        let mut uncoloured = vec![0u64; rows.words];
+        for (v, &c) in colour.iter().enumerate() {
+            if c == u32::MAX {
+                uncoloured[v / 64] |= 1 << (v % 64);
+            }
+        }
+        let mut seen = SeenColours::<W>::new(n);
+        for &v in dense {
+            let c = colour[v as usize];
+            let (lo, row) = rows.row(v as usize);
+            for (i, (&r, &u)) in row.iter().zip(&uncoloured[lo..]).enumerate() {
+                let mut w = r & u;
+                while w != 0 {
+                    seen.insert(64 * (lo + i) + w.trailing_zeros() as usize, c);
+                    w &= w - 1;
+                }
+            }
+        }
+        let first: Vec<u32> = (0..n as u32)
+            .filter(|&v| colour[v as usize] == u32::MAX)
+            .collect();
+        let degrees: Vec<u32> = first.iter().map(|&v| rows.degree(v as usize)).collect();
+        let mut buckets: Vec<Vec<u32>> = vec![by_degree(&first, &degrees)];
+        for v in 0..n {
+            if colour[v] == u32::MAX {
+                let sat = seen.count(v) as usize;
+                if sat > 0 {
+                    if buckets.len() <= sat {
+                        buckets.resize(sat + 1, Vec::new());
+                    }
+                    buckets[sat].push(v as u32);
+                }
+            }
+        }
+        let mut top = buckets.len() - 1;
+        let mut count = dense.len() as u32;
+        loop {
+            while top > 0 && buckets[top].is_empty() {
+                top -= 1;
+            }
+            let Some(v) = buckets[top].pop() else {
+                break;
+            };
+            let v = v as usize;
+            if colour[v] != u32::MAX || seen.count(v) as usize != top {
+                continue; // stale entry
+            }
+            let c = seen.smallest_free(v);
+            colour[v] = c;
+            uncoloured[v / 64] &= !(1 << (v % 64));
+            count = count.max(c + 1);
+            let (lo, row) = rows.row(v);
+            for (i, (&r, &u)) in row.iter().zip(&uncoloured[lo..]).enumerate() {
+                let mut w = r & u;
+                while w != 0 {
+                    let u = 64 * (lo + i) + w.trailing_zeros() as usize;
+                    w &= w - 1;
+                    if seen.insert(u, c) {
+                        let sat = seen.count(u) as usize;
+                        if buckets.len() <= sat {
+                            buckets.resize(sat + 1, Vec::new());
+                        }
+                        buckets[sat].push(u as u32);
+                        top = top.max(sat);
+                    }
+                }
+            }
+        }
+        (colour, count)
+    }
+}
+
+/// A small graph's adjacency as one bitset row per vertex, for DSATUR
+/// ([`ConflictGraph::dsatur_by_rows`]). The walk over a vertex's cliques
+/// visits a neighbour once per clique they share, and where the cameras'
+/// conflict sets overlap that is most of its visits (on the orchestration
+/// bench's level of 3066 blocks, 5.0M visits for about 0.7M distinct
+/// neighbours); a row is the union of its vertex's cliques, built a word
+/// (64 vertices) at a time, and DSATUR then reads each neighbour once. Rows
+/// cost `n * n / 8` bytes, so only graphs of up to [`Rows::MAX_VERTICES`]
+/// get them, and only where building them costs less than the walk.
+struct Rows {
+    /// Words per row.
+    words: usize,
+    bits: Vec<u64>,
+    /// Each row's first and last word that may be non-zero.
+    span: Vec<(u32, u32)>,
+}
+
+impl Rows {
+    /// At most 8 MB of rows.
+    const MAX_VERTICES: usize = 8192;
+
+    /// The rows of `g` where they pay: building them (each clique's words,
+    /// once per member) costs under half the walk's visits (each clique's
+    /// members, once per member), which are scattered where the words are
+    /// read in order.
+    fn paying(g: &ConflictGraph) -> Option<Rows> {
+        let n = g.vertex_count();
+        if !(2..=Self::MAX_VERTICES).contains(&n) {
+            return None;
+        }
+        let (mut walk, mut build) = (0u64, 0u64);
+        for c in 0..g.clique_count() as u32 {
+            let clique = g.clique(c);
+            let (lo, hi) = Self::words_of(clique);
+            let s = clique.len() as u64;
+            walk += s * s;
+            build += s * u64::from(hi - lo + 1);
+        }
+        (2 * build < walk).then(|| Self::of(g))
+    }
+
+    /// The first and last word of a clique's members.
+    fn words_of(clique: &[u32]) -> (u32, u32) {
+        let (lo, hi) = clique
+            .iter()
+            .fold((u32::MAX, 0), |(lo, hi), &v| (lo.min(v), hi.max(v)));
+        (lo / 64, hi / 64)
+    }
+
+    fn of(g: &ConflictGraph) -> Rows {
+        let n = g.vertex_count();
+        let words = n.div_ceil(64);
+        let mut bits = vec![0u64; n * words];
+        let mut span = vec![(u32::MAX, 0u32); n];
+        let mut mask = vec![0u64; words];
+        for c in 0..g.clique_count() as u32 {
+            let clique = g.clique(c);
+            let (lo, hi) = Self::words_of(clique);
+            let (lo, hi) = (lo as usize, hi as usize);
+            for &v in clique {
+                mask[v as usize / 64] |= 1 << (v % 64);
+            }
+            for &v in clique {
+                let row = &mut bits[v as usize * words..][lo..=hi];
+                for (r, m) in row.iter_mut().zip(&mask[lo..=hi]) {
+                    *r |= m;
+                }
+                let s = &mut span[v as usize];
+                *s = (s.0.min(lo as u32), s.1.max(hi as u32));
+            }
+            mask[lo..=hi].fill(0);
+        }
+        // A vertex is not its own neighbour.
+        for v in 0..n {
+            bits[v * words + v / 64] &= !(1 << (v % 64));
+        }
+        Rows { words, bits, span }
+    }
+
+    /// `v`'s words from its first that may be non-zero, and that word's index.
+    #[inline]
+    fn row(&self, v: usize) -> (usize, &[u64]) {
+        let (lo, hi) = self.span[v];
+        if lo > hi {
+            return (0, &[]);
+        }
+        let row = &self.bits[v * self.words..(v + 1) * self.words];
+        (lo as usize, &row[lo as usize..=hi as usize])
+    }
+
+    fn degree(&self, v: usize) -> u32 {
+        self.row(v).1.iter().map(|w| w.count_ones()).sum()
+    }
 }
 
 /// Distinct neighbours and the cliques shared with each
@@ -803,8 +991,10 @@ struct SeenColours<const W: usize> {
     /// colour past the bits is seen)...
     slot: Vec<u32>,
     high: Vec<HighColours>,
-    /// ...and how many, per vertex (counting needs no lookup).
-    high_count: Vec<u32>,
+    /// ...and how many in all, per vertex (kept as they are inserted: a
+    /// count of the bits took a fifth of DSATUR's time, this build's
+    /// baseline x86-64 having no popcount instruction).
+    counts: Vec<u32>,
 }
 
 /// A vertex's colours from `SeenColours::LOW` on: a sorted list while it is
@@ -828,7 +1018,7 @@ impl<const W: usize> SeenColours<W> {
             low: vec![[0; W]; n],
             slot: Vec::new(),
             high: Vec::new(),
-            high_count: vec![0; n],
+            counts: vec![0; n],
         }
     }
 
@@ -839,6 +1029,7 @@ impl<const W: usize> SeenColours<W> {
             let (w, bit) = ((c / 64) as usize, 1u64 << (c % 64));
             let new = self.low[v][w] & bit == 0;
             self.low[v][w] |= bit;
+            self.counts[v] += new as u32;
             return new;
         }
         self.insert_high(v, c)
@@ -884,12 +1075,12 @@ impl<const W: usize> SeenColours<W> {
                 }
             },
         };
-        self.high_count[v] += new as u32;
+        self.counts[v] += new as u32;
         new
     }
 
     fn count(&self, v: usize) -> u32 {
-        self.low[v].iter().map(|w| w.count_ones()).sum::<u32>() + self.high_count[v]
+        self.counts[v]
     }
 
     /// The smallest colour not in `v`'s set.
@@ -1082,7 +1273,8 @@ mod tests {
         for round in 0..60 {
             let n = 20 + (rng.next_u64() % 600) as usize;
             let (groups, cliques) = grouped_level(&mut rng, n);
-            let plain = ConflictGraph::from_cliques(n, cliques.iter().map(|c| &c[..]));
+            let mut plain = ConflictGraph::from_cliques(n, cliques.iter().map(|c| &c[..]));
+            plain.walk_only = true;
             let grouped = plain.clone().with_groups(groups.iter().map(|g| &g[..]));
             assert!(grouped.groups.is_some(), "round {round}");
             // DSATUR alone, DSATUR then the tabu search, and around a dense
@@ -1173,6 +1365,89 @@ mod tests {
             assert_eq!(n as usize, dense.len().max(12), "{how:?}");
             assert!(is_proper(&g, &c));
         }
+    }
+
+    /// A vertex's bitset row is its distinct neighbours through the
+    /// cliques, and DSATUR on the rows colours levels properly, around a
+    /// dense clique too, in about as many colours as the walk (ties fall
+    /// otherwise, so not the same colours).
+    #[test]
+    fn bitset_rows_hold_the_cliques_pairs_and_colour_as_tightly_as_the_walk() {
+        let mut rng = crate::sim::Rng::new(23);
+        let (mut by_rows, mut by_walk, mut bound) = (0u32, 0u32, 0u32);
+        for round in 0..60 {
+            let n = 20 + (rng.next_u64() % 700) as usize;
+            let (groups, cliques) = grouped_level(&mut rng, n);
+            let mut g = ConflictGraph::from_cliques(n, cliques.iter().map(|c| &c[..]));
+            let rows = Rows::of(&g);
+            for v in 0..n {
+                let mut walked = HashSet::new();
+                g.for_each_neighbour(v, |u| {
+                    walked.insert(u as usize);
+                });
+                let (lo, row) = rows.row(v);
+                let mut listed = HashSet::new();
+                for (i, &w) in row.iter().enumerate() {
+                    for b in 0..64 {
+                        if w >> b & 1 == 1 {
+                            listed.insert(64 * (lo + i) + b);
+                        }
+                    }
+                }
+                assert_eq!(listed, walked, "round {round}, vertex {v}");
+                assert_eq!(rows.degree(v) as usize, walked.len());
+            }
+            let dense: Vec<u32> = groups.iter().take(3).flatten().copied().collect();
+            for d in [&[][..], &dense[..]] {
+                let mut colour = vec![u32::MAX; n];
+                for (c, &v) in d.iter().enumerate() {
+                    colour[v as usize] = c as u32;
+                }
+                let (a, count) = g.dsatur_by_rows::<2>(colour.clone(), d, &rows);
+                assert!(is_proper(&g, &a), "round {round}, dense {}", d.len());
+                assert!(a.iter().all(|&c| c < count));
+                // The dense clique keeps its colours, and none of its
+                // vertices' neighbours takes one of them where it conflicts.
+                for (c, &v) in d.iter().enumerate() {
+                    assert_eq!(a[v as usize], c as u32);
+                }
+                g.walk_only = true;
+                let (_, walked) = g.dsatur(colour, d);
+                g.walk_only = false;
+                if d.is_empty() {
+                    by_rows += count;
+                    by_walk += walked;
+                    bound += g.largest_clique();
+                }
+            }
+        }
+        // Over the 60 levels: within 2% of the walk's colours.
+        assert!(
+            bound <= by_rows && 50 * by_rows <= 51 * by_walk,
+            "{by_rows} colours against {by_walk}"
+        );
+    }
+
+    /// Rows are built only where they pay, and only for small graphs.
+    #[test]
+    fn bitset_rows_only_where_they_pay() {
+        // Many overlapping cliques over 200 vertices: the walk visits each
+        // clique once per member, the rows a few words per member.
+        let cliques: Vec<Vec<u32>> = (0..150u32).map(|i| (i..i + 50).collect()).collect();
+        let g = ConflictGraph::from_cliques(200, cliques.iter().map(|c| &c[..]));
+        assert!(Rows::paying(&g).is_some());
+        // Pairs over a wide range: a word's build for each of two visits.
+        let pairs: Vec<[u32; 2]> = (0..1000u32).map(|i| [i, (i * 7 + 500) % 2000]).collect();
+        let g = ConflictGraph::from_cliques(2000, pairs.iter().map(|c| &c[..]));
+        assert!(Rows::paying(&g).is_none());
+        // Past the size bound, never.
+        let n = Rows::MAX_VERTICES as u32 + 1;
+        let cliques: Vec<Vec<u32>> = (0..n - 64)
+            .step_by(8)
+            .map(|i| (i..i + 64).collect())
+            .collect();
+        let g = ConflictGraph::from_cliques(n as usize, cliques.iter().map(|c| &c[..]));
+        assert!(Rows::paying(&g).is_none());
     }
 
     #[test]
