@@ -253,6 +253,37 @@ pub struct Capture {
     pub stats: CaptureStats,
 }
 
+/// The floodlit brackets shown after one whose shortest exposure,
+/// `shortest` microseconds, saturated: two shorter exposures, each a quarter
+/// of the one before (down to 1 us), shown back to back. Shown one at a
+/// time, each step over the network waited for every agent's report and
+/// then a schedule's lead (6-8 ms at 16 agents); a step that turns out not
+/// to be needed costs one short window, and its exposure stays in the
+/// floodlit ladder (the darks match every floodlit exposure). The networked
+/// and the in-process captures take the same steps.
+pub fn shorter_floods(shortest: u32) -> Vec<Vec<u32>> {
+    let a = (shortest / 4).max(1);
+    let b = (a / 4).max(1);
+    if b < a {
+        vec![vec![a], vec![b]]
+    } else {
+        vec![vec![a]]
+    }
+}
+
+/// Adds the floodlit steps `shown` (brackets of `shorter_floods`, with
+/// whether each saturated some camera) to the ladder: each down to the
+/// first that did not saturate. A step after that one was not needed, and
+/// the pipelines drop its frame ([`crate::pipeline::CameraPipeline::calibrate`]).
+pub fn extend_ladder(ladder: &mut Vec<u32>, shown: &[Vec<u32>], saturated: &[bool]) {
+    for (step, &sat) in shown.iter().zip(saturated) {
+        ladder.splice(0..0, step.iter().copied());
+        if !sat {
+            break;
+        }
+    }
+}
+
 /// Runs a whole capture on simulated cameras that share one projector.
 pub fn capture_in_process(
     cameras: &mut [SimCamera],
@@ -322,28 +353,30 @@ pub fn capture_in_process(
             )
         })
         .collect();
-    let mut exposures = bracket.exposures_us.clone();
-    let mut new_pattern = true;
+    // The floodlit ladder: the bracket, extended downwards while a step
+    // saturates some camera (as the coordinator extends it).
+    let mut flood_exposures = bracket.exposures_us.clone();
+    let mut brackets = vec![flood_exposures.clone()];
+    let mut first = true;
     loop {
-        let (shots, _) = shoot(
-            &Pattern::Flood,
-            new_pattern,
-            &exposures,
-            cameras,
-            &mut stats,
-        );
-        new_pattern = false;
-        let mut saturated = false;
-        for (pl, s) in pipelines.iter_mut().zip(shots) {
-            saturated |= pl.add_flood(s);
+        let mut saturated = Vec::new();
+        for exposures in &brackets {
+            let (shots, _) = shoot(&Pattern::Flood, first, exposures, cameras, &mut stats);
+            let mut any = false;
+            for (pl, s) in pipelines.iter_mut().zip(shots) {
+                any |= pl.add_flood(s);
+            }
+            saturated.push(any);
         }
-        let shortest = pipelines[0].flood_exposures()[0];
-        if !saturated || shortest <= 1 {
+        if !first {
+            extend_ladder(&mut flood_exposures, &brackets, &saturated);
+        }
+        first = false;
+        if saturated.iter().any(|&s| !s) || flood_exposures[0] <= 1 {
             break;
         }
-        exposures = vec![(shortest / 4).max(1)];
+        brackets = shorter_floods(flood_exposures[0]);
     }
-    let flood_exposures = pipelines[0].flood_exposures();
     for r in 0..settings.dark_repeats {
         let (shots, _) = shoot(
             &Pattern::Dark,
@@ -548,5 +581,36 @@ pub fn evaluate(
             .filter(|(_, e)| e.1 > 0.0)
             .map(|(r, e)| (*r, (e.0 / e.1).sqrt()))
             .collect(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{extend_ladder, shorter_floods};
+
+    /// Two steps a quarter apart, the second dropped where it would not be
+    /// shorter (1 us is the shortest).
+    #[test]
+    fn floodlit_steps_come_two_at_a_time_a_quarter_apart_down_to_1_us() {
+        assert_eq!(shorter_floods(2500), vec![vec![625], vec![156]]);
+        assert_eq!(shorter_floods(39), vec![vec![9], vec![2]]);
+        assert_eq!(shorter_floods(8), vec![vec![2], vec![1]]);
+        assert_eq!(shorter_floods(5), vec![vec![1]]);
+        assert_eq!(shorter_floods(2), vec![vec![1]]);
+    }
+
+    /// The ladder takes the steps down to the first that did not saturate.
+    #[test]
+    fn the_ladder_stops_at_the_first_step_that_does_not_saturate() {
+        let steps = shorter_floods(2500);
+        for (saturated, ladder) in [
+            ([true, true], vec![156, 625, 2500, 10000]),
+            ([true, false], vec![156, 625, 2500, 10000]),
+            ([false, false], vec![625, 2500, 10000]),
+        ] {
+            let mut l = vec![2500, 10000];
+            extend_ladder(&mut l, &steps, &saturated);
+            assert_eq!(l, ladder, "{saturated:?}");
+        }
     }
 }

@@ -164,9 +164,15 @@ impl CameraPipeline {
     /// shortest floodlit exposure so far saturates somewhere, in which case the
     /// capture adds a shorter one.
     pub fn add_flood(&mut self, frames: Vec<RawFrame>) -> bool {
+        // This bracket's shortest exposure (frames arrive in any order
+        // where one was taken again).
+        let saturated = frames
+            .iter()
+            .min_by_key(|f| f.exposure_us)
+            .is_some_and(|f| saturates(f, &self.response, &self.params));
         self.flood_raw.extend(frames);
         self.flood_raw.sort_by_key(|f| f.exposure_us);
-        saturates(&self.flood_raw[0], &self.response, &self.params)
+        saturated
     }
 
     /// The exposures the floodlit frame was taken at; the dark frames repeat them.
@@ -207,6 +213,18 @@ impl CameraPipeline {
                 "calibration needs floodlit and dark frames ({} floodlit, {} dark brackets)",
                 self.flood_raw.len(),
                 self.darks.len()
+            ));
+        }
+        // A floodlit step the capture did not need (shown with the one
+        // before it, `capture::shorter_floods`) is shorter than every dark
+        // exposure: dropped.
+        let darkest = self.darks.iter().flatten().map(|f| f.exposure_us).min();
+        if let Some(shortest) = darkest {
+            self.flood_raw.retain(|f| f.exposure_us >= shortest);
+        }
+        if self.flood_raw.is_empty() {
+            return Err(format!(
+                "calibration: the dark frames' shortest exposure, {darkest:?} us, is longer than every floodlit one"
             ));
         }
         let exposures = self.flood_exposures();
@@ -546,6 +564,43 @@ mod tests {
             }
             pls.iter_mut().map(|pl| pl.end_level().unwrap()).collect()
         }
+    }
+
+    /// A floodlit step shorter than every dark exposure (one the capture
+    /// did not need) is dropped, and the calibration is the one without it;
+    /// darks missing a longer floodlit exposure are still refused.
+    #[test]
+    fn a_floodlit_step_the_darks_leave_out_is_dropped() {
+        let mut rig = Rig::new(3);
+        let bracket = rig.settings.bracket.exposures_us.clone();
+        let shorter = vec![(bracket[0] / 4).max(1)];
+        let calibrate = |rig: &mut Rig, floods: &[&[u32]], dark: &[u32]| {
+            let mut pl = rig.pipeline();
+            for e in floods {
+                pl.add_flood(rig.shoot(&Pattern::Flood, e));
+            }
+            for _ in 0..2 {
+                pl.add_dark(rig.shoot(&Pattern::Dark, dark));
+            }
+            pl.calibrate()
+                .map(|c| (c.flood, pl.dark.unwrap().exposures_us))
+        };
+        let (with_step, exposures) = calibrate(&mut rig, &[&bracket, &shorter], &bracket).unwrap();
+        assert_eq!(exposures, bracket);
+        // The same frames (noise follows the frame number) without the step.
+        rig.frame = 0;
+        let plain = {
+            let mut pl = rig.pipeline();
+            pl.add_flood(rig.shoot(&Pattern::Flood, &bracket));
+            rig.frame += 1; // the step's frame number
+            for _ in 0..2 {
+                pl.add_dark(rig.shoot(&Pattern::Dark, &bracket));
+            }
+            pl.calibrate().unwrap().flood
+        };
+        assert_eq!(with_step, plain);
+        let e = calibrate(&mut rig, &[&bracket], &bracket[..1]).unwrap_err();
+        assert!(e.contains("dark bracket 0 has exposures"), "{e}");
     }
 
     #[test]

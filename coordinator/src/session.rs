@@ -1827,27 +1827,27 @@ impl Session {
     async fn calibrate(&mut self) -> Result<Vec<LevelSummary>> {
         self.progress.begin("calibration".into(), 0, 1);
         let bracket = self.cfg().capture.bracket.exposures_us.clone();
-        let mut exposures = bracket.clone();
-        let mut flood = exposures.clone();
+        let mut flood = bracket.clone();
+        let mut brackets = vec![bracket];
         let mut first = true;
         loop {
-            let sat = self
-                .show(
-                    vec![(FrameKind::Flood, Some(Pattern::Flood), exposures.clone())],
-                    first as usize,
-                )
-                .await?[0];
+            let frames = brackets
+                .iter()
+                .map(|e| (FrameKind::Flood, Some(Pattern::Flood), e.clone()))
+                .collect();
+            let saturated = self.show(frames, first as usize).await?;
+            if !first {
+                common::capture::extend_ladder(&mut flood, &brackets, &saturated);
+            }
             first = false;
-            let shortest = flood[0];
-            if !sat || shortest <= 1 {
+            if saturated.iter().any(|&s| !s) || flood[0] <= 1 {
                 break;
             }
-            let shorter = (shortest / 4).max(1);
-            flood.insert(0, shorter);
-            exposures = vec![shorter];
+            // Two steps at a time (`shorter_floods`).
+            brackets = common::capture::shorter_floods(flood[0]);
             debug!(
-                shorter,
-                "the floodlit frame saturates: adding a shorter exposure"
+                shorter = ?brackets,
+                "the floodlit frame saturates: showing shorter exposures"
             );
         }
         let repeats = self.cfg().capture.dark_repeats;
