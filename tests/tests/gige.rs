@@ -10,6 +10,7 @@ use common::config::{AgentCamera, AgentConfig, DisplayDriver, RigConfig};
 use common::relight::Reconstruction;
 use common::sim::{SceneKind, SimScene};
 use common::store::Store;
+use e2e::netns::Guard;
 use e2e::{bin, small_rig, wait, Rig};
 use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
@@ -133,17 +134,19 @@ impl Gige {
 
     /// Host, coordinator and agents; returns the stored T's figures.
     fn capture(&self) -> (common::capture::Evaluation, Vec<e2e::Showing>) {
-        let mut host = self.start_host();
-        let mut coordinator = self.rig.start_coordinator();
-        let mut agents: Vec<Child> = self
-            .agent_configs
-            .iter()
-            .enumerate()
-            .map(|(i, c)| self.rig.spawn_agent(&format!("agent-{i}"), c))
-            .collect();
-        let status = wait(&mut coordinator, Duration::from_secs(300));
-        let _ = host.kill();
-        let _ = host.wait();
+        // Every process killed when this returns, on a failed assertion too.
+        let mut host = Guard(vec![self.start_host()]);
+        let mut coordinator = Guard(vec![self.rig.start_coordinator()]);
+        let mut agents = Guard(
+            self.agent_configs
+                .iter()
+                .enumerate()
+                .map(|(i, c)| self.rig.spawn_agent(&format!("agent-{i}"), c))
+                .collect(),
+        );
+        let status = wait(&mut coordinator.0[0], Duration::from_secs(300));
+        let _ = host.0[0].kill();
+        let _ = host.0[0].wait();
         let logs = || {
             format!(
                 "coordinator: {}\nagent-0: {}\nhost: {}",
@@ -157,7 +160,7 @@ impl Gige {
             "capture failed: {}",
             logs()
         );
-        for a in &mut agents {
+        for a in &mut agents.0 {
             assert!(
                 wait(a, Duration::from_secs(10)).is_some_and(|s| s.success()),
                 "{}",
@@ -256,8 +259,9 @@ fn arv_tool_lists_and_reads_the_simulated_cameras() {
         "RGB8",
         &[0.0, 0.0],
     );
-    // No coordinator: the host's cameras are up while it waits for one.
-    let mut host = g.start_host();
+    // No coordinator: the host's cameras are up while it waits for one
+    // (killed when the test ends, on a failed assertion too).
+    let _host = Guard(vec![g.start_host()]);
     let t = std::time::Instant::now();
     let list = loop {
         let out = Command::new("arv-tool-0.8").output().expect("arv-tool-0.8");
@@ -323,8 +327,6 @@ fn arv_tool_lists_and_reads_the_simulated_cameras() {
         "{own}"
     );
     assert!(own.contains(&format!("sensor {w}x{h}")), "{own}");
-    let _ = host.kill();
-    let _ = host.wait();
 }
 
 #[test]
