@@ -682,19 +682,21 @@ impl ConflictGraph {
         // of 120 colours), others one (half the memory traffic on the largest
         // levels, which colour in few).
         let largest = self.largest_clique() as usize;
+        let wide = largest.max(dense.len()) > 32;
         if let Some(rows) = Rows::paying(self).filter(|_| !self.walk_only) {
-            return match largest.max(dense.len()) > 32 {
-                true => self.dsatur_by_rows::<2>(colour, dense, &rows),
-                false => self.dsatur_by_rows::<1>(colour, dense, &rows),
+            let nb = RowWalk::new(&rows, &colour);
+            return match wide {
+                true => self.dsatur_on::<2>(colour, dense, nb),
+                false => self.dsatur_on::<1>(colour, dense, nb),
             };
         }
         // (The walk, by member or by group, is chosen here once: a branch in
         // the walk itself cost the planner bench's level 20-30%.)
-        match (largest.max(dense.len()) > 32, self.groups.is_some()) {
-            (true, true) => self.dsatur_with::<2, true>(colour, dense),
-            (true, false) => self.dsatur_with::<2, false>(colour, dense),
-            (false, true) => self.dsatur_with::<1, true>(colour, dense),
-            (false, false) => self.dsatur_with::<1, false>(colour, dense),
+        match (wide, self.groups.is_some()) {
+            (true, true) => self.dsatur_on::<2>(colour, dense, CliqueWalk::<true>::new(self)),
+            (true, false) => self.dsatur_on::<2>(colour, dense, CliqueWalk::<false>::new(self)),
+            (false, true) => self.dsatur_on::<1>(colour, dense, CliqueWalk::<true>::new(self)),
+            (false, false) => self.dsatur_on::<1>(colour, dense, CliqueWalk::<false>::new(self)),
         }
     }
 
@@ -710,29 +712,23 @@ impl ConflictGraph {
         }
     }
 
-    fn dsatur_with<const W: usize, const GROUPED: bool>(
+    /// DSATUR over `nb`'s neighbourhoods: the vertex with the most distinct
+    /// neighbour colours next, then the largest degree (`nb`'s), then the
+    /// largest vertex; last-in first-out among equal saturations.
+    fn dsatur_on<const W: usize>(
         &self,
         mut colour: Vec<u32>,
         dense: &[u32],
+        mut nb: impl Neighbourhoods,
     ) -> (Vec<u32>, u32) {
         let n = self.vertex_count();
-        // A neighbour met again through another clique changes nothing (its
-        // colour is already seen), so each vertex's walk skips those it met
-        // already. Where the cameras' conflict sets overlap that is most of
-        // the walk: on the orchestration bench's level of 3066 blocks, 4.3M
-        // of its 5.0M visits, which takes DSATUR from 23-27 to 17-21 ms
-        // there. The walk's order, and with it the colouring, stays that of
-        // the cliques.
-        let mut met = vec![u32::MAX; n];
         // Distinct colours seen among each vertex's neighbours: colours below 64
         // as a bitmask, the rest (large levels only) in a sorted list.
         let mut seen = SeenColours::<W>::new(n);
         for &v in dense {
             let c = colour[v as usize];
-            self.walk::<GROUPED>(v as usize, &mut met, |u| {
-                if colour[u as usize] == u32::MAX {
-                    seen.insert(u as usize, c);
-                }
+            nb.each_uncoloured(v as usize, &colour, |u| {
+                seen.insert(u, c);
             });
         }
         // A bucket queue on saturation (lazy: a vertex is pushed again whenever
@@ -742,88 +738,7 @@ impl ConflictGraph {
         let first: Vec<u32> = (0..n as u32)
             .filter(|&v| colour[v as usize] == u32::MAX)
             .collect();
-        let degrees: Vec<u32> = first
-            .iter()
-            .map(|&v| self.degree_bound(v as usize))
-            .collect();
-        let first = by_degree(&first, &degrees);
-        let mut buckets: Vec<Vec<u32>> = vec![first];
-        for v in 0..n {
-            if colour[v] == u32::MAX {
-                let sat = seen.count(v) as usize;
-                if sat > 0 {
-                    if buckets.len() <= sat {
-                        buckets.resize(sat + 1, Vec::new());
-                    }
-                    buckets[sat].push(v as u32);
-                }
-            }
-        }
-        let mut top = buckets.len() - 1;
-        let mut count = dense.len() as u32;
-        loop {
-            while top > 0 && buckets[top].is_empty() {
-                top -= 1;
-            }
-            let Some(v) = buckets[top].pop() else {
-                break;
-            };
-            let v = v as usize;
-            if colour[v] != u32::MAX || seen.count(v) as usize != top {
-                continue; // stale entry
-            }
-            let c = seen.smallest_free(v);
-            colour[v] = c;
-            count = count.max(c + 1);
-            self.walk::<GROUPED>(v, &mut met, |u| {
-                let u = u as usize;
-                if colour[u] == u32::MAX && seen.insert(u, c) {
-                    let sat = seen.count(u) as usize;
-                    if buckets.len() <= sat {
-                        buckets.resize(sat + 1, Vec::new());
-                    }
-                    buckets[sat].push(u as u32);
-                    top = top.max(sat);
-                }
-            });
-        }
-        (colour, count)
-    }
-
-    /// [`Self::dsatur_with`] on bitset rows: the same rule (most distinct
-    /// neighbour colours first, then the largest degree, then the largest
-    /// vertex; last-in first-out among equal saturations), with the true
-    /// degree for the walk's bound and each neighbour met once, in vertex
-    /// order (so its colourings can differ from the walk's, as ties fall).
-    fn dsatur_by_rows<const W: usize>(
-        &self,
-        mut colour: Vec<u32>,
-        dense: &[u32],
-        rows: &Rows,
-    ) -> (Vec<u32>, u32) {
-        let n = self.vertex_count();
-        let mut uncoloured = vec![0u64; rows.words];
-        for (v, &c) in colour.iter().enumerate() {
-            if c == u32::MAX {
-                uncoloured[v / 64] |= 1 << (v % 64);
-            }
-        }
-        let mut seen = SeenColours::<W>::new(n);
-        for &v in dense {
-            let c = colour[v as usize];
-            let (lo, row) = rows.row(v as usize);
-            for (i, (&r, &u)) in row.iter().zip(&uncoloured[lo..]).enumerate() {
-                let mut w = r & u;
-                while w != 0 {
-                    seen.insert(64 * (lo + i) + w.trailing_zeros() as usize, c);
-                    w &= w - 1;
-                }
-            }
-        }
-        let first: Vec<u32> = (0..n as u32)
-            .filter(|&v| colour[v as usize] == u32::MAX)
-            .collect();
-        let degrees: Vec<u32> = first.iter().map(|&v| rows.degree(v as usize)).collect();
+        let degrees: Vec<u32> = first.iter().map(|&v| nb.degree(v as usize)).collect();
         let mut buckets: Vec<Vec<u32>> = vec![by_degree(&first, &degrees)];
         for v in 0..n {
             if colour[v] == u32::MAX {
@@ -851,31 +766,108 @@ impl ConflictGraph {
             }
             let c = seen.smallest_free(v);
             colour[v] = c;
-            uncoloured[v / 64] &= !(1 << (v % 64));
             count = count.max(c + 1);
-            let (lo, row) = rows.row(v);
-            for (i, (&r, &u)) in row.iter().zip(&uncoloured[lo..]).enumerate() {
-                let mut w = r & u;
-                while w != 0 {
-                    let u = 64 * (lo + i) + w.trailing_zeros() as usize;
-                    w &= w - 1;
-                    if seen.insert(u, c) {
-                        let sat = seen.count(u) as usize;
-                        if buckets.len() <= sat {
-                            buckets.resize(sat + 1, Vec::new());
-                        }
-                        buckets[sat].push(u as u32);
-                        top = top.max(sat);
+            nb.each_uncoloured(v, &colour, |u| {
+                if seen.insert(u, c) {
+                    let sat = seen.count(u) as usize;
+                    if buckets.len() <= sat {
+                        buckets.resize(sat + 1, Vec::new());
                     }
+                    buckets[sat].push(u as u32);
+                    top = top.max(sat);
                 }
-            }
+            });
         }
         (colour, count)
     }
 }
 
+/// How DSATUR meets the neighbours of a vertex it has just coloured.
+trait Neighbourhoods {
+    /// `v`'s degree, or a bound on it: the order of DSATUR's first bucket.
+    fn degree(&self, v: usize) -> u32;
+    /// Calls `f` once for every neighbour of `v` that `colour` leaves
+    /// uncoloured (`v` was just coloured, or is one of the dense clique's).
+    fn each_uncoloured(&mut self, v: usize, colour: &[u32], f: impl FnMut(usize));
+}
+
+/// The walk over a vertex's cliques (by group where `GROUPED` and the graph
+/// has groups, else by member), in the cliques' order. A neighbour met again
+/// through another clique changes nothing (its colour is already seen), so
+/// each vertex's walk skips those it met already (`met`). Where the
+/// cameras' conflict sets overlap that is most of the walk: on the
+/// orchestration bench's level of 3066 blocks, 4.3M of its 5.0M visits,
+/// which took DSATUR from 23-27 to 17-21 ms there.
+struct CliqueWalk<'a, const GROUPED: bool> {
+    graph: &'a ConflictGraph,
+    met: Vec<u32>,
+}
+
+impl<'a, const GROUPED: bool> CliqueWalk<'a, GROUPED> {
+    fn new(graph: &'a ConflictGraph) -> Self {
+        CliqueWalk {
+            graph,
+            met: vec![u32::MAX; graph.vertex_count()],
+        }
+    }
+}
+
+impl<const GROUPED: bool> Neighbourhoods for CliqueWalk<'_, GROUPED> {
+    fn degree(&self, v: usize) -> u32 {
+        self.graph.degree_bound(v)
+    }
+
+    #[inline(always)]
+    fn each_uncoloured(&mut self, v: usize, colour: &[u32], mut f: impl FnMut(usize)) {
+        self.graph.walk::<GROUPED>(v, &mut self.met, |u| {
+            if colour[u as usize] == u32::MAX {
+                f(u as usize);
+            }
+        });
+    }
+}
+
+/// Bitset rows ([`Rows`]): each neighbour once, in vertex order, with the
+/// true degree (so the colourings can differ from the walk's, as ties fall).
+struct RowWalk<'a> {
+    rows: &'a Rows,
+    /// A bit per vertex not yet coloured.
+    uncoloured: Vec<u64>,
+}
+
+impl<'a> RowWalk<'a> {
+    fn new(rows: &'a Rows, colour: &[u32]) -> Self {
+        let mut uncoloured = vec![0u64; rows.words];
+        for (v, &c) in colour.iter().enumerate() {
+            if c == u32::MAX {
+                uncoloured[v / 64] |= 1 << (v % 64);
+            }
+        }
+        RowWalk { rows, uncoloured }
+    }
+}
+
+impl Neighbourhoods for RowWalk<'_> {
+    fn degree(&self, v: usize) -> u32 {
+        self.rows.degree(v)
+    }
+
+    #[inline(always)]
+    fn each_uncoloured(&mut self, v: usize, _: &[u32], mut f: impl FnMut(usize)) {
+        self.uncoloured[v / 64] &= !(1 << (v % 64));
+        let (lo, row) = self.rows.row(v);
+        for (i, (&r, &u)) in row.iter().zip(&self.uncoloured[lo..]).enumerate() {
+            let mut w = r & u;
+            while w != 0 {
+                f(64 * (lo + i) + w.trailing_zeros() as usize);
+                w &= w - 1;
+            }
+        }
+    }
+}
+
 /// A small graph's adjacency as one bitset row per vertex, for DSATUR
-/// ([`ConflictGraph::dsatur_by_rows`]). The walk over a vertex's cliques
+/// ([`RowWalk`]). The walk over a vertex's cliques
 /// visits a neighbour once per clique they share, and where the cameras'
 /// conflict sets overlap that is most of its visits (on the orchestration
 /// bench's level of 3066 blocks, 5.0M visits for about 0.7M distinct
@@ -1403,7 +1395,7 @@ mod tests {
                 for (c, &v) in d.iter().enumerate() {
                     colour[v as usize] = c as u32;
                 }
-                let (a, count) = g.dsatur_by_rows::<2>(colour.clone(), d, &rows);
+                let (a, count) = g.dsatur_on::<2>(colour.clone(), d, RowWalk::new(&rows, &colour));
                 assert!(is_proper(&g, &a), "round {round}, dense {}", d.len());
                 assert!(a.iter().all(|&c| c < count));
                 // The dense clique keeps its colours, and none of its
