@@ -257,10 +257,10 @@ pub struct Capture {
 /// `shortest` microseconds, saturated: two shorter exposures, each a quarter
 /// of the one before (down to 1 us), shown back to back. Shown one at a
 /// time, each step over the network waited for every agent's report and
-/// then a schedule's lead (6-8 ms at 16 agents); a step that turns out not
-/// to be needed costs one short window, and its exposure stays in the
-/// floodlit ladder (the darks match every floodlit exposure). The networked
-/// and the in-process captures take the same steps.
+/// then a schedule's lead (6-8 ms at 16 agents); a second step that turns
+/// out not to be needed costs one short window, and stays out of the
+/// floodlit ladder ([`extend_ladder`]). The networked and the in-process
+/// captures take the same steps.
 pub fn shorter_floods(shortest: u32) -> Vec<Vec<u32>> {
     let a = (shortest / 4).max(1);
     let b = (a / 4).max(1);

@@ -160,9 +160,9 @@ impl CameraPipeline {
         self.pixels
     }
 
-    /// Adds floodlit exposures (kept sorted by exposure time). Returns whether the
-    /// shortest floodlit exposure so far saturates somewhere, in which case the
-    /// capture adds a shorter one.
+    /// Adds floodlit exposures (kept sorted by exposure time). Returns whether
+    /// the shortest exposure of these frames saturates somewhere, in which case
+    /// the capture adds shorter ones (`capture::shorter_floods`).
     pub fn add_flood(&mut self, frames: Vec<RawFrame>) -> bool {
         // This bracket's shortest exposure (frames arrive in any order
         // where one was taken again).
