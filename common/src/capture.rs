@@ -271,9 +271,9 @@ pub fn shorter_floods(shortest: u32) -> Vec<Vec<u32>> {
     }
 }
 
-/// Adds the floodlit steps `shown` (brackets of `shorter_floods`, with
-/// whether each saturated some camera) to the ladder: each down to the
-/// first that did not saturate. A step after that one was not needed, and
+/// Adds the floodlit brackets `shown` (the configured bracket first, then
+/// those of `shorter_floods`), with whether each saturated some camera, to
+/// the ladder: each down to the first that did not saturate. A step after that one was not needed, and
 /// the pipelines drop its frame ([`crate::pipeline::CameraPipeline::calibrate`]).
 pub fn extend_ladder(ladder: &mut Vec<u32>, shown: &[Vec<u32>], saturated: &[bool]) {
     for (step, &sat) in shown.iter().zip(saturated) {
@@ -355,8 +355,8 @@ pub fn capture_in_process(
         .collect();
     // The floodlit ladder: the bracket, extended downwards while a step
     // saturates some camera (as the coordinator extends it).
-    let mut flood_exposures = bracket.exposures_us.clone();
-    let mut brackets = vec![flood_exposures.clone()];
+    let mut flood_exposures = Vec::new();
+    let mut brackets = vec![bracket.exposures_us.clone()];
     let mut first = true;
     loop {
         let mut saturated = Vec::new();
@@ -368,10 +368,8 @@ pub fn capture_in_process(
             }
             saturated.push(any);
         }
-        if !first {
-            extend_ladder(&mut flood_exposures, &brackets, &saturated);
-        }
         first = false;
+        extend_ladder(&mut flood_exposures, &brackets, &saturated);
         if saturated.iter().any(|&s| !s) || flood_exposures[0] <= 1 {
             break;
         }
@@ -611,6 +609,12 @@ mod tests {
             let mut l = vec![2500, 10000];
             extend_ladder(&mut l, &steps, &saturated);
             assert_eq!(l, ladder, "{saturated:?}");
+        }
+        // The configured bracket starts the ladder, saturated or not.
+        for sat in [true, false] {
+            let mut l = Vec::new();
+            extend_ladder(&mut l, &[vec![2500, 10000]], &[sat]);
+            assert_eq!(l, vec![2500, 10000]);
         }
     }
 }

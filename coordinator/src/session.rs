@@ -1827,7 +1827,7 @@ impl Session {
     async fn calibrate(&mut self) -> Result<Vec<LevelSummary>> {
         self.progress.begin("calibration".into(), 0, 1);
         let bracket = self.cfg().capture.bracket.exposures_us.clone();
-        let mut flood = bracket.clone();
+        let mut flood = Vec::new();
         let mut brackets = vec![bracket];
         let mut first = true;
         loop {
@@ -1836,10 +1836,8 @@ impl Session {
                 .map(|e| (FrameKind::Flood, Some(Pattern::Flood), e.clone()))
                 .collect();
             let saturated = self.show(frames, first as usize).await?;
-            if !first {
-                common::capture::extend_ladder(&mut flood, &brackets, &saturated);
-            }
             first = false;
+            common::capture::extend_ladder(&mut flood, &brackets, &saturated);
             if saturated.iter().any(|&s| !s) || flood[0] <= 1 {
                 break;
             }
