@@ -8,7 +8,8 @@
 //!
 //! `TABU_WORK`: the tabu search's work per level after DSATUR (0, the
 //! default: DSATUR alone; a capture gives it its bracket's exposure time
-//! in microseconds times `colouring::TABU_WORK_PER_US`).
+//! in microseconds times `colouring::TABU_WORK_PER_US`). `RUST_LOG=debug`
+//! shows each search's bounds and work.
 use common::acquisition::AdaptivePlanner;
 use common::colouring::Colouring;
 use common::geometry::{BlockGrid, ProjectorSize};
@@ -16,6 +17,7 @@ use common::store::Store;
 use std::time::Instant;
 
 fn main() -> Result<(), String> {
+    common::logging::init(false);
     let mut args = std::env::args().skip(1);
     let dir = args
         .next()

@@ -327,6 +327,7 @@ impl ConflictGraph {
     /// levels of 256 and 3066 blocks, 32 and 116, both the largest there is
     /// (checked exhaustively), against listed cliques of 28 and 112). Its
     /// members (their count a lower bound on the colours) and the work spent.
+    /// On bitset rows where they pay ([`Self::grown_on_rows`]).
     pub fn grown_clique(&self, colour: &[u32], budget: u64) -> (Vec<u32>, u64) {
         let n = self.vertex_count();
         let degree: Vec<u32> = (0..n).map(|v| self.degree_bound(v)).collect();
@@ -339,13 +340,16 @@ impl ConflictGraph {
         };
         let mut starts: Vec<u32> = (0..n as u32).collect();
         starts.sort_unstable_by_key(|&v| order(v));
+        // No clique outgrows a proper colouring's colours.
+        let colours = colour.iter().max().map_or(0, |&c| c + 1);
+        if let Some(rows) = Rows::paying(self).filter(|_| !self.walk_only) {
+            return self.grown_on_rows(&rows, &starts, colours, &order, budget);
+        }
         // mark[u] == stamp: u is adjacent to every member so far.
         let mut mark = vec![0u32; n];
         let mut stamp = 0u32;
         let (mut best, mut members, mut spent) = (Vec::new(), Vec::new(), 0u64);
         let mut cand: Vec<u32> = Vec::new();
-        // No clique outgrows a proper colouring's colours.
-        let colours = colour.iter().max().map_or(0, |&c| c + 1);
         for &s in &starts {
             if spent >= budget || best.len() as u32 >= colours {
                 break;
@@ -382,6 +386,74 @@ impl ConflictGraph {
                     }
                 });
                 spent += degree[u] as u64;
+            }
+            if members.len() > best.len() {
+                std::mem::swap(&mut best, &mut members);
+            }
+        }
+        (best, spent)
+    }
+
+    /// [`Self::grown_clique`] on bitset rows: the same members from each
+    /// start, the candidates left after each join one AND of rows (a word
+    /// per 64 vertices, where the walk visits each member's cliques), and a
+    /// start given up once what is left cannot outgrow the best; the rows'
+    /// building counted as work (`Rows::paying`'s estimate). So the budget
+    /// reaches more starts. The first start is always grown.
+    fn grown_on_rows<K: Ord>(
+        &self,
+        rows: &Rows,
+        starts: &[u32],
+        colours: u32,
+        order: &impl Fn(u32) -> K,
+        budget: u64,
+    ) -> (Vec<u32>, u64) {
+        let words = rows.words;
+        let mut spent: u64 = (0..self.clique_count() as u32)
+            .map(|c| {
+                let (lo, hi) = Rows::words_of(self.clique(c));
+                self.clique(c).len() as u64 * u64::from(hi - lo + 1)
+            })
+            .sum();
+        let (mut best, mut members) = (Vec::new(), Vec::new());
+        let mut cand = vec![0u64; words];
+        for &s in starts {
+            if (spent >= budget && !best.is_empty()) || best.len() as u32 >= colours {
+                break;
+            }
+            let (lo, row) = rows.row(s as usize);
+            cand.fill(0);
+            cand[lo..lo + row.len()].copy_from_slice(row);
+            spent += words as u64;
+            members.clear();
+            members.push(s);
+            loop {
+                // The best-ordered candidate left, and how many are left.
+                let (mut pick, mut left) = (None::<u32>, 0usize);
+                for (i, &w) in cand.iter().enumerate() {
+                    let mut w = w;
+                    while w != 0 {
+                        let u = (i * 64) as u32 + w.trailing_zeros();
+                        if pick.is_none_or(|p| order(u) < order(p)) {
+                            pick = Some(u);
+                        }
+                        left += 1;
+                        w &= w - 1;
+                    }
+                }
+                spent += (words + left) as u64;
+                let Some(u) = pick else { break };
+                if members.len() + left <= best.len() {
+                    break;
+                }
+                members.push(u);
+                let (lo, row) = rows.row(u as usize);
+                cand[..lo].fill(0);
+                for (c, r) in cand[lo..lo + row.len()].iter_mut().zip(row) {
+                    *c &= r;
+                }
+                cand[lo + row.len()..].fill(0);
+                spent += words as u64;
             }
             if members.len() > best.len() {
                 std::mem::swap(&mut best, &mut members);
@@ -1608,6 +1680,51 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// The rows grow the walk's clique, for less work: on the orchestration
+    /// bench's level of 256 blocks (dsatur 32 colours, listed cliques of 28)
+    /// the walk's eighth of the budget reached a clique of 28 and the search
+    /// spent the rest failing; the rows reach the 32 with 5k of work.
+    #[test]
+    fn a_clique_grown_on_rows_is_the_walks() {
+        // Overlapping cliques over a window, as cameras' candidate sets
+        // overlap; from sparse (the walk) to dense (the rows).
+        let mut rng = crate::sim::rng::Rng::new(23);
+        let (mut on_rows, mut rows_work, mut walks_work) = (0, 0, 0);
+        for round in 0..40 {
+            let n = 40 + (rng.next_u64() % 160) as u32;
+            let size = 2 + round % 20;
+            let cliques: Vec<Vec<u32>> = (0..n / 2)
+                .map(|_| {
+                    let at = rng.next_u64() % n as u64;
+                    let mut c: Vec<u32> = (0..size)
+                        .map(|_| ((at + rng.next_u64() % 32) % n as u64) as u32)
+                        .collect();
+                    c.sort_unstable();
+                    c.dedup();
+                    c
+                })
+                .collect();
+            let mut g = ConflictGraph::from_cliques(n as usize, cliques.iter().map(|c| &c[..]));
+            let (colour, _) = g.colour_within(&[], Colouring::Dsatur, 0);
+            let paying = Rows::paying(&g).is_some();
+            on_rows += paying as u32;
+            let (grown, work) = g.grown_clique(&colour, u64::MAX);
+            g.walk_only = true;
+            let (walk, walk_work) = g.grown_clique(&colour, u64::MAX);
+            assert_eq!(grown, walk, "round {round}: n {n}, cliques of {size}");
+            if paying {
+                (rows_work, walks_work) = (rows_work + work, walks_work + walk_work);
+            }
+        }
+        assert!((10..40).contains(&on_rows), "{on_rows} of 40 on rows");
+        // Where the rows pay, the same cliques for under a third of the work
+        // (a few times more on the sparsest, 10x on the densest).
+        assert!(
+            3 * rows_work < walks_work,
+            "{rows_work} against {walks_work}"
+        );
     }
 
     #[test]
