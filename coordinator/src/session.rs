@@ -2333,22 +2333,32 @@ impl Session {
     }
 }
 
-/// Lowers the calling thread's priority (nice 10, Linux; the threads it
-/// starts inherit it): the store's writing thread, which encodes, writes and
-/// syncs a level while the next one is planned and captured. At a level's
+/// Makes the calling thread run only on CPU nothing else wants (Linux
+/// `SCHED_IDLE`; the threads it starts inherit it; nice 10 where that is
+/// refused): the store's writing thread, which encodes, writes and syncs a
+/// level while the next one is planned and captured. At a level's
 /// transition the agents finishing their levels and the planning of the next
 /// are what the cameras wait for; at normal priority the writing took a
-/// sixth of this host's CPU there (two cores, 16 agents). Nothing waits for
-/// it before the next level's end, and the capture's end, where nothing else
-/// runs. Without the permission it keeps its priority.
+/// sixth of this host's CPU there (two cores, 16 agents), at nice 10 still
+/// 55 of the 442 ms of CPU the bench's transitions took (perf, 2026-12-24):
+/// the file system's work in the write calls, which a nice value only
+/// weighs. Nothing waits for it before the next level's end, and the
+/// capture's end, where nothing else runs; a level's frames leave the cores
+/// idle more than half the time at 16 agents.
 #[cfg(target_os = "linux")]
 fn background_priority() {
-    // SAFETY: a plain system call on the calling thread (`who` 0: on Linux
-    // the nice value is per thread).
+    let param = libc::sched_param { sched_priority: 0 };
+    // SAFETY: plain system calls on the calling thread (`pid`/`who` 0: on
+    // Linux the policy and the nice value are per thread); `param` outlives
+    // the call.
+    if unsafe { libc::sched_setscheduler(0, libc::SCHED_IDLE, &param) } == 0 {
+        return;
+    }
+    let idle = std::io::Error::last_os_error();
     let r = unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, 10) };
     if r != 0 {
         debug!(
-            "the store's thread keeps its priority: {}",
+            "the store's thread keeps its priority: SCHED_IDLE: {idle}; nice 10: {}",
             std::io::Error::last_os_error()
         );
     }
