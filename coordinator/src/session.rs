@@ -873,6 +873,18 @@ struct InFlight {
     missed: Vec<(String, u32)>,
     /// The latest of the agents' overruns reported so far (microseconds).
     overrun_us: u64,
+    /// Whether its overrun teaches the slack (`Slack`): only a first
+    /// showing scheduled behind another in flight. One scheduled with none
+    /// in flight comes after a pause (a level's first frame, a calibration
+    /// step), when the agents are busy with what the pause was for, and a
+    /// retake goes to the agents that were late; their lateness measures
+    /// that, not the cameras' trigger latency, and a retake carries room of
+    /// its own (`retake_slack_us`). In 16-agent captures on 2 cores, 21% of
+    /// the levels' first frames and 12% of the calibration's started late
+    /// (p90 2.2 ms), and retakes of them 2.6-3 ms late, against 4 of 3840
+    /// frames inside the levels; learnt, those overruns held the slack of
+    /// hundreds of frames at 1.3-3 ms (up to 0.15 s of a 3.4 s capture).
+    teaches_slack: bool,
 }
 
 /// A frame shown in the current level (or calibration): what a rejoining
@@ -1519,6 +1531,7 @@ impl Session {
             planned_end_ns: display_start_ns + busy_ns,
             missed: Vec::new(),
             overrun_us: 0,
+            teaches_slack: false,
         }
     }
 
@@ -1570,7 +1583,7 @@ impl Session {
                 if let Some((i, agent)) = replay.pop_front() {
                     let l = self.level_log[i].clone();
                     let attempt = self.next_attempt(l.frame_id);
-                    let f = self.schedule(
+                    let mut f = self.schedule(
                         l.kind,
                         l.pattern,
                         &l.exposures_us,
@@ -1579,6 +1592,7 @@ impl Session {
                         &[agent],
                     );
                     self.stats.frames += l.exposures_us.len() as u64;
+                    f.teaches_slack = f.schedule.attempt == 0 && !flight.is_empty();
                     flight.push_back(f);
                 } else if next < frames.len()
                     && self.away.is_empty()
@@ -1590,7 +1604,7 @@ impl Session {
                 {
                     let (kind, pattern, exposures) = frames[next].clone();
                     let everyone: Vec<String> = self.agents.keys().cloned().collect();
-                    let f = self.schedule(
+                    let mut f = self.schedule(
                         kind,
                         pattern.clone(),
                         &exposures,
@@ -1607,6 +1621,7 @@ impl Session {
                     });
                     self.stats.frames += exposures.len() as u64;
                     self.stats.patterns += (next < new_patterns) as u64;
+                    f.teaches_slack = f.schedule.attempt == 0 && !flight.is_empty();
                     flight.push_back(f);
                     next += 1;
                     // The plan right behind the first frame's schedule: the
@@ -1680,7 +1695,7 @@ impl Session {
                             .max()
                             .unwrap_or(0);
                         flight[pos].overrun_us = flight[pos].overrun_us.max(overrun_us);
-                        if d.missed {
+                        if d.missed && flight[pos].teaches_slack {
                             let before = self.slack.current_us();
                             self.slack.missed(overrun_us);
                             if self.slack.current_us() > before {
@@ -1755,8 +1770,11 @@ impl Session {
             while let Some(pos) = flight.iter().position(|f| f.waiting.is_empty()) {
                 let f = flight.remove(pos).unwrap();
                 let id = f.schedule.frame_id;
-                self.slack
-                    .showing(f.overrun_us, f.schedule.window_ns / 1000);
+                let window_us = f.schedule.window_ns / 1000;
+                match f.teaches_slack {
+                    true => self.slack.showing(f.overrun_us, window_us),
+                    false => self.slack.untaught_showing(window_us),
+                }
                 if !f.missed.is_empty() {
                     // One showing again for every agent that missed this one;
                     // it stands in for their share of the frame.

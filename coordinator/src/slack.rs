@@ -85,6 +85,17 @@ impl Slack {
             self.overruns_us.pop_front();
         }
         self.overruns_us.push_back(overrun_us);
+        self.untaught_showing(window_us);
+    }
+
+    /// A showing whose overrun says nothing of the trigger latency (one
+    /// scheduled after a pause, a retake: the session's `teaches_slack`):
+    /// it counts towards the next choice but its overrun is not kept. After
+    /// a pause (a level's transition, a calibration step) the agents are
+    /// busy with what the pause was for, and a schedule reaches them late
+    /// for that reason; slack on every window would pay for it in every
+    /// frame, where a retake of the few it makes late pays once.
+    pub fn untaught_showing(&mut self, window_us: u64) {
         self.until_choice -= 1;
         if self.until_choice == 0 {
             self.until_choice = EVERY;
@@ -197,6 +208,33 @@ mod tests {
         };
         assert_eq!(feed(128), 100);
         assert_eq!(feed(2), 5000);
+    }
+
+    #[test]
+    fn untaught_showings_count_but_teach_nothing() {
+        // The same late showings, once in the stream and once after pauses.
+        let run = |untaught: bool| {
+            let mut s = Slack::new(2000, 50, 10_000);
+            for i in 0..64 {
+                let late = if i % 2 == 0 { 3000 } else { 0 };
+                match untaught && i % 2 == 0 {
+                    true => s.untaught_showing(12_500),
+                    false => s.showing(late, 12_500),
+                }
+            }
+            s.current_us()
+        };
+        // Every other showing 3 ms late: covering them (3 ms a frame) is
+        // cheaper than a retake (12.5 ms) every other frame.
+        assert_eq!(run(false), 3000);
+        // After pauses, they are retaken instead; and the first choice
+        // still comes after FIRST showings, away from the configured 2 ms.
+        assert_eq!(run(true), 50);
+        let mut s = Slack::new(2000, 50, 10_000);
+        for _ in 0..FIRST {
+            s.untaught_showing(12_500);
+        }
+        assert_eq!(s.current_us(), 50);
     }
 
     #[test]
