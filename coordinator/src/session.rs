@@ -873,7 +873,7 @@ struct InFlight {
     missed: Vec<(String, u32)>,
     /// The latest of the agents' overruns reported so far (microseconds).
     overrun_us: u64,
-    /// Whether its overrun teaches the slack (`Slack`): only a first
+    /// Whether its overrun is kept by the slack (`Slack`): only a first
     /// showing scheduled behind another in flight. One scheduled with none
     /// in flight comes after a pause (a level's first frame, a calibration
     /// step), when the agents are busy with what the pause was for, and a
@@ -882,8 +882,12 @@ struct InFlight {
     /// its own (`retake_slack_us`). In 16-agent captures on 2 cores, 21% of
     /// the levels' first frames and 12% of the calibration's started late
     /// (p90 2.2 ms), and retakes of them 2.6-3 ms late, against 4 of 3840
-    /// frames inside the levels; learnt, those overruns held the slack of
+    /// frames inside the levels; kept, those overruns held the slack of
     /// hundreds of frames at 1.3-3 ms (up to 0.15 s of a 3.4 s capture).
+    /// Missed, any showing still widens the slack at once for the next few
+    /// (`Slack::missed`): the frames right behind meet the same busy agents.
+    /// Without that widening, software triggers missed a quarter more
+    /// windows inside the levels (105 against 76 over eight pairs).
     teaches_slack: bool,
 }
 
@@ -1695,7 +1699,7 @@ impl Session {
                             .max()
                             .unwrap_or(0);
                         flight[pos].overrun_us = flight[pos].overrun_us.max(overrun_us);
-                        if d.missed && flight[pos].teaches_slack {
+                        if d.missed {
                             let before = self.slack.current_us();
                             self.slack.missed(overrun_us);
                             if self.slack.current_us() > before {
