@@ -1587,7 +1587,7 @@ impl Session {
                 if let Some((i, agent)) = replay.pop_front() {
                     let l = self.level_log[i].clone();
                     let attempt = self.next_attempt(l.frame_id);
-                    let mut f = self.schedule(
+                    let f = self.schedule(
                         l.kind,
                         l.pattern,
                         &l.exposures_us,
@@ -1596,7 +1596,7 @@ impl Session {
                         &[agent],
                     );
                     self.stats.frames += l.exposures_us.len() as u64;
-                    f.teaches_slack = f.schedule.attempt == 0 && !flight.is_empty();
+                    // (A replay, like a retake, teaches the slack nothing.)
                     flight.push_back(f);
                 } else if next < frames.len()
                     && self.away.is_empty()
