@@ -299,9 +299,11 @@ impl ConflictGraph {
         match how {
             Colouring::Greedy => self.greedy(colour, dense.len() as u32),
             Colouring::Dsatur => {
-                let (mut colour, mut count) = self.dsatur(colour, dense);
+                // The rows, where they pay, serve DSATUR and the search's bound.
+                let rows = self.rows();
+                let (mut colour, mut count) = self.dsatur_with(colour, dense, rows.as_ref());
                 if dense.is_empty() {
-                    self.tabu(&mut colour, &mut count, search);
+                    self.tabu(&mut colour, &mut count, search, rows.as_ref());
                 }
                 (colour, count)
             }
@@ -317,6 +319,12 @@ impl ConflictGraph {
             .unwrap_or(0)
     }
 
+    /// Bitset rows of the graph where they pay (`Rows::paying`), unless a
+    /// test pins the walk.
+    fn rows(&self) -> Option<Rows> {
+        Rows::paying(self).filter(|_| !self.walk_only)
+    }
+
     /// A clique of the graph itself, not only a listed one, grown greedily
     /// from a proper colouring: from a vertex of the highest colour, each
     /// next member the vertex of highest colour (then largest degree bound)
@@ -329,6 +337,16 @@ impl ConflictGraph {
     /// members (their count a lower bound on the colours) and the work spent.
     /// On bitset rows where they pay ([`Self::grown_on_rows`]).
     pub fn grown_clique(&self, colour: &[u32], budget: u64) -> (Vec<u32>, u64) {
+        self.grown_clique_with(colour, budget, self.rows().as_ref())
+    }
+
+    /// [`Self::grown_clique`] on `rows` when given (the colouring's own).
+    fn grown_clique_with(
+        &self,
+        colour: &[u32],
+        budget: u64,
+        rows: Option<&Rows>,
+    ) -> (Vec<u32>, u64) {
         let n = self.vertex_count();
         let degree: Vec<u32> = (0..n).map(|v| self.degree_bound(v)).collect();
         let order = |v: u32| {
@@ -342,8 +360,8 @@ impl ConflictGraph {
         starts.sort_unstable_by_key(|&v| order(v));
         // No clique outgrows a proper colouring's colours.
         let colours = colour.iter().max().map_or(0, |&c| c + 1);
-        if let Some(rows) = Rows::paying(self).filter(|_| !self.walk_only) {
-            return self.grown_on_rows(&rows, &starts, colours, &order, budget);
+        if let Some(rows) = rows {
+            return self.grown_on_rows(rows, &starts, colours, &order, budget);
         }
         // mark[u] == stamp: u is adjacent to every member so far.
         let mut mark = vec![0u32; n];
@@ -398,8 +416,9 @@ impl ConflictGraph {
     /// start, the candidates left after each join one AND of rows (a word
     /// per 64 vertices, where the walk visits each member's cliques), and a
     /// start given up once what is left cannot outgrow the best; the rows'
-    /// building counted as work (`Rows::paying`'s estimate). So the budget
-    /// reaches more starts. The first start is always grown.
+    /// building counted as work (`Rows::built`, as when DSATUR built them
+    /// for this). So the budget reaches more starts. The first start is
+    /// always grown.
     fn grown_on_rows<K: Ord>(
         &self,
         rows: &Rows,
@@ -409,12 +428,7 @@ impl ConflictGraph {
         budget: u64,
     ) -> (Vec<u32>, u64) {
         let words = rows.words;
-        let mut spent: u64 = (0..self.clique_count() as u32)
-            .map(|c| {
-                let (lo, hi) = Rows::words_of(self.clique(c));
-                self.clique(c).len() as u64 * u64::from(hi - lo + 1)
-            })
-            .sum();
+        let mut spent = rows.built;
         let (mut best, mut members) = (Vec::new(), Vec::new());
         let mut cand = vec![0u64; words];
         for &s in starts {
@@ -475,7 +489,7 @@ impl ConflictGraph {
     /// levels whose table of neighbour colours (vertices x colours) fits
     /// `MAX_TABLE`, and for as long as the budget left pays for that table.
     /// A fixed seed: equal inputs still give equal frames.
-    fn tabu(&self, colour: &mut Vec<u32>, count: &mut u32, budget: u64) {
+    fn tabu(&self, colour: &mut Vec<u32>, count: &mut u32, budget: u64, rows: Option<&Rows>) {
         const MAX_TABLE: usize = 1 << 22;
         let started = std::time::Instant::now();
         let n = self.vertex_count();
@@ -502,7 +516,7 @@ impl ConflictGraph {
             // orchestration bench's level of 3066 blocks, whose table alone
             // is past the budget).
             if table_work < budget {
-                let (grown, used) = self.grown_clique(colour, budget / 8);
+                let (grown, used) = self.grown_clique_with(colour, budget / 8, rows);
                 lower = lower.max(grown.len() as u32);
                 clique_work = used;
             }
@@ -747,7 +761,13 @@ impl ConflictGraph {
         (colour, count)
     }
 
+    #[cfg(test)]
     fn dsatur(&self, colour: Vec<u32>, dense: &[u32]) -> (Vec<u32>, u32) {
+        self.dsatur_with(colour, dense, self.rows().as_ref())
+    }
+
+    /// DSATUR on `rows` when given, else on the walk.
+    fn dsatur_with(&self, colour: Vec<u32>, dense: &[u32], rows: Option<&Rows>) -> (Vec<u32>, u32) {
         // A level needs at least as many colours as its largest clique; one
         // whose largest clique is past 32 keeps two words of bits per vertex
         // (a colour past the bits costs a hash lookup: 3x the time of a level
@@ -755,8 +775,8 @@ impl ConflictGraph {
         // levels, which colour in few).
         let largest = self.largest_clique() as usize;
         let wide = largest.max(dense.len()) > 32;
-        if let Some(rows) = Rows::paying(self).filter(|_| !self.walk_only) {
-            let nb = RowWalk::new(&rows, &colour);
+        if let Some(rows) = rows {
+            let nb = RowWalk::new(rows, &colour);
             return match wide {
                 true => self.dsatur_on::<2>(colour, dense, nb),
                 false => self.dsatur_on::<1>(colour, dense, nb),
@@ -953,6 +973,8 @@ struct Rows {
     bits: Vec<u64>,
     /// Each row's first and last word that may be non-zero.
     span: Vec<(u32, u32)>,
+    /// The building's work: each clique's words, once per member.
+    built: u64,
 }
 
 impl Rows {
@@ -993,10 +1015,12 @@ impl Rows {
         let mut bits = vec![0u64; n * words];
         let mut span = vec![(u32::MAX, 0u32); n];
         let mut mask = vec![0u64; words];
+        let mut built = 0u64;
         for c in 0..g.clique_count() as u32 {
             let clique = g.clique(c);
             let (lo, hi) = Self::words_of(clique);
             let (lo, hi) = (lo as usize, hi as usize);
+            built += (clique.len() * (hi - lo + 1)) as u64;
             for &v in clique {
                 mask[v as usize / 64] |= 1 << (v % 64);
             }
@@ -1014,7 +1038,12 @@ impl Rows {
         for v in 0..n {
             bits[v * words + v / 64] &= !(1 << (v % 64));
         }
-        Rows { words, bits, span }
+        Rows {
+            words,
+            bits,
+            span,
+            built,
+        }
     }
 
     /// `v`'s words from its first that may be non-zero, and that word's index.
