@@ -271,10 +271,26 @@ pub fn shorter_floods(shortest: u32) -> Vec<Vec<u32>> {
     }
 }
 
-/// Adds the floodlit brackets `shown` (the configured bracket first, then
-/// those of `shorter_floods`), with whether each saturated some camera, to
-/// the ladder: each down to the first that did not saturate. A step after that one was not needed, and
-/// the pipelines drop its frame ([`crate::pipeline::CameraPipeline::calibrate`]).
+/// The calibration's next floodlit brackets, or `None` once the ladder is
+/// complete: `shown` (the configured bracket first, then those of
+/// [`shorter_floods`]) goes into the ladder ([`extend_ladder`]), and the
+/// ladder is complete once some step did not saturate or its shortest
+/// exposure is 1 us. The coordinator and the in-process capture both take
+/// their steps from here.
+pub fn next_floods(
+    ladder: &mut Vec<u32>,
+    shown: &[Vec<u32>],
+    saturated: &[bool],
+) -> Option<Vec<Vec<u32>>> {
+    extend_ladder(ladder, shown, saturated);
+    let shortest = *ladder.first()?;
+    (saturated.iter().all(|&s| s) && shortest > 1).then(|| shorter_floods(shortest))
+}
+
+/// Adds the floodlit brackets `shown`, with whether each saturated some
+/// camera, to the ladder: each down to the first that did not saturate. A
+/// step after that one was not needed, and the pipelines drop its frame
+/// ([`crate::pipeline::CameraPipeline::calibrate`]).
 pub fn extend_ladder(ladder: &mut Vec<u32>, shown: &[Vec<u32>], saturated: &[bool]) {
     for (step, &sat) in shown.iter().zip(saturated) {
         ladder.splice(0..0, step.iter().copied());
@@ -369,11 +385,10 @@ pub fn capture_in_process(
             saturated.push(any);
         }
         first = false;
-        extend_ladder(&mut flood_exposures, &brackets, &saturated);
-        if saturated.iter().any(|&s| !s) || flood_exposures[0] <= 1 {
-            break;
+        match next_floods(&mut flood_exposures, &brackets, &saturated) {
+            Some(next) => brackets = next,
+            None => break,
         }
-        brackets = shorter_floods(flood_exposures[0]);
     }
     for r in 0..settings.dark_repeats {
         let (shots, _) = shoot(
@@ -584,7 +599,7 @@ pub fn evaluate(
 
 #[cfg(test)]
 mod tests {
-    use super::{extend_ladder, shorter_floods};
+    use super::{extend_ladder, next_floods, shorter_floods};
 
     /// Two steps a quarter apart, the second dropped where it would not be
     /// shorter (1 us is the shortest).
@@ -616,5 +631,14 @@ mod tests {
             extend_ladder(&mut l, &[vec![2500, 10000]], &[sat]);
             assert_eq!(l, vec![2500, 10000]);
         }
+        // The steps go on while every one saturated, down to 1 us.
+        let mut l = Vec::new();
+        let next = next_floods(&mut l, &[vec![2500, 10000]], &[true]);
+        assert_eq!(next, Some(vec![vec![625], vec![156]]));
+        let next = next_floods(&mut l, &next.unwrap(), &[true, false]);
+        assert_eq!((next, &l[..]), (None, &[156, 625, 2500, 10000][..]));
+        let mut l = vec![4, 16];
+        assert_eq!(next_floods(&mut l, &[vec![1]], &[true]), None);
+        assert_eq!(l, vec![1, 4, 16]);
     }
 }

@@ -1859,12 +1859,11 @@ impl Session {
                 .collect();
             let saturated = self.show(frames, first as usize).await?;
             first = false;
-            common::capture::extend_ladder(&mut flood, &brackets, &saturated);
-            if saturated.iter().any(|&s| !s) || flood[0] <= 1 {
-                break;
-            }
             // Two steps at a time (`shorter_floods`).
-            brackets = common::capture::shorter_floods(flood[0]);
+            match common::capture::next_floods(&mut flood, &brackets, &saturated) {
+                Some(next) => brackets = next,
+                None => break,
+            }
             debug!(
                 shorter = ?brackets,
                 "the floodlit frame saturates: showing shorter exposures"
