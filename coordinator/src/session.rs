@@ -886,8 +886,8 @@ struct InFlight {
     /// hundreds of frames at 1.3-3 ms (up to 0.15 s of a 3.4 s capture).
     /// Missed, any showing still widens the slack at once for the next few
     /// (`Slack::missed`): the frames right behind meet the same busy agents.
-    /// Without that widening, software triggers missed a quarter more
-    /// windows inside the levels (105 against 76 over eight pairs).
+    /// Without that widening, software triggers missed more windows inside
+    /// the levels (118 showings against 86 over eight alternating pairs).
     teaches_slack: bool,
 }
 
