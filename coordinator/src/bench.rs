@@ -100,12 +100,29 @@ pub struct BenchArgs {
 #[derive(Serialize, Default)]
 struct Bench {
     machine: String,
+    /// The frame-count row that stands for the project against the paper's.
+    best_scheme: String,
     frames: Vec<FramesRow>,
     planner: Option<PlannerRow>,
     agent: Vec<AgentRow>,
     codec: Option<CodecRow>,
     orchestration: Vec<OrchestrationRow>,
     relight: Option<RelightRow>,
+    /// Every figure against its target, as the closing table prints it.
+    targets: Vec<TargetRow>,
+}
+
+/// One figure of the issue's list against its target.
+#[derive(Serialize, Debug, Clone, PartialEq)]
+struct TargetRow {
+    figure: String,
+    measured: String,
+    /// What the figure was measured against in the same run.
+    reference: String,
+    target: String,
+    /// `met`, `missed`, a qualified verdict, or empty where the figure has
+    /// no target (the orchestration below 16 agents).
+    verdict: String,
 }
 
 #[derive(Serialize)]
@@ -253,6 +270,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
                 )
                 .unwrap_or_default()
         ),
+        best_scheme: best_name(&a),
         ..Default::default()
     };
     eprintln!("bench on {}", b.machine);
@@ -284,9 +302,15 @@ pub fn run(a: BenchArgs) -> Result<()> {
         }
     }
     print_table(&b);
+    b.targets = targets(&b);
+    let table = targets_markdown(&b);
+    println!("\n{table}");
     let path = a.out.join("bench.json");
-    std::fs::write(&path, serde_json::to_string_pretty(&b)?)?;
-    eprintln!("wrote {}", path.display());
+    std::fs::write(&path, serde_json::to_string_pretty(&b)?)
+        .with_context(|| format!("writing {}", path.display()))?;
+    let md = a.out.join("bench.md");
+    std::fs::write(&md, &table).with_context(|| format!("writing {}", md.display()))?;
+    eprintln!("wrote {} and {}", path.display(), md.display());
     Ok(())
 }
 
@@ -739,6 +763,202 @@ fn relight_bench() -> RelightRow {
     row
 }
 
+/// A frame-count row against the paper's row of the same scene and cameras:
+/// the share of frames fewer, and the verdict on the target (25% fewer at
+/// equal or lower dual error; over several seeds, equal within the seed to
+/// seed standard error of the error's difference counts as equal).
+fn against_paper(r: &FramesRow, paper: &FramesRow) -> (f64, String) {
+    let fewer = 1.0 - r.frames_per_camera / paper.frames_per_camera;
+    // Seed by seed (the same noise for both), the error's difference and its
+    // standard error over the seeds.
+    let diffs: Vec<f64> = r
+        .duals
+        .iter()
+        .zip(&paper.duals)
+        .map(|(a, b)| a - b)
+        .collect();
+    let k = diffs.len() as f64;
+    let mean_diff = diffs.iter().sum::<f64>() / k;
+    let stderr = if diffs.len() > 1 {
+        (diffs.iter().map(|d| (d - mean_diff).powi(2)).sum::<f64>() / (k - 1.0) / k).sqrt()
+    } else {
+        0.0
+    };
+    let verdict = if fewer < 0.25 {
+        MISSED.to_string()
+    } else if r.dual_rel_rmse <= paper.dual_rel_rmse {
+        MET.to_string()
+    } else if mean_diff <= stderr {
+        format!(
+            "error equal within noise: {:+.3}% against a standard error of {:.3}% over the seeds",
+            100.0 * mean_diff / paper.dual_rel_rmse,
+            100.0 * stderr / paper.dual_rel_rmse
+        )
+    } else {
+        MISSED.to_string()
+    };
+    (fewer, verdict)
+}
+
+const MET: &str = "met";
+const MISSED: &str = "missed";
+
+/// Every figure the bench measured against its target (the issue's list),
+/// in the order the issue gives them.
+fn targets(b: &Bench) -> Vec<TargetRow> {
+    let verdict = |ok: bool| String::from(if ok { MET } else { MISSED });
+    let mut rows = Vec::new();
+    // Frames: for each scene and camera count, the project's best row
+    // (`best_scheme`; the row of most frames fewer that meets the target
+    // where that one is missing or misses) against the paper's.
+    let mut seen = Vec::new();
+    for paper in b.frames.iter().filter(|r| r.scheme == PAPER) {
+        if seen.contains(&(&paper.scene, paper.cameras)) {
+            continue;
+        }
+        seen.push((&paper.scene, paper.cameras));
+        let ours: Vec<(&FramesRow, f64, String)> = b
+            .frames
+            .iter()
+            .filter(|r| r.scheme != PAPER && r.scene == paper.scene && r.cameras == paper.cameras)
+            .map(|r| {
+                let (fewer, v) = against_paper(r, paper);
+                (r, fewer, v)
+            })
+            .collect();
+        let best = ours
+            .iter()
+            .find(|(r, _, v)| r.scheme == b.best_scheme && v != MISSED)
+            .or_else(|| {
+                ours.iter()
+                    .filter(|(_, _, v)| v != MISSED)
+                    .max_by(|a, b| a.1.total_cmp(&b.1))
+            })
+            .or_else(|| ours.iter().find(|(r, _, _)| r.scheme == b.best_scheme))
+            .or_else(|| ours.iter().max_by(|a, b| a.1.total_cmp(&b.1)));
+        let Some((r, fewer, v)) = best else {
+            continue;
+        };
+        rows.push(TargetRow {
+            figure: format!("frames: {} x{} ({})", r.scene, r.cameras, r.scheme),
+            measured: format!(
+                "{:.0} frames a camera ({:.1}% fewer), dual error {:.5}",
+                r.frames_per_camera,
+                100.0 * fewer,
+                r.dual_rel_rmse
+            ),
+            reference: format!(
+                "the paper's algorithm: {:.0} frames, dual error {:.5}",
+                paper.frames_per_camera, paper.dual_rel_rmse
+            ),
+            target: "25% fewer frames at equal or lower dual error".into(),
+            verdict: v.clone(),
+        });
+    }
+    if let Some(p) = &b.planner {
+        rows.push(TargetRow {
+            figure: format!(
+                "planner: a level of {} candidate blocks, {} conflict sets",
+                p.candidate_blocks, p.conflict_sets
+            ),
+            measured: format!("{:.2} s, {:.0} MB", p.seconds, p.peak_rss_mb),
+            reference: String::new(),
+            target: "< 1 s, < 1 GB".into(),
+            verdict: verdict(p.seconds < 1.0 && p.peak_rss_mb < 1024.0),
+        });
+    }
+    for r in &b.agent {
+        let budget_ms = 1000.0 / 30.0;
+        rows.push(TargetRow {
+            figure: format!("agent per frame (HDR merge and tracker), {}", r.camera),
+            measured: format!(
+                "{:.1} ms ({:.1}x the memory pass)",
+                r.total_ms, r.over_memory_pass
+            ),
+            reference: format!("one memory pass over the frame: {:.1} ms", r.memory_pass_ms),
+            target: format!("< {budget_ms:.1} ms (30 fps), within 3x of the memory pass"),
+            verdict: verdict(r.total_ms < budget_ms && r.over_memory_pass <= 3.0),
+        });
+    }
+    if let Some(c) = &b.codec {
+        rows.push(TargetRow {
+            figure: format!("column codec, {} RGB entries", c.entries),
+            measured: format!(
+                "{:.2} B an entry, encode {:.0} MB/s, decode {:.0} MB/s",
+                c.bytes_per_entry, c.encode_mb_per_s, c.decode_mb_per_s
+            ),
+            reference: format!("memcpy {:.0} MB/s", c.memcpy_mb_per_s),
+            target: "<= 4.5 B an entry at >= 500 MB/s to encode".into(),
+            verdict: verdict(c.bytes_per_entry <= 4.5 && c.encode_mb_per_s >= 500.0),
+        });
+    }
+    for o in &b.orchestration {
+        let at_16 = o.agents == 16;
+        rows.push(TargetRow {
+            figure: format!(
+                "orchestration, {} agents{}",
+                o.agents,
+                trigger_label(o.trigger)
+            ),
+            measured: format!(
+                "wall {:.2} s, {:.3}x camera-bound (the median of {} runs)",
+                o.wall_s,
+                o.ratio,
+                o.ratios.len()
+            ),
+            reference: format!("camera-bound {:.2} s", o.camera_bound_s),
+            target: if at_16 { "<= 1.05" } else { "" }.into(),
+            verdict: if at_16 {
+                verdict(o.ratio <= 1.05)
+            } else {
+                String::new()
+            },
+        });
+    }
+    if let Some(r) = &b.relight {
+        rows.push(TargetRow {
+            figure: format!("relighting: a dual image from {} cameras", r.cameras),
+            measured: format!(
+                "{:.1} ms, {:.2} GB/s ({:.0}% of the read bandwidth)",
+                r.ms_per_image,
+                r.gb_per_s,
+                100.0 * r.fraction_of_bandwidth
+            ),
+            reference: format!("read bandwidth {:.2} GB/s", r.memory_gb_per_s),
+            target: ">= 50% of the read bandwidth".into(),
+            verdict: verdict(r.fraction_of_bandwidth >= 0.5),
+        });
+    }
+    rows
+}
+
+/// The targets as a Markdown table, headed by the machine (what
+/// `docs/performance.md` keeps as its latest table; also `bench.md`).
+fn targets_markdown(b: &Bench) -> String {
+    let mut s = format!(
+        "targets (machine: {})\n\n| figure | measured | reference (same run) | target | verdict |\n| --- | --- | --- | --- | --- |\n",
+        b.machine
+    );
+    for t in &b.targets {
+        let cell = |x: &str| {
+            if x.is_empty() {
+                "-".to_string()
+            } else {
+                x.replace('|', "/")
+            }
+        };
+        s.push_str(&format!(
+            "| {} | {} | {} | {} | {} |\n",
+            cell(&t.figure),
+            cell(&t.measured),
+            cell(&t.reference),
+            cell(&t.target),
+            cell(&t.verdict)
+        ));
+    }
+    s
+}
+
 fn print_table(b: &Bench) {
     println!("machine: {}", b.machine);
     if !b.frames.is_empty() {
@@ -781,30 +1001,7 @@ fn print_table(b: &Bench) {
             let Some(pp) = paper.filter(|p| p.scene == r.scene && p.cameras == r.cameras) else {
                 continue;
             };
-            let fewer = 1.0 - r.frames_per_camera / pp.frames_per_camera;
-            // Seed by seed (the same noise for both), the error's difference
-            // and its standard error over the seeds.
-            let diffs: Vec<f64> = r.duals.iter().zip(&pp.duals).map(|(a, b)| a - b).collect();
-            let k = diffs.len() as f64;
-            let mean_diff = diffs.iter().sum::<f64>() / k;
-            let stderr = if diffs.len() > 1 {
-                (diffs.iter().map(|d| (d - mean_diff).powi(2)).sum::<f64>() / (k - 1.0) / k).sqrt()
-            } else {
-                0.0
-            };
-            let verdict = if fewer < 0.25 {
-                "missed".to_string()
-            } else if r.dual_rel_rmse <= pp.dual_rel_rmse {
-                "met".to_string()
-            } else if mean_diff <= stderr {
-                format!(
-                    "error equal within noise: {:+.3}% against a standard error of {:.3}% over the seeds",
-                    100.0 * mean_diff / pp.dual_rel_rmse,
-                    100.0 * stderr / pp.dual_rel_rmse
-                )
-            } else {
-                "missed".to_string()
-            };
+            let (fewer, verdict) = against_paper(r, pp);
             println!(
                 "  {} x{} {}: {:.0}% fewer frames than the paper's algorithm, dual {:.6} vs {:.6}{} (target: 25% fewer at equal or lower error: {})",
                 r.scene,
@@ -881,5 +1078,169 @@ fn print_table(b: &Bench) {
             "relight: dual image from {} cameras ({} entries) in {:.1} ms, {:.2} GB/s = {:.0}% of the {:.2} GB/s read bandwidth (target >= 50%)",
             r.cameras, r.nnz, r.ms_per_image, r.gb_per_s, 100.0 * r.fraction_of_bandwidth, r.memory_gb_per_s
         );
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn frames_row(scene: &str, cameras: usize, scheme: &str, frames: f64, dual: f64) -> FramesRow {
+        FramesRow {
+            scene: scene.into(),
+            cameras,
+            scheme: scheme.into(),
+            seeds: 1,
+            patterns: frames / 6.0,
+            frames_per_camera: frames,
+            bracket_retakes: 0.0,
+            dual_rel_rmse: dual,
+            frames_range: (frames as u64, frames as u64),
+            dual_range: (dual, dual),
+            duals: vec![dual],
+            seconds: 1.0,
+        }
+    }
+
+    fn orchestration_row(agents: usize, ratio: f64) -> OrchestrationRow {
+        OrchestrationRow {
+            agents,
+            trigger: SimTrigger::Software,
+            wall_s: 3.0 * ratio,
+            camera_bound_s: 3.0,
+            ratio,
+            ratios: vec![ratio],
+            retakes: 0,
+            overhead: demo::Overhead::default(),
+        }
+    }
+
+    fn agent_row(camera: &str, total_ms: f64, memory_pass_ms: f64) -> AgentRow {
+        AgentRow {
+            camera: camera.into(),
+            merge_ms: total_ms,
+            track_ms: 0.0,
+            merge_fresh_ms: total_ms,
+            track_every_pixel_ms: 0.0,
+            merge_recycled_ms: total_ms,
+            track_some_pixels_ms: 0.0,
+            level_end_ms: None,
+            level_frames: None,
+            total_ms,
+            memory_pass_ms,
+            over_memory_pass: total_ms / memory_pass_ms,
+        }
+    }
+
+    /// A bench of hand-chosen figures, each just on one side of its target.
+    fn bench() -> Bench {
+        let best = "best";
+        Bench {
+            machine: "2 cores, test".into(),
+            best_scheme: best.into(),
+            frames: vec![
+                // 30% fewer at a lower error: met. The cheaper row has a
+                // higher error, so it misses and is not the one shown.
+                frames_row("plane", 1, PAPER, 1000.0, 0.0100),
+                frames_row("plane", 1, best, 700.0, 0.0099),
+                frames_row("plane", 1, "cheap", 500.0, 0.0200),
+                // The best row misses (20% fewer); another row meets.
+                frames_row("plane", 4, PAPER, 1000.0, 0.0100),
+                frames_row("plane", 4, best, 800.0, 0.0090),
+                frames_row("plane", 4, "other", 650.0, 0.0095),
+                // No row meets: the best one is shown, missed.
+                frames_row("box", 1, PAPER, 1000.0, 0.0100),
+                frames_row("box", 1, best, 600.0, 0.0110),
+            ],
+            planner: Some(PlannerRow {
+                candidate_blocks: 1 << 20,
+                conflict_sets: 1000,
+                frames: 16,
+                seconds: 1.07,
+                peak_rss_mb: 176.0,
+            }),
+            agent: vec![
+                agent_row("640x480", 2.5, 1.0),
+                agent_row("2048x2048", 30.0, 9.0),
+            ],
+            codec: Some(CodecRow {
+                entries: 1000,
+                quantum: 1e-6,
+                bytes_per_entry: 4.23,
+                bytes_per_entry_exact: 5.36,
+                encode_mb_per_s_exact: 400.0,
+                encode_mb_per_s: 500.0,
+                decode_mb_per_s: 300.0,
+                memcpy_mb_per_s: 5000.0,
+            }),
+            orchestration: vec![orchestration_row(4, 1.2), orchestration_row(16, 1.051)],
+            relight: Some(RelightRow {
+                cameras: 16,
+                nnz: 1000,
+                ms_per_image: 5.0,
+                bytes_read: 1 << 20,
+                gb_per_s: 2.5,
+                memory_gb_per_s: 5.0,
+                fraction_of_bandwidth: 0.5,
+            }),
+            targets: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn every_figure_is_judged_against_its_target() {
+        let t = targets(&bench());
+        let got: Vec<(&str, &str)> = t
+            .iter()
+            .map(|r| (r.figure.as_str(), r.verdict.as_str()))
+            .collect();
+        assert_eq!(
+            got,
+            [
+                ("frames: plane x1 (best)", MET),
+                ("frames: plane x4 (other)", MET),
+                ("frames: box x1 (best)", MISSED),
+                (
+                    "planner: a level of 1048576 candidate blocks, 1000 conflict sets",
+                    MISSED
+                ),
+                ("agent per frame (HDR merge and tracker), 640x480", MET),
+                // 30 ms is under 33.3 but 3.33x the memory pass.
+                ("agent per frame (HDR merge and tracker), 2048x2048", MISSED),
+                ("column codec, 1000 RGB entries", MET),
+                ("orchestration, 4 agents", ""),
+                ("orchestration, 16 agents", MISSED),
+                ("relighting: a dual image from 16 cameras", MET),
+            ]
+        );
+        assert_eq!(
+            t[0].measured,
+            "700 frames a camera (30.0% fewer), dual error 0.00990"
+        );
+        assert_eq!(
+            t[1].reference,
+            "the paper's algorithm: 1000 frames, dual error 0.01000"
+        );
+        assert_eq!(t[7].target, "");
+    }
+
+    #[test]
+    fn the_targets_table_is_markdown_with_a_row_a_figure() {
+        let mut b = bench();
+        b.targets = targets(&b);
+        b.targets[0].measured = "a | b".into();
+        let md = targets_markdown(&b);
+        let lines: Vec<&str> = md.lines().collect();
+        assert_eq!(lines[0], "targets (machine: 2 cores, test)");
+        assert_eq!(lines.len(), 4 + b.targets.len());
+        for l in &lines[2..] {
+            // Five cells: a pipe in a cell's text would split it.
+            assert_eq!(l.matches('|').count(), 6, "{l}");
+        }
+        assert!(lines[4].contains("a / b"), "{}", lines[4]);
+        // The 4-agent row has no target: its empty cells show a dash.
+        assert!(lines
+            .iter()
+            .any(|l| l.starts_with("| orchestration, 4 agents |") && l.ends_with("| - | - |")));
     }
 }
