@@ -896,8 +896,9 @@ fn targets(b: &Bench) -> Vec<TargetRow> {
         let at_16 = o.agents == 16;
         rows.push(TargetRow {
             figure: format!(
-                "orchestration, {} agents{}",
+                "orchestration, {} agent{}{}",
                 o.agents,
+                if o.agents == 1 { "" } else { "s" },
                 trigger_label(o.trigger)
             ),
             measured: format!(
@@ -1173,7 +1174,11 @@ mod tests {
                 decode_mb_per_s: 300.0,
                 memcpy_mb_per_s: 5000.0,
             }),
-            orchestration: vec![orchestration_row(4, 1.2), orchestration_row(16, 1.051)],
+            orchestration: vec![
+                orchestration_row(1, 1.02),
+                orchestration_row(4, 1.2),
+                orchestration_row(16, 1.051),
+            ],
             relight: Some(RelightRow {
                 cameras: 16,
                 nnz: 1000,
@@ -1208,6 +1213,8 @@ mod tests {
                 // 30 ms is under 33.3 but 3.33x the memory pass.
                 ("agent per frame (HDR merge and tracker), 2048x2048", MISSED),
                 ("column codec, 1000 RGB entries", MET),
+                // Below 16 agents the issue sets no target.
+                ("orchestration, 1 agent", ""),
                 ("orchestration, 4 agents", ""),
                 ("orchestration, 16 agents", MISSED),
                 ("relighting: a dual image from 16 cameras", MET),
@@ -1222,6 +1229,7 @@ mod tests {
             "the paper's algorithm: 1000 frames, dual error 0.01000"
         );
         assert_eq!(t[7].target, "");
+        assert_eq!(t[8].target, "");
     }
 
     #[test]
