@@ -102,6 +102,8 @@ struct Bench {
     machine: String,
     /// The frame-count row that stands for the project against the paper's.
     best_scheme: String,
+    /// The frame-count captures' projector and cameras, `PxQ with WxH cameras`.
+    frame_sizes: String,
     frames: Vec<FramesRow>,
     planner: Option<PlannerRow>,
     agent: Vec<AgentRow>,
@@ -271,6 +273,10 @@ pub fn run(a: BenchArgs) -> Result<()> {
                 .unwrap_or_default()
         ),
         best_scheme: best_name(&a),
+        frame_sizes: format!(
+            "{}x{} with {}x{} cameras",
+            a.projector.0, a.projector.1, a.camera.0, a.camera.1
+        ),
         ..Default::default()
     };
     eprintln!("bench on {}", b.machine);
@@ -840,7 +846,10 @@ fn targets(b: &Bench) -> Vec<TargetRow> {
             continue;
         };
         rows.push(TargetRow {
-            figure: format!("frames: {} x{} ({})", r.scene, r.cameras, r.scheme),
+            figure: format!(
+                "frames: {} x{} at {} ({})",
+                r.scene, r.cameras, b.frame_sizes, r.scheme
+            ),
             measured: format!(
                 "{:.0} frames a camera ({:.1}% fewer), dual error {:.5}",
                 r.frames_per_camera,
@@ -1139,6 +1148,7 @@ mod tests {
         Bench {
             machine: "2 cores, test".into(),
             best_scheme: best.into(),
+            frame_sizes: "128x96 with 80x60 cameras".into(),
             frames: vec![
                 // 30% fewer at a lower error: met. The cheaper row has a
                 // higher error, so it misses and is not the one shown.
@@ -1202,9 +1212,9 @@ mod tests {
         assert_eq!(
             got,
             [
-                ("frames: plane x1 (best)", MET),
-                ("frames: plane x4 (other)", MET),
-                ("frames: box x1 (best)", MISSED),
+                ("frames: plane x1 at 128x96 with 80x60 cameras (best)", MET),
+                ("frames: plane x4 at 128x96 with 80x60 cameras (other)", MET),
+                ("frames: box x1 at 128x96 with 80x60 cameras (best)", MISSED),
                 (
                     "planner: a level of 1048576 candidate blocks, 1000 conflict sets",
                     MISSED
