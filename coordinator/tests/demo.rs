@@ -152,7 +152,7 @@ fn bad_options_and_configs_get_clear_errors() {
 }
 
 #[test]
-fn bench_prints_the_codec_figures_and_writes_bench_json() {
+fn bench_prints_the_codec_figures_and_their_verdict_and_writes_bench_json_and_md() {
     let out = out_dir("bench");
     let o = Command::new(env!("CARGO_BIN_EXE_coordinator"))
         .args(["bench", "--only", "codec", "--out"])
@@ -169,6 +169,19 @@ fn bench_prints_the_codec_figures_and_writes_bench_json() {
     let bpe = c["bytes_per_entry"].as_f64().unwrap();
     assert!(bpe > 1.0 && bpe < 8.0, "{c}");
     assert!(c["entries"].as_u64().unwrap() > 1000, "{c}");
+    // The closing table: one row, the codec's, judged from the figures the
+    // JSON holds, printed and written as bench.md.
+    let t = b["targets"].as_array().unwrap();
+    assert_eq!(t.len(), 1, "{t:?}");
+    let met = bpe <= 4.5 && c["encode_mb_per_s"].as_f64().unwrap() >= 500.0;
+    assert_eq!(t[0]["verdict"], if met { "met" } else { "missed" }, "{t:?}");
+    let md = std::fs::read_to_string(out.join("bench.md")).unwrap();
+    assert!(md.starts_with("targets (machine: "), "{md}");
+    assert!(md.contains("| column codec, "), "{md}");
+    assert!(
+        table.contains(&md),
+        "the printed table is bench.md:\n{table}"
+    );
     let _ = std::fs::remove_dir_all(&out);
 }
 
