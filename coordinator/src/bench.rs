@@ -34,7 +34,8 @@ pub struct BenchArgs {
     #[arg(
         long,
         value_delimiter = ',',
-        default_value = "plane,mirror-caustic,diffuse-box"
+        default_value = "plane,mirror-caustic,diffuse-box",
+        value_parser = clap::builder::PossibleValuesParser::new(SCENES)
     )]
     pub scenes: Vec<String>,
     /// Camera counts of the frame-count captures.
@@ -93,9 +94,26 @@ pub struct BenchArgs {
     #[arg(long)]
     pub levels_apart: bool,
     /// Only these sections: frames, planner, agent, codec, orchestration, relight.
-    #[arg(long, value_delimiter = ',')]
+    #[arg(
+        long,
+        value_delimiter = ',',
+        value_parser = clap::builder::PossibleValuesParser::new(SECTIONS)
+    )]
     pub only: Vec<String>,
 }
+
+/// The bench's sections, in the order it runs them (`--only`).
+const SECTIONS: [&str; 6] = [
+    "planner",
+    "agent",
+    "codec",
+    "relight",
+    "frames",
+    "orchestration",
+];
+
+/// The built-in scenes the frame-count captures can take (`--scenes`).
+const SCENES: [&str; 3] = ["plane", "mirror-caustic", "diffuse-box"];
 
 #[derive(Serialize, Default)]
 struct Bench {
@@ -255,6 +273,16 @@ pub fn run(a: BenchArgs) -> Result<()> {
             "{flag} {v} must be a positive number"
         );
     }
+    if wanted(&a, "frames") && !a.schemes.is_empty() {
+        let names: Vec<String> = frame_schemes(&a).into_iter().map(|s| s.name).collect();
+        for s in &a.schemes {
+            anyhow::ensure!(
+                names.iter().any(|n| n.contains(s.as_str())),
+                "--schemes {s:?} is in no frame-count row's name; the rows: {}",
+                names.join("; ")
+            );
+        }
+    }
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let mut b = Bench {
         machine: format!(
@@ -335,21 +363,32 @@ fn best_name(a: &BenchArgs) -> String {
     )
 }
 
-/// Frames per scheme: the paper's adaptive algorithm as written (greedy
-/// colouring, one fixed bracket) against the project's schemes (DSATUR,
-/// brackets planned per frame from the parent level).
-fn frames(a: &BenchArgs, b: &mut Bench) {
+/// A frame-count row's capture: its name, scheme, whether its brackets are
+/// planned, and its noise floor in sigmas where not the configured one.
+struct FrameScheme {
+    name: String,
+    scheme: Scheme,
+    plan_brackets: bool,
+    noise_sigmas: Option<f32>,
+}
+
+/// The frame-count rows, the paper's first.
+fn frame_schemes(a: &BenchArgs) -> Vec<FrameScheme> {
     let adaptive = Scheme::from_name("adaptive").unwrap();
-    let best = best_name(a);
     let paper_rule = |subdivide_above| Scheme::Hierarchical {
         colouring: Colouring::Dsatur,
         subdivide_above,
         min_share: 0.0,
         concentration: 0.0,
     };
-    // (name, scheme, planned brackets, noise floor in sigmas if not the configured one)
-    let schemes = [
-        (
+    let row = |name: &str, scheme, plan_brackets, noise_sigmas| FrameScheme {
+        name: name.to_string(),
+        scheme,
+        plan_brackets,
+        noise_sigmas,
+    };
+    vec![
+        row(
             PAPER,
             Scheme::Adaptive {
                 colouring: Colouring::Greedy,
@@ -357,38 +396,45 @@ fn frames(a: &BenchArgs, b: &mut Bench) {
             false,
             None,
         ),
-        (
+        row(
             "adaptive, dsatur, fixed bracket",
             adaptive.clone(),
             false,
             None,
         ),
-        ("adaptive, dsatur, planned brackets", adaptive, true, None),
-        (
+        row("adaptive, dsatur, planned brackets", adaptive, true, None),
+        row(
             "hierarchical, dsatur, planned brackets",
             Scheme::from_name("hierarchical").unwrap(),
             true,
             None,
         ),
-        (
+        row(
             "hierarchical, paper's store rule, dsatur, planned brackets",
             paper_rule(12.0),
             true,
             None,
         ),
-        (
-            best.as_str(),
+        row(
+            &best_name(a),
             paper_rule(a.best_store_rule),
             true,
             Some(a.best_sigmas),
         ),
-        (
+        row(
             "fixed-blocks",
             Scheme::from_name("fixed-blocks").unwrap(),
             false,
             None,
         ),
-    ];
+    ]
+}
+
+/// Frames per scheme: the paper's adaptive algorithm as written (greedy
+/// colouring, one fixed bracket) against the project's schemes (DSATUR,
+/// brackets planned per frame from the parent level).
+fn frames(a: &BenchArgs, b: &mut Bench) {
+    let schemes = frame_schemes(a);
     for kind in [
         SceneKind::Plane,
         SceneKind::MirrorCaustic,
@@ -404,7 +450,13 @@ fn frames(a: &BenchArgs, b: &mut Bench) {
             cfg.projector.height = a.projector.1;
             cfg.set_cameras(cameras, a.camera.0, a.camera.1);
             let scene = Arc::new(SimScene::build(cfg.scene_params()).expect("built-in scene"));
-            for (name, scheme, plan_brackets, noise_sigmas) in &schemes {
+            for FrameScheme {
+                name,
+                scheme,
+                plan_brackets,
+                noise_sigmas,
+            } in &schemes
+            {
                 if !a.schemes.is_empty() && !a.schemes.iter().any(|s| name.contains(s.as_str())) {
                     continue;
                 }

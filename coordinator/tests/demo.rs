@@ -185,6 +185,43 @@ fn bench_prints_the_codec_figures_and_their_verdict_and_writes_bench_json_and_md
     let _ = std::fs::remove_dir_all(&out);
 }
 
+/// A section, scene or scheme the bench does not have stops it at once,
+/// naming the input and what it could have been: before 2026-12-24 a typo
+/// ran nothing and wrote an empty table.
+#[test]
+fn a_bench_section_scene_or_scheme_that_does_not_exist_is_named() {
+    let out = out_dir("bench-unknown");
+    for (args, named, listed) in [
+        (&["--only", "codec,codex"][..], "codex", "orchestration"),
+        (
+            &["--only", "frames", "--scenes", "plane,planes"][..],
+            "planes",
+            "diffuse-box",
+        ),
+        (
+            &["--only", "frames", "--schemes", "paper: ,dsatr"][..],
+            "\"dsatr\"",
+            "fixed-blocks",
+        ),
+    ] {
+        let o = Command::new(env!("CARGO_BIN_EXE_coordinator"))
+            .arg("bench")
+            .args(args)
+            .arg("--out")
+            .arg(&out)
+            .output()
+            .expect("run coordinator bench");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{args:?}: {err}");
+        assert!(
+            err.contains(named) && err.contains(listed),
+            "{args:?}: {err}"
+        );
+        assert!(!out.join("bench.json").exists(), "{args:?} wrote a bench");
+    }
+    let _ = std::fs::remove_dir_all(&out);
+}
+
 #[test]
 fn a_bench_parameter_out_of_range_is_named() {
     let out = out_dir("bench-bad");
