@@ -842,7 +842,7 @@ fn against_paper(r: &FramesRow, paper: &FramesRow) -> (f64, String) {
     } else {
         0.0
     };
-    let verdict = if fewer < 0.25 {
+    let verdict = if fewer < FRAMES_FEWER {
         MISSED.to_string()
     } else if r.dual_rel_rmse <= paper.dual_rel_rmse {
         MET.to_string()
@@ -861,20 +861,35 @@ fn against_paper(r: &FramesRow, paper: &FramesRow) -> (f64, String) {
 const MET: &str = "met";
 const MISSED: &str = "missed";
 
+// The issue's targets, which the closing table and the sections' lines state.
+/// Frames: at least this share fewer than the paper's algorithm.
+const FRAMES_FEWER: f64 = 0.25;
+/// Planner: under this many seconds and MB.
+const PLANNER_S: f64 = 1.0;
+const PLANNER_MB: f64 = 1024.0;
+/// Agent per frame: under the next exposure at 30 fps, within this many
+/// memory passes.
+const AGENT_MS: f64 = 1000.0 / 30.0;
+const AGENT_MEMORY_PASSES: f64 = 3.0;
+/// Codec: at most this many bytes an RGB entry, at least this fast to encode.
+const CODEC_BYTES: f64 = 4.5;
+const CODEC_ENCODE_MB_S: f64 = 500.0;
+/// Orchestration: wall over camera-bound time at [`ORCHESTRATION_AGENTS`].
+const ORCHESTRATION_RATIO: f64 = 1.05;
+const ORCHESTRATION_AGENTS: usize = 16;
+/// Relighting: this share of the read bandwidth at least.
+const RELIGHT_SHARE: f64 = 0.5;
+
 /// Every figure the bench measured against its target (the issue's list),
 /// in the order the issue gives them.
 fn targets(b: &Bench) -> Vec<TargetRow> {
     let verdict = |ok: bool| String::from(if ok { MET } else { MISSED });
     let mut rows = Vec::new();
-    // Frames: for each scene and camera count, the project's best row
-    // (`best_scheme`; the row of most frames fewer that meets the target
-    // where that one is missing or misses) against the paper's.
-    let mut seen = Vec::new();
+    // Frames: for each scene and camera count (one paper's row each), the
+    // project's best row (`best_scheme`; the row of most frames fewer that
+    // meets the target where that one is missing or misses) against the
+    // paper's.
     for paper in b.frames.iter().filter(|r| r.scheme == PAPER) {
-        if seen.contains(&(&paper.scene, paper.cameras)) {
-            continue;
-        }
-        seen.push((&paper.scene, paper.cameras));
         let ours: Vec<(&FramesRow, f64, String)> = b
             .frames
             .iter()
@@ -912,7 +927,10 @@ fn targets(b: &Bench) -> Vec<TargetRow> {
                 "the paper's algorithm: {:.0} frames, dual error {:.5}",
                 paper.frames_per_camera, paper.dual_rel_rmse
             ),
-            target: "25% fewer frames at equal or lower dual error".into(),
+            target: format!(
+                "{:.0}% fewer frames at equal or lower dual error",
+                100.0 * FRAMES_FEWER
+            ),
             verdict: v.clone(),
         });
     }
@@ -924,12 +942,11 @@ fn targets(b: &Bench) -> Vec<TargetRow> {
             ),
             measured: format!("{:.2} s, {:.0} MB", p.seconds, p.peak_rss_mb),
             reference: String::new(),
-            target: "< 1 s, < 1 GB".into(),
-            verdict: verdict(p.seconds < 1.0 && p.peak_rss_mb < 1024.0),
+            target: format!("< {PLANNER_S} s, < {} GB", PLANNER_MB / 1024.0),
+            verdict: verdict(p.seconds < PLANNER_S && p.peak_rss_mb < PLANNER_MB),
         });
     }
     for r in &b.agent {
-        let budget_ms = 1000.0 / 30.0;
         rows.push(TargetRow {
             figure: format!("agent per frame (HDR merge and tracker), {}", r.camera),
             measured: format!(
@@ -937,8 +954,10 @@ fn targets(b: &Bench) -> Vec<TargetRow> {
                 r.total_ms, r.over_memory_pass
             ),
             reference: format!("one memory pass over the frame: {:.1} ms", r.memory_pass_ms),
-            target: format!("< {budget_ms:.1} ms (30 fps), within 3x of the memory pass"),
-            verdict: verdict(r.total_ms < budget_ms && r.over_memory_pass <= 3.0),
+            target: format!(
+                "< {AGENT_MS:.1} ms (30 fps), within {AGENT_MEMORY_PASSES}x of the memory pass"
+            ),
+            verdict: verdict(r.total_ms < AGENT_MS && r.over_memory_pass <= AGENT_MEMORY_PASSES),
         });
     }
     if let Some(c) = &b.codec {
@@ -949,12 +968,14 @@ fn targets(b: &Bench) -> Vec<TargetRow> {
                 c.bytes_per_entry, c.encode_mb_per_s, c.decode_mb_per_s
             ),
             reference: format!("memcpy {:.0} MB/s", c.memcpy_mb_per_s),
-            target: "<= 4.5 B an entry at >= 500 MB/s to encode".into(),
-            verdict: verdict(c.bytes_per_entry <= 4.5 && c.encode_mb_per_s >= 500.0),
+            target: format!("<= {CODEC_BYTES} B an entry at >= {CODEC_ENCODE_MB_S} MB/s to encode"),
+            verdict: verdict(
+                c.bytes_per_entry <= CODEC_BYTES && c.encode_mb_per_s >= CODEC_ENCODE_MB_S,
+            ),
         });
     }
     for o in &b.orchestration {
-        let at_16 = o.agents == 16;
+        let at_16 = o.agents == ORCHESTRATION_AGENTS;
         rows.push(TargetRow {
             figure: format!(
                 "orchestration, {} agent{}{}",
@@ -969,9 +990,13 @@ fn targets(b: &Bench) -> Vec<TargetRow> {
                 o.ratios.len()
             ),
             reference: format!("camera-bound {:.2} s", o.camera_bound_s),
-            target: if at_16 { "<= 1.05" } else { "" }.into(),
+            target: if at_16 {
+                format!("<= {ORCHESTRATION_RATIO}")
+            } else {
+                String::new()
+            },
             verdict: if at_16 {
-                verdict(o.ratio <= 1.05)
+                verdict(o.ratio <= ORCHESTRATION_RATIO)
             } else {
                 String::new()
             },
@@ -987,8 +1012,8 @@ fn targets(b: &Bench) -> Vec<TargetRow> {
                 100.0 * r.fraction_of_bandwidth
             ),
             reference: format!("read bandwidth {:.2} GB/s", r.memory_gb_per_s),
-            target: ">= 50% of the read bandwidth".into(),
-            verdict: verdict(r.fraction_of_bandwidth >= 0.5),
+            target: format!(">= {:.0}% of the read bandwidth", 100.0 * RELIGHT_SHARE),
+            verdict: verdict(r.fraction_of_bandwidth >= RELIGHT_SHARE),
         });
     }
     rows
@@ -1095,7 +1120,7 @@ fn print_table(b: &Bench) {
     }
     if let Some(c) = &b.codec {
         println!(
-            "codec: {:.2} bytes per RGB entry ({:.2} with every f16 bit), encode {:.0} MB/s ({:.0} with every bit), decode {:.0} MB/s, memcpy {:.0} MB/s (targets <= 4.5 B, >= 500 MB/s)",
+            "codec: {:.2} bytes per RGB entry ({:.2} with every f16 bit), encode {:.0} MB/s ({:.0} with every bit), decode {:.0} MB/s, memcpy {:.0} MB/s (targets <= {CODEC_BYTES} B, >= {CODEC_ENCODE_MB_S} MB/s)",
             c.bytes_per_entry, c.bytes_per_entry_exact, c.encode_mb_per_s, c.encode_mb_per_s_exact, c.decode_mb_per_s, c.memcpy_mb_per_s
         );
     }
@@ -1107,7 +1132,7 @@ fn print_table(b: &Bench) {
             .collect::<Vec<_>>()
             .join(", ");
         println!(
-            "orchestration {} agents{}: wall {:.2} s / camera-bound {:.2} s = {:.3}, the median of {} runs ({runs}) ({} retakes; target <= 1.05 at 16)",
+            "orchestration {} agents{}: wall {:.2} s / camera-bound {:.2} s = {:.3}, the median of {} runs ({runs}) ({} retakes; target <= {ORCHESTRATION_RATIO} at {ORCHESTRATION_AGENTS})",
             o.agents,
             trigger_label(o.trigger),
             o.wall_s,
