@@ -126,6 +126,7 @@ pub fn issue_cert(pki: &Path, name: &str) {
 
 /// One frame showing of `timing.json` (docs/report.md).
 pub struct Showing {
+    pub frame_id: u64,
     pub attempt: u64,
     /// The display window, coordinator clock.
     pub start_ns: u64,
@@ -155,6 +156,7 @@ pub fn read_timing(path: &Path) -> Vec<Showing> {
             let missed = f["missed_by"].as_array().unwrap();
             let start_ns = u(&f["display_start_ns"]);
             Showing {
+                frame_id: u(&f["frame_id"]),
                 attempt: u(&f["attempt"]),
                 start_ns,
                 end_ns: start_ns + u(&f["window_ns"]),

@@ -13,6 +13,7 @@ use common::config::RigConfig;
 use common::store::Store;
 use e2e::netns::{self, Guard, Net};
 use e2e::{assert_stored_t_is_undisturbed, bin, real_time_rig, wait, wait_for_levels, Rig};
+use std::collections::HashSet;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant, SystemTime};
 
@@ -134,17 +135,33 @@ fn an_agent_cut_off_for_10_s_pauses_the_schedule_and_the_capture_resumes_when_it
         "{line}"
     );
 
-    // Paused: nothing shown from shortly after the cut until the agent was
-    // back (the frames in flight at the cut were shown before it).
+    // Paused: no new frame from shortly after the cut until the agent was
+    // back (the frames in flight at the cut were shown before it), and none
+    // for agent-1. What may be shown is a retake, for agent-0 alone, of a
+    // frame it missed the window of before the cut: that frame is complete
+    // (and its retake scheduled) only once agent-1 is declared lost, an idle
+    // timeout after the cut.
     let frames = e2e::read_timing(&rig.timing());
+    let shown_before: HashSet<u64> = frames
+        .iter()
+        .filter(|f| f.start_ns <= cut_ns + 500_000_000)
+        .map(|f| f.frame_id)
+        .collect();
     let during: Vec<String> = frames
         .iter()
         .filter(|f| f.start_ns > cut_ns + 500_000_000 && f.start_ns < heal_ns)
+        .filter(|f| {
+            f.attempt == 0
+                || !shown_before.contains(&f.frame_id)
+                || f.used.iter().any(|u| u.agent != "agent-0")
+        })
         .map(|f| {
             format!(
-                "attempt {} at cut + {:.3} s",
+                "frame {} attempt {} at cut + {:.3} s for {:?}",
+                f.frame_id,
                 f.attempt,
-                (f.start_ns - cut_ns) as f64 * 1e-9
+                (f.start_ns - cut_ns) as f64 * 1e-9,
+                f.used.iter().map(|u| u.agent.as_str()).collect::<Vec<_>>()
             )
         })
         .collect();
@@ -153,6 +170,10 @@ fn an_agent_cut_off_for_10_s_pauses_the_schedule_and_the_capture_resumes_when_it
         "{} frames shown while agent-1 was cut off: {during:?}",
         during.len()
     );
+    let retaken = frames
+        .iter()
+        .filter(|f| f.start_ns > cut_ns + 500_000_000 && f.start_ns < heal_ns)
+        .count();
     let first_after = frames
         .iter()
         .filter(|f| f.start_ns >= heal_ns)
@@ -164,7 +185,7 @@ fn an_agent_cut_off_for_10_s_pauses_the_schedule_and_the_capture_resumes_when_it
         .filter(|f| f.start_ns >= heal_ns && f.used.iter().all(|u| u.agent == "agent-1"))
         .count();
     println!(
-        "cut off 10 s: {line}; first frame {:.2} s after the link came back; {replayed} showings for agent-1 alone",
+        "cut off 10 s: {line}; {retaken} retakes for agent-0 while cut off; first frame {:.2} s after the link came back; {replayed} showings for agent-1 alone",
         (first_after - heal_ns) as f64 * 1e-9
     );
     assert_stored_t_is_undisturbed(&rig);
