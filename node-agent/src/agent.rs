@@ -415,15 +415,14 @@ async fn run_capture(
     let out_tx2 = out_tx.clone();
     std::thread::Builder::new()
         .name("processing".into())
-        .spawn(move || {
-            processing_priority();
-            match Processor::new(session_id, &rig2, &cams, values) {
+        .spawn(
+            move || match Processor::new(session_id, &rig2, &cams, values) {
                 Ok(p) => p.run(work_rx, out_tx2),
                 Err(e) => {
                     let _ = out_tx2.send(Outgoing::Failed(e));
                 }
-            }
-        })
+            },
+        )
         .expect("spawn processing thread");
 
     // Outgoing: control messages and column streams, to the writer.
@@ -654,24 +653,3 @@ async fn run_capture(
     }
     result
 }
-
-/// Lowers the calling thread's priority a little (nice 5; per thread on
-/// Linux, inherited by the threads it starts, rayon's among them): the
-/// processing thread. Its bulk work (ending a level, beginning the next) comes
-/// at the level transitions, where this agent's network thread must forward
-/// the next level's first schedule to its cameras on time. At equal priority
-/// with 16 agents on 2 cores, the first frames of levels were the ones
-/// missed. A frame's own processing is a fraction of a millisecond.
-#[cfg(target_os = "linux")]
-fn processing_priority() {
-    // SAFETY: a plain system call on the calling thread (`who` 0).
-    if unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, 5) } != 0 {
-        tracing::debug!(
-            "the processing thread keeps its priority: {}",
-            std::io::Error::last_os_error()
-        );
-    }
-}
-
-#[cfg(not(target_os = "linux"))]
-fn processing_priority() {}
