@@ -660,6 +660,149 @@ fn agents_that_miss_the_same_window_are_shown_the_frame_again_together() {
     e2e::assert_stored_t_is_undisturbed(&rig);
 }
 
+/// A loss pauses the schedule, but not a connected agent's retake of a frame
+/// in flight at the loss. agent-0 stalls for 80 ms (SIGSTOP, as a host's
+/// stall does) as agent-1 stops for 4 s, past the 2 s idle timeout: agent-0
+/// misses the windows in flight; those frames are complete, and their retakes
+/// scheduled, only once agent-1 is declared lost. Until then the coordinator
+/// does not know: it fills its pipeline (`timing.pipeline_depth` frames
+/// ahead of agent-1's last report), and that is all. So from a second after
+/// the stop the projector shows only those retakes, for agent-0 alone, and no
+/// new frame; then agent-1 (a deployed agent, which reconnects) rejoins and
+/// the T is the undisturbed one.
+#[test]
+fn a_connected_agents_retake_of_a_frame_in_flight_at_a_loss_is_shown_during_the_pause() {
+    // Levels of many frames (a stop at a level's end would find none in
+    // flight), with 10 ms of slack and 4 frames ahead: on a loaded host the
+    // frames in flight at the stop are then rarely retakes for one agent,
+    // while agent-0's 80 ms stall still misses every window in it.
+    let mut cfg = real_time_rig(2);
+    (cfg.projector.width, cfg.projector.height) = (128, 96);
+    cfg.timing.slack_us = 10_000;
+    cfg.timing.min_slack_us = 10_000;
+    cfg.timing.pipeline_depth = 4;
+    let rig = Rig::new("pause-retake", cfg);
+    // Killed (and so never left stopped) however the test ends.
+    let mut procs = e2e::netns::Guard(vec![
+        rig.start_coordinator(),
+        rig.start_agent("agent-0"),
+        rig.start_persistent_agent("agent-1"),
+    ]);
+    let (a0, a1) = (procs.0[1].id(), procs.0[2].id());
+    let signal = |sig: &str, pids: &[u32]| {
+        let s = Command::new("kill")
+            .arg(sig)
+            .args(pids.iter().map(u32::to_string))
+            .status()
+            .unwrap();
+        assert!(s.success(), "kill {sig} {pids:?}");
+    };
+    let now_ns = || {
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .unwrap()
+            .as_nanos() as u64
+    };
+    // Inside level 5's frames (about 50, of 6 ms each), which start 5 ms
+    // after it is planned: a stop between levels would find none in flight.
+    let t = Instant::now();
+    while !rig.log("coordinator").lines().any(|l| {
+        let plain = strip_ansi(l);
+        plain.contains("level planned") && plain.contains(" level=5 ")
+    }) {
+        assert!(
+            t.elapsed() < Duration::from_secs(60) && procs.0[0].try_wait().unwrap().is_none(),
+            "level 5 was not planned:\n{}",
+            rig.log("coordinator")
+        );
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    std::thread::sleep(Duration::from_millis(40));
+    signal("-STOP", &[a0, a1]);
+    let stop_ns = now_ns();
+    std::thread::sleep(Duration::from_millis(80));
+    signal("-CONT", &[a0]);
+    std::thread::sleep(Duration::from_secs(4));
+    let back_ns = now_ns();
+    signal("-CONT", &[a1]);
+    let s = wait(&mut procs.0[0], Duration::from_secs(120));
+    let log = rig.log("coordinator");
+    assert!(
+        s.is_some_and(|s| s.success()),
+        "{log}\n{}",
+        rig.log("agent-1")
+    );
+    assert!(wait(&mut procs.0[1], Duration::from_secs(10)).is_some_and(|s| s.success()));
+    assert!(
+        log.lines()
+            .any(|l| l.starts_with("agent agent-1 was lost during level")
+                && l.contains("rejoined after")),
+        "no rejoin of agent-1 in:\n{log}"
+    );
+
+    let showings = e2e::read_timing(&rig.timing());
+    // What the coordinator could schedule before it knew was scheduled well
+    // within a second (a pipeline of small frames).
+    let known_ns = stop_ns + 1_000_000_000;
+    let before: std::collections::HashSet<u64> = showings
+        .iter()
+        .filter(|f| f.start_ns <= known_ns)
+        .map(|f| f.frame_id)
+        .collect();
+    let paused: Vec<_> = showings
+        .iter()
+        .filter(|f| f.start_ns > known_ns && f.start_ns < back_ns)
+        .collect();
+    let describe = |f: &&e2e::Showing| {
+        format!(
+            "frame {} attempt {} at stop {:+.3} s, used by {:?}",
+            f.frame_id,
+            f.attempt,
+            (f.start_ns as f64 - stop_ns as f64) * 1e-9,
+            f.used.iter().map(|u| u.agent.as_str()).collect::<Vec<_>>()
+        )
+    };
+    let described: Vec<String> = paused.iter().map(describe).collect();
+    println!("shown during the pause: {described:?}");
+    let around: Vec<String> = showings
+        .iter()
+        .filter(|f| f.start_ns + 300_000_000 > stop_ns && f.start_ns < known_ns)
+        .map(|f| describe(&f))
+        .collect();
+    println!("shown around the stop: {around:?}");
+    assert!(
+        paused.iter().all(|f| f.attempt > 0
+            && before.contains(&f.frame_id)
+            && f.used.iter().all(|u| u.agent == "agent-0")),
+        "a new frame, or one for agent-1, shown during the pause: {described:?}"
+    );
+    // The retakes wait for the loss (the idle timeout after the stop).
+    assert!(
+        paused.iter().any(|f| !f.used.is_empty()),
+        "agent-0's missed frames were not shown again during the pause: {described:?}"
+    );
+    e2e::assert_stored_t_is_undisturbed(&rig);
+}
+
+/// A log line without its terminal colours.
+fn strip_ansi(line: &str) -> String {
+    let mut out = String::with_capacity(line.len());
+    let mut chars = line.chars();
+    while let Some(c) = chars.next() {
+        if c == '\x1b' {
+            // CSI: ESC [ parameters, up to a final letter.
+            for c in chars.by_ref() {
+                if c.is_ascii_alphabetic() {
+                    break;
+                }
+            }
+        } else {
+            out.push(c);
+        }
+    }
+    out
+}
+
 /// Brackets planned far too short (a margin far below 1): bright level frames
 /// saturate at their shortest exposure; each is shown again for the agents
 /// whose cameras saturated, with every calibrated exposure, and used only by
