@@ -58,6 +58,11 @@ pub struct BenchArgs {
     /// configuration's default).
     #[arg(long, value_parser = clap::value_parser!(u32).range(1..))]
     pub pipeline_depth: Option<u32>,
+    /// `timing.schedule_lead_us` of the orchestration captures (default: the
+    /// configuration's, 5000): how far ahead a showing with nothing in flight
+    /// (a level's first frame, a calibration step) is scheduled.
+    #[arg(long)]
+    pub schedule_lead_us: Option<u64>,
     /// Projector of the orchestration captures, WxH (64x48: 6 levels, about
     /// 250 frames, 3.4 s of camera time; a larger one has more frames per
     /// level transition).
@@ -734,6 +739,9 @@ fn orchestration(a: &BenchArgs, n: usize, trigger: SimTrigger) -> Result<Orchest
     cfg.timing.simulated_trigger = trigger;
     if let Some(d) = a.pipeline_depth {
         cfg.timing.pipeline_depth = d;
+    }
+    if let Some(l) = a.schedule_lead_us {
+        cfg.timing.schedule_lead_us = l;
     }
     let mut runs = Vec::new();
     for run in 0..a.orchestration_runs {
