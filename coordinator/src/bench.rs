@@ -785,6 +785,15 @@ fn orchestration(a: &BenchArgs, n: usize, trigger: SimTrigger) -> Result<Orchest
     })
 }
 
+/// "the median of 3 runs", or "1 run".
+fn of_runs(n: usize) -> String {
+    if n == 1 {
+        "1 run".into()
+    } else {
+        format!("the median of {n} runs")
+    }
+}
+
 /// How a row's triggers are named after its agent count.
 fn trigger_label(trigger: SimTrigger) -> &'static str {
     match trigger {
@@ -992,10 +1001,10 @@ fn targets(b: &Bench) -> Vec<TargetRow> {
                 trigger_label(o.trigger)
             ),
             measured: format!(
-                "wall {:.2} s, {:.3}x camera-bound (the median of {} runs)",
+                "wall {:.2} s, {:.3}x camera-bound ({})",
                 o.wall_s,
                 o.ratio,
-                o.ratios.len()
+                of_runs(o.ratios.len())
             ),
             reference: format!("camera-bound {:.2} s", o.camera_bound_s),
             target: if at_16 {
@@ -1140,13 +1149,14 @@ fn print_table(b: &Bench) {
             .collect::<Vec<_>>()
             .join(", ");
         println!(
-            "orchestration {} agents{}: wall {:.2} s / camera-bound {:.2} s = {:.3}, the median of {} runs ({runs}) ({} retakes; target <= {ORCHESTRATION_RATIO} at {ORCHESTRATION_AGENTS})",
+            "orchestration {} agent{}{}: wall {:.2} s / camera-bound {:.2} s = {:.3}, {} ({runs}) ({} retakes; target <= {ORCHESTRATION_RATIO} at {ORCHESTRATION_AGENTS})",
             o.agents,
+            if o.agents == 1 { "" } else { "s" },
             trigger_label(o.trigger),
             o.wall_s,
             o.camera_bound_s,
             o.ratio,
-            o.ratios.len(),
+            of_runs(o.ratios.len()),
             o.retakes
         );
         let h = &o.overhead;
