@@ -11,7 +11,7 @@ use common::config::{AgentConfig, RigConfig};
 use common::sim::{SceneKind, SimCamera, SimScene};
 use common::store::Store;
 use common::transport::Transport;
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::Arc;
@@ -142,6 +142,56 @@ pub struct UsedExposure {
     pub end_ns: u64,
     /// How many device timestamps came with it.
     pub device_timestamps: usize,
+}
+
+impl Showing {
+    /// For an assertion's message: which showing, when (seconds from
+    /// `origin_ns`) and for whom.
+    pub fn describe(&self, origin_ns: u64) -> String {
+        format!(
+            "frame {} attempt {} at {:+.3} s, used by {:?}",
+            self.frame_id,
+            self.attempt,
+            (self.start_ns as f64 - origin_ns as f64) * 1e-9,
+            self.used
+                .iter()
+                .map(|u| u.agent.as_str())
+                .collect::<Vec<_>>()
+        )
+    }
+}
+
+/// The showings that start after `from_ns` and before `until_ns`, a pause
+/// for every agent but `agent`; and those of them that break the pause: a
+/// new frame (attempt 0), a frame not shown by `from_ns`, or one another
+/// agent used. What a pause allows is a retake, for `agent` alone, of a frame
+/// it missed the window of before: that frame is complete (and its retake
+/// scheduled) only once the lost agent is declared lost.
+pub fn shown_in_pause<'a>(
+    showings: &'a [Showing],
+    from_ns: u64,
+    until_ns: u64,
+    agent: &str,
+) -> (Vec<&'a Showing>, Vec<&'a Showing>) {
+    let before: HashSet<u64> = showings
+        .iter()
+        .filter(|f| f.start_ns <= from_ns)
+        .map(|f| f.frame_id)
+        .collect();
+    let during: Vec<&Showing> = showings
+        .iter()
+        .filter(|f| f.start_ns > from_ns && f.start_ns < until_ns)
+        .collect();
+    let breaches = during
+        .iter()
+        .copied()
+        .filter(|f| {
+            f.attempt == 0
+                || !before.contains(&f.frame_id)
+                || f.used.iter().any(|u| u.agent != agent)
+        })
+        .collect();
+    (during, breaches)
 }
 
 /// The showings of a `timing.json`.
@@ -349,6 +399,16 @@ impl Rig {
     pub fn log(&self, name: &str) -> String {
         std::fs::read_to_string(self.dir.path().join(format!("{name}.log"))).unwrap_or_default()
     }
+}
+
+/// Sends `sig` (`-STOP`, `-CONT`, ...) to the processes `pids`.
+pub fn signal(sig: &str, pids: &[u32]) {
+    let s = Command::new("kill")
+        .arg(sig)
+        .args(pids.iter().map(u32::to_string))
+        .status()
+        .unwrap();
+    assert!(s.success(), "kill {sig} {pids:?}");
 }
 
 /// Waits for a process, killing it after `timeout`.

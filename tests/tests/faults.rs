@@ -13,9 +13,8 @@ use common::config::RigConfig;
 use common::store::Store;
 use e2e::netns::{self, Guard, Net};
 use e2e::{assert_stored_t_is_undisturbed, bin, real_time_rig, wait, wait_for_levels, Rig};
-use std::collections::HashSet;
 use std::process::{Command, Stdio};
-use std::time::{Duration, Instant, SystemTime};
+use std::time::{Duration, Instant};
 
 /// None (and why, printed) where namespaces cannot be made.
 fn can_run(test: &str) -> bool {
@@ -41,13 +40,6 @@ fn on_hosts(tag: &str, cfg: RigConfig) -> (Net, Rig) {
         rig.netns.insert(n.clone(), net.ns(n));
     }
     (net, rig)
-}
-
-fn now_ns() -> u64 {
-    SystemTime::now()
-        .duration_since(SystemTime::UNIX_EPOCH)
-        .unwrap()
-        .as_nanos() as u64
 }
 
 /// The wall time the coordinator reported for its capture.
@@ -115,9 +107,9 @@ fn an_agent_cut_off_for_10_s_pauses_the_schedule_and_the_capture_resumes_when_it
     // In effect once the rules are in (two `nft` runs, which on a loaded
     // 2-core CI host took long enough that frames scheduled while they ran
     // started 0.5 s after the clock had been read before them).
-    let cut_ns = now_ns();
+    let cut_ns = common::net::now_ns();
     std::thread::sleep(Duration::from_secs(10));
-    let heal_ns = now_ns();
+    let heal_ns = common::net::now_ns();
     net.heal("agent-1");
     let s = wait(&mut procs.0[0], Duration::from_secs(120));
     let log = rig.log("coordinator");
@@ -137,43 +129,16 @@ fn an_agent_cut_off_for_10_s_pauses_the_schedule_and_the_capture_resumes_when_it
 
     // Paused: no new frame from shortly after the cut until the agent was
     // back (the frames in flight at the cut were shown before it), and none
-    // for agent-1. What may be shown is a retake, for agent-0 alone, of a
-    // frame it missed the window of before the cut: that frame is complete
-    // (and its retake scheduled) only once agent-1 is declared lost, an idle
-    // timeout after the cut.
+    // for agent-1; only agent-0's retakes (`shown_in_pause`).
     let frames = e2e::read_timing(&rig.timing());
-    let shown_before: HashSet<u64> = frames
-        .iter()
-        .filter(|f| f.start_ns <= cut_ns + 500_000_000)
-        .map(|f| f.frame_id)
-        .collect();
-    let during: Vec<String> = frames
-        .iter()
-        .filter(|f| f.start_ns > cut_ns + 500_000_000 && f.start_ns < heal_ns)
-        .filter(|f| {
-            f.attempt == 0
-                || !shown_before.contains(&f.frame_id)
-                || f.used.iter().any(|u| u.agent != "agent-0")
-        })
-        .map(|f| {
-            format!(
-                "frame {} attempt {} at cut + {:.3} s for {:?}",
-                f.frame_id,
-                f.attempt,
-                (f.start_ns - cut_ns) as f64 * 1e-9,
-                f.used.iter().map(|u| u.agent.as_str()).collect::<Vec<_>>()
-            )
-        })
-        .collect();
+    let (during, breaches) = e2e::shown_in_pause(&frames, cut_ns + 500_000_000, heal_ns, "agent-0");
+    let described: Vec<String> = breaches.iter().map(|f| f.describe(cut_ns)).collect();
     assert!(
-        during.is_empty(),
-        "{} frames shown while agent-1 was cut off: {during:?}",
-        during.len()
+        breaches.is_empty(),
+        "{} frames shown while agent-1 was cut off (times from the cut): {described:?}",
+        breaches.len()
     );
-    let retaken = frames
-        .iter()
-        .filter(|f| f.start_ns > cut_ns + 500_000_000 && f.start_ns < heal_ns)
-        .count();
+    let retaken = during.len();
     let first_after = frames
         .iter()
         .filter(|f| f.start_ns >= heal_ns)

@@ -627,17 +627,13 @@ fn agents_that_miss_the_same_window_are_shown_the_frame_again_together() {
     let mut agents: Vec<_> = (0..3)
         .map(|i| rig.start_agent(&format!("agent-{i}")))
         .collect();
-    let pids: Vec<String> = agents[..2].iter().map(|a| a.id().to_string()).collect();
-    let signal = |sig: &str| {
-        let s = Command::new("kill").arg(sig).args(&pids).status().unwrap();
-        assert!(s.success(), "kill {sig} {pids:?}");
-    };
+    let pids: Vec<u32> = agents[..2].iter().map(|a| a.id()).collect();
     // Twice, in two levels: once is luck, twice a rule.
     for levels in [2, 4] {
         wait_for_levels(&rig, &mut coordinator, levels, Duration::from_millis(20));
-        signal("-STOP");
+        e2e::signal("-STOP", &pids);
         std::thread::sleep(Duration::from_millis(80));
-        signal("-CONT");
+        e2e::signal("-CONT", &pids);
     }
     let s = wait(&mut coordinator, Duration::from_secs(120));
     assert!(s.is_some_and(|s| s.success()), "{}", rig.log("coordinator"));
@@ -689,22 +685,10 @@ fn a_connected_agents_retake_of_a_frame_in_flight_at_a_loss_is_shown_during_the_
         rig.start_persistent_agent("agent-1"),
     ]);
     let (a0, a1) = (procs.0[1].id(), procs.0[2].id());
-    let signal = |sig: &str, pids: &[u32]| {
-        let s = Command::new("kill")
-            .arg(sig)
-            .args(pids.iter().map(u32::to_string))
-            .status()
-            .unwrap();
-        assert!(s.success(), "kill {sig} {pids:?}");
-    };
-    let now_ns = || {
-        std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .unwrap()
-            .as_nanos() as u64
-    };
     // Inside level 5's frames (about 50, of 6 ms each), which start 5 ms
     // after it is planned: a stop between levels would find none in flight.
+    // (Not `wait_for_levels`: on a loaded host level 4 can be stored before
+    // level 5's first frame is shown.)
     let t = Instant::now();
     while !rig.log("coordinator").lines().any(|l| {
         let plain = strip_ansi(l);
@@ -718,13 +702,13 @@ fn a_connected_agents_retake_of_a_frame_in_flight_at_a_loss_is_shown_during_the_
         std::thread::sleep(Duration::from_millis(2));
     }
     std::thread::sleep(Duration::from_millis(40));
-    signal("-STOP", &[a0, a1]);
-    let stop_ns = now_ns();
+    e2e::signal("-STOP", &[a0, a1]);
+    let stop_ns = common::net::now_ns();
     std::thread::sleep(Duration::from_millis(80));
-    signal("-CONT", &[a0]);
+    e2e::signal("-CONT", &[a0]);
     std::thread::sleep(Duration::from_secs(4));
-    let back_ns = now_ns();
-    signal("-CONT", &[a1]);
+    let back_ns = common::net::now_ns();
+    e2e::signal("-CONT", &[a1]);
     let s = wait(&mut procs.0[0], Duration::from_secs(120));
     let log = rig.log("coordinator");
     assert!(
@@ -744,36 +728,17 @@ fn a_connected_agents_retake_of_a_frame_in_flight_at_a_loss_is_shown_during_the_
     // What the coordinator could schedule before it knew was scheduled well
     // within a second (a pipeline of small frames).
     let known_ns = stop_ns + 1_000_000_000;
-    let before: std::collections::HashSet<u64> = showings
-        .iter()
-        .filter(|f| f.start_ns <= known_ns)
-        .map(|f| f.frame_id)
-        .collect();
-    let paused: Vec<_> = showings
-        .iter()
-        .filter(|f| f.start_ns > known_ns && f.start_ns < back_ns)
-        .collect();
-    let describe = |f: &&e2e::Showing| {
-        format!(
-            "frame {} attempt {} at stop {:+.3} s, used by {:?}",
-            f.frame_id,
-            f.attempt,
-            (f.start_ns as f64 - stop_ns as f64) * 1e-9,
-            f.used.iter().map(|u| u.agent.as_str()).collect::<Vec<_>>()
-        )
-    };
-    let described: Vec<String> = paused.iter().map(describe).collect();
-    println!("shown during the pause: {described:?}");
+    let (paused, breaches) = e2e::shown_in_pause(&showings, known_ns, back_ns, "agent-0");
+    let described: Vec<String> = paused.iter().map(|f| f.describe(stop_ns)).collect();
+    println!("shown during the pause (times from the stop): {described:?}");
     let around: Vec<String> = showings
         .iter()
         .filter(|f| f.start_ns + 300_000_000 > stop_ns && f.start_ns < known_ns)
-        .map(|f| describe(&f))
+        .map(|f| f.describe(stop_ns))
         .collect();
     println!("shown around the stop: {around:?}");
     assert!(
-        paused.iter().all(|f| f.attempt > 0
-            && before.contains(&f.frame_id)
-            && f.used.iter().all(|u| u.agent == "agent-0")),
+        breaches.is_empty(),
         "a new frame, or one for agent-1, shown during the pause: {described:?}"
     );
     // The retakes wait for the loss (the idle timeout after the stop).
