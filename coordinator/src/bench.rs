@@ -753,7 +753,8 @@ fn orchestration(a: &BenchArgs, n: usize, trigger: SimTrigger) -> Result<Orchest
         let net = demo::capture_networked_figures(&cfg, &out)?;
         let t = &net.overhead.trigger_late_us;
         eprintln!(
-            "  orchestration, {n} agents{}, run {}: wall {:.2} s / camera-bound {:.2} s = {:.3}, {} retakes; triggers late by {:.0} us (median), {:.0} (p99), {:.0} (worst)",
+            "  orchestration, {}{}, run {}: wall {:.2} s / camera-bound {:.2} s = {:.3}, {} retakes; triggers late by {:.0} us (median), {:.0} (p99), {:.0} (worst)",
+            agents(n),
             trigger_label(trigger),
             run + 1,
             net.session_wall_s,
@@ -783,6 +784,15 @@ fn orchestration(a: &BenchArgs, n: usize, trigger: SimTrigger) -> Result<Orchest
         retakes: net.retakes,
         overhead: net.overhead,
     })
+}
+
+/// "16 agents", or "1 agent".
+fn agents(n: usize) -> String {
+    if n == 1 {
+        "1 agent".into()
+    } else {
+        format!("{n} agents")
+    }
 }
 
 /// "the median of 3 runs", or "1 run".
@@ -995,9 +1005,8 @@ fn targets(b: &Bench) -> Vec<TargetRow> {
         let at_16 = o.agents == ORCHESTRATION_AGENTS;
         rows.push(TargetRow {
             figure: format!(
-                "orchestration, {} agent{}{}",
-                o.agents,
-                if o.agents == 1 { "" } else { "s" },
+                "orchestration, {}{}",
+                agents(o.agents),
                 trigger_label(o.trigger)
             ),
             measured: format!(
@@ -1149,9 +1158,8 @@ fn print_table(b: &Bench) {
             .collect::<Vec<_>>()
             .join(", ");
         println!(
-            "orchestration {} agent{}{}: wall {:.2} s / camera-bound {:.2} s = {:.3}, {} ({runs}) ({} retakes; target <= {ORCHESTRATION_RATIO} at {ORCHESTRATION_AGENTS})",
-            o.agents,
-            if o.agents == 1 { "" } else { "s" },
+            "orchestration {}{}: wall {:.2} s / camera-bound {:.2} s = {:.3}, {} ({runs}) ({} retakes; target <= {ORCHESTRATION_RATIO} at {ORCHESTRATION_AGENTS})",
+            agents(o.agents),
             trigger_label(o.trigger),
             o.wall_s,
             o.camera_bound_s,
