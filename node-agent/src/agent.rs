@@ -6,11 +6,12 @@
 use crate::camera::{CameraThread, Clock, ExposeCommand, Exposed};
 use crate::process::{Outgoing, Processor, Work};
 use anyhow::{anyhow, Context, Result};
+use common::acquisition::LevelPlan;
 use common::config::{AgentConfig, RigConfig};
 use common::net::{self, Liveness};
 use common::wire::{
     close, AgentMessage, CameraExposure, CameraInfo, ColumnHeader, CoordinatorMessage, FrameDone,
-    FrameSchedule, Join, MAX_CONTROL_MESSAGE, PROTOCOL_VERSION,
+    FrameKind, FrameSchedule, Join, MAX_CONTROL_MESSAGE, PROTOCOL_VERSION,
 };
 use std::net::SocketAddr;
 use std::path::Path;
@@ -316,6 +317,65 @@ enum Stage {
     Pass(Work),
 }
 
+/// The exposures of `schedule`'s frame, from its cameras' threads. A level's
+/// first frame comes ahead of the level's plan (protocol 7): a plan of the
+/// frame's level that arrives meanwhile goes to the processing stage at the
+/// frame's display start, so that the processing stage begins the level
+/// (its leak tables: milliseconds an agent at the last levels) while the
+/// frame is exposed, instead of behind it, which held back the reports of
+/// the level's first frame and so its third frame; not at once, which had
+/// the 16 agents of the bench doing it while the first frames' commands
+/// were still being delivered (`docs/performance.md`). Anything else that
+/// arrives meanwhile is left in `next`, in order.
+async fn await_exposures(
+    schedule: &FrameSchedule,
+    pending: Vec<oneshot::Receiver<Result<Exposed, String>>>,
+    stage_rx: &mut mpsc::UnboundedReceiver<Stage>,
+    next: &mut Option<Stage>,
+    work_tx: &std::sync::mpsc::Sender<Work>,
+    clock: &Clock,
+) -> Vec<Result<Exposed, String>> {
+    let all = async {
+        let mut out = Vec::with_capacity(pending.len());
+        for rx in pending {
+            out.push(
+                rx.await
+                    .unwrap_or_else(|_| Err("camera thread stopped".into())),
+            );
+        }
+        out
+    };
+    let FrameKind::Level { level, .. } = schedule.kind else {
+        return all.await;
+    };
+    tokio::pin!(all);
+    let until_start = schedule.display_start_ns.saturating_sub(clock.now());
+    let start = tokio::time::sleep(std::time::Duration::from_nanos(until_start));
+    tokio::pin!(start);
+    let mut held: Option<LevelPlan> = None;
+    let mut open = true;
+    let exposed = loop {
+        tokio::select! {
+            biased;
+            r = &mut all => break r,
+            () = &mut start, if held.is_some() => {
+                let _ = work_tx.send(Work::Level(held.take().expect("held")));
+            }
+            s = stage_rx.recv(), if open && next.is_none() && held.is_none() => match s {
+                Some(Stage::Pass(Work::Level(plan))) if plan.index == level => held = Some(plan),
+                Some(other) => *next = Some(other),
+                None => open = false,
+            },
+        }
+    };
+    // Exposed before its start came (or the plan came after): the plan
+    // still goes before the frame.
+    if let Some(plan) = held {
+        let _ = work_tx.send(Work::Level(plan));
+    }
+    exposed
+}
+
 async fn run_capture(
     conn: quinn::Connection,
     mut send: quinn::SendStream,
@@ -459,9 +519,20 @@ async fn run_capture(
         .iter()
         .map(|&c| rig.views_of(c as usize))
         .collect();
+    let stage_clock = clock.clone();
     let stage = tokio::spawn(async move {
-        while let Some(s) = stage_rx.recv().await {
-            let schedule = match s {
+        // An item taken from the channel while a frame's exposures were
+        // awaited, to be handled next.
+        let mut next: Option<Stage> = None;
+        loop {
+            let s = match next.take() {
+                Some(s) => s,
+                None => match stage_rx.recv().await {
+                    Some(s) => s,
+                    None => break,
+                },
+            };
+            let (schedule, pending) = match s {
                 Stage::Pass(w) => {
                     if work_tx.send(w).is_err() {
                         break;
@@ -470,20 +541,25 @@ async fn run_capture(
                 }
                 Stage::Frame(f, pending) => (f, pending),
             };
-            let (schedule, pending) = schedule;
+            let exposed = await_exposures(
+                &schedule,
+                pending,
+                &mut stage_rx,
+                &mut next,
+                &work_tx,
+                &stage_clock,
+            )
+            .await;
             let mut exposures = Vec::new();
             let mut pixels = Vec::new();
             let mut lost = Vec::new();
             let mut late = Vec::new();
-            for ((rx, &camera), views) in pending
+            for ((e, &camera), views) in exposed
                 .into_iter()
                 .zip(&welcome.camera_indices)
                 .zip(&view_lists)
             {
-                let e = rx
-                    .await
-                    .unwrap_or_else(|_| Err("camera thread stopped".into()))
-                    .map_err(|e| format!("camera {camera}: {e}"))?;
+                let e = e.map_err(|e| format!("camera {camera}: {e}"))?;
                 for (available, detail) in &e.status {
                     let _ = ctl.send(AgentMessage::CameraStatus {
                         camera,
@@ -652,4 +728,147 @@ async fn run_capture(
         | Err(SessionError::Unreachable(e)) => conn.close(close::REFUSED.into(), e.as_bytes()),
     }
     result
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::camera::Pixels;
+    use common::geometry::BlockGrid;
+
+    fn level_frame(level: u32, display_start_ns: u64) -> FrameSchedule {
+        FrameSchedule {
+            frame_id: 7,
+            attempt: 0,
+            kind: FrameKind::Level { level, index: 0 },
+            pattern: None,
+            exposures_us: vec![1000],
+            gain: 1.0,
+            display_start_ns,
+            window_ns: 2_000_000,
+        }
+    }
+
+    fn plan(index: u32) -> Stage {
+        Stage::Pass(Work::Level(LevelPlan {
+            index,
+            grid: BlockGrid::Quad { level: 1 },
+            frames: Vec::new(),
+            last: false,
+        }))
+    }
+
+    /// Waits (polling) for the next work item, with the coordinator time it came at.
+    async fn next_work(rx: &std::sync::mpsc::Receiver<Work>, clock: &Clock) -> (Work, u64) {
+        loop {
+            if let Ok(w) = rx.try_recv() {
+                return (w, clock.now());
+            }
+            tokio::time::sleep(Duration::from_millis(1)).await;
+        }
+    }
+
+    /// The plan that comes behind its level's first frame is passed on at
+    /// that frame's display start, while the frame is still being exposed
+    /// (so ahead of the frame); an item of another kind that comes meanwhile
+    /// is kept for after the frame, and a plan of another level is not
+    /// taken ahead.
+    #[tokio::test(flavor = "current_thread")]
+    async fn a_plan_behind_its_levels_first_frame_goes_ahead_of_it_at_the_display_start() {
+        let clock = Clock::default();
+        let start = clock.now() + 40_000_000;
+        let schedule = level_frame(3, start);
+        let (stage_tx, mut stage_rx) = mpsc::unbounded_channel();
+        let (work_tx, work_rx) = std::sync::mpsc::channel();
+        stage_tx.send(plan(3)).unwrap();
+        stage_tx.send(Stage::Pass(Work::EndLevel(3))).unwrap();
+        stage_tx.send(plan(4)).unwrap();
+        let (exposed_tx, exposed_rx) = oneshot::channel();
+        let mut next = None;
+        let camera = async {
+            let (w, at) = next_work(&work_rx, &clock).await;
+            assert!(
+                matches!(w, Work::Level(ref p) if p.index == 3),
+                "the plan first"
+            );
+            assert!(
+                at >= start,
+                "the plan passed on {} ms before the display start",
+                (start - at) as f64 * 1e-6
+            );
+            // Exposed only now: the plan went ahead of the frame.
+            let _ = exposed_tx.send(Ok(Exposed::new(
+                start,
+                start + 1_000_000,
+                Pixels::Simulated,
+            )));
+        };
+        let (exposed, ()) = tokio::join!(
+            await_exposures(
+                &schedule,
+                vec![exposed_rx],
+                &mut stage_rx,
+                &mut next,
+                &work_tx,
+                &clock
+            ),
+            camera
+        );
+        assert_eq!(exposed.len(), 1);
+        assert!(exposed[0].is_ok());
+        assert!(
+            matches!(next, Some(Stage::Pass(Work::EndLevel(3)))),
+            "the end of level kept for after the frame"
+        );
+        assert!(work_rx.try_recv().is_err(), "nothing else passed on");
+        assert!(
+            matches!(stage_rx.try_recv(), Ok(Stage::Pass(Work::Level(ref p))) if p.index == 4),
+            "level 4's plan left in the channel"
+        );
+    }
+
+    /// A plan of the frame's level that comes only after the frame was
+    /// exposed still goes before it, and a frame that is not a level's takes
+    /// nothing from the channel.
+    #[tokio::test(flavor = "current_thread")]
+    async fn a_plan_is_passed_on_before_a_frame_exposed_ahead_of_its_start_and_other_frames_take_nothing(
+    ) {
+        let clock = Clock::default();
+        let far = clock.now() + 60_000_000_000;
+        let (stage_tx, mut stage_rx) = mpsc::unbounded_channel();
+        let (work_tx, work_rx) = std::sync::mpsc::channel();
+        let mut next = None;
+
+        // Exposed (here: reported) long before its display start, the plan
+        // already in: the plan goes when the frame is done, not a minute later.
+        stage_tx.send(plan(2)).unwrap();
+        let (tx, rx) = oneshot::channel();
+        let early = level_frame(2, far);
+        let report = async {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+            let _ = tx.send(Ok(Exposed::new(far, far, Pixels::Simulated)));
+        };
+        let (exposed, ()) = tokio::join!(
+            await_exposures(&early, vec![rx], &mut stage_rx, &mut next, &work_tx, &clock),
+            report
+        );
+        assert!(exposed[0].is_ok());
+        assert!(matches!(work_rx.try_recv(), Ok(Work::Level(p)) if p.index == 2));
+        assert!(next.is_none());
+
+        // A flood frame: the plan stays where it is.
+        stage_tx.send(plan(5)).unwrap();
+        let (tx, rx) = oneshot::channel();
+        let _ = tx.send(Err("gone".to_string()));
+        let flood = FrameSchedule {
+            kind: FrameKind::Flood,
+            ..level_frame(0, clock.now())
+        };
+        let exposed =
+            await_exposures(&flood, vec![rx], &mut stage_rx, &mut next, &work_tx, &clock).await;
+        assert_eq!(exposed[0].as_ref().err().map(String::as_str), Some("gone"));
+        assert!(work_rx.try_recv().is_err());
+        assert!(next.is_none());
+        assert!(matches!(stage_rx.try_recv(), Ok(Stage::Pass(Work::Level(p))) if p.index == 5));
+    }
 }
