@@ -2157,7 +2157,13 @@ impl Session {
                 deadline = Instant::now() + timeout;
             }
             for (name, a) in &self.agents {
-                if self.end_sent.insert(name.clone()) {
+                // An agent ends a level by itself once every camera of it
+                // has used every frame: one whose results are in has no
+                // use for the message (at 16 agents most of them, each a
+                // wake-up of its three threads just as the level ends).
+                let done = self.level_done.get(name).is_some_and(|(l, _)| *l == level);
+                if !done && self.end_sent.insert(name.clone()) {
+                    debug!(agent = %name, level, "level's end sent (its results are not in)");
                     let _ = a.tx.send(CoordinatorMessage::EndLevel { level });
                 }
             }
