@@ -317,16 +317,16 @@ enum Stage {
     Pass(Work),
 }
 
-/// The exposures of `schedule`'s frame, from its cameras' threads. A level's
-/// first frame comes ahead of the level's plan (protocol 7): a plan of the
-/// frame's level that arrives meanwhile goes to the processing stage at the
-/// frame's display start, so that the processing stage begins the level
-/// (its leak tables: milliseconds an agent at the last levels) while the
-/// frame is exposed, instead of behind it, which held back the reports of
-/// the level's first frame and so its third frame; not at once, which had
-/// the 16 agents of the bench doing it while the first frames' commands
-/// were still being delivered (`docs/performance.md`). Anything else that
-/// arrives meanwhile is left in `next`, in order.
+/// The exposures of `schedule`'s frame, from its cameras' threads.
+///
+/// A level's first frame comes ahead of the level's plan (protocol 7). A
+/// plan of the frame's level that arrives meanwhile goes to the processing
+/// stage at the frame's display start, so that the level is begun (its leak
+/// tables: milliseconds an agent at the last levels) while the frame is
+/// exposed. Behind the frame, it held back the frame's reports; at once, it
+/// fell where the first frames' commands are delivered
+/// (`docs/performance.md`, session 31). Any other item that arrives
+/// meanwhile is left in `next`, to be handled after the frame.
 async fn await_exposures(
     schedule: &FrameSchedule,
     pending: Vec<oneshot::Receiver<Result<Exposed, String>>>,
