@@ -71,6 +71,13 @@ impl StagedLevels {
         self.backend.put_many(&files)
     }
 
+    /// Adds `other`'s levels (staged by the same store, say on another
+    /// thread) to these, to be written and committed together.
+    pub fn append(&mut self, mut other: StagedLevels) {
+        self.files.append(&mut other.files);
+        self.stored.append(&mut other.stored);
+    }
+
     /// Bytes of the files.
     pub fn bytes(&self) -> usize {
         self.files.iter().map(|(_, b)| b.len()).sum()
@@ -91,16 +98,20 @@ impl Stager {
     }
 
     /// As [`Store::commit_levels`], with the capture's description as the
-    /// store has it now (`capture`; `None`: as it was when copied).
+    /// store has it now (`capture`; `None`: as it was when copied);
+    /// `complete`: the same manifest marks the capture complete (its last
+    /// level), as [`Store::mark_complete`] would after it.
     pub fn commit_levels(
         &mut self,
         staged: &StagedLevels,
         progress: Option<LevelProgress>,
         capture: Option<CaptureInfo>,
+        complete: bool,
     ) -> Result<(), StoreError> {
         if let Some(capture) = capture {
             self.0.manifest.capture = capture;
         }
+        self.0.manifest.complete = complete;
         self.0.note_levels(staged, progress);
         self.0.write_manifest()
     }
@@ -1310,7 +1321,8 @@ mod tests {
         // stores levels): level 1 staged, written and committed there, with
         // the progress entry and the capture's description the store has
         // when the thread asks; the store then notes the same levels in
-        // memory, and its manifest is the one on disk.
+        // memory, and its manifest is the one on disk. The level is the
+        // capture's last: the same manifest marks the capture complete.
         let (m1a, m1b) = (level(5, 4.0), level(2, 8.0));
         let mut stager = s.stager();
         let (tx, rx) = std::sync::mpsc::channel::<(LevelProgress, CaptureInfo)>();
@@ -1335,7 +1347,7 @@ mod tests {
             staged.write().unwrap();
             let (progress, capture) = rx.recv().unwrap();
             stager
-                .commit_levels(&staged, Some(progress), Some(capture))
+                .commit_levels(&staged, Some(progress), Some(capture), true)
                 .unwrap();
             staged
         });
@@ -1347,11 +1359,14 @@ mod tests {
             frames: 30,
             stats: None,
         };
+        assert!(!Store::open(&dir).unwrap().manifest.complete);
         tx.send((progress.clone(), s.manifest.capture.clone()))
             .unwrap();
         let staged = job.join().unwrap();
         s.note_levels(&staged, Some(progress.clone()));
+        s.manifest.complete = true;
         let on_disk = Store::open(&dir).unwrap();
+        assert!(on_disk.manifest.complete);
         assert_eq!(on_disk.manifest, s.manifest);
         assert_eq!(on_disk.manifest.capture.dark_noise_dn, vec![1.5, 2.5]);
         assert_eq!(on_disk.manifest.progress.last(), Some(&progress));

@@ -840,14 +840,29 @@ struct Storing {
     /// The level's files staged and written durably, then the manifest, and
     /// the seconds taken.
     job: std::thread::JoinHandle<(Result<StagedLevels, StoreError>, f64)>,
-    /// To the thread: the level's progress entry and the capture's
-    /// description, once (dropped unsent: the manifest without them).
-    to_job: Option<std::sync::mpsc::Sender<(LevelProgress, CaptureInfo)>>,
-    /// The progress entry recorded for the level, and the one sent.
-    progress: Option<LevelProgress>,
-    sent: Option<LevelProgress>,
+    /// To the thread: the level's progress entry, the capture's description
+    /// and whether the capture is complete with it, once (dropped unsent: the
+    /// manifest without them).
+    to_job: Option<std::sync::mpsc::Sender<(Recorded, CaptureInfo)>>,
+    /// What was recorded for the level, and what was sent.
+    progress: Option<Recorded>,
+    sent: Option<Recorded>,
     /// (agent, level, camera) to acknowledge.
     acks: Vec<(String, u32, u32)>,
+}
+
+/// One camera's level as it came in, to be stored: the store camera, the
+/// entries, the summary, the pipeline's state and (calibration) the floodlit
+/// image.
+type CameraLevelIn = (usize, LevelEntries, LevelSummary, Vec<u8>, Option<Vec<Rgb>>);
+
+/// A level's progress entry, and whether the capture is complete with it
+/// (its last level, with nothing to do after it: the manifest that names the
+/// level says so too, one replacement and its fsyncs fewer at the end).
+#[derive(Clone, PartialEq)]
+struct Recorded {
+    progress: LevelProgress,
+    complete: bool,
 }
 
 /// What a showing again gets beyond a first showing: its lead doubled
@@ -1126,8 +1141,10 @@ impl Session {
         if self.cfg().capture.renormalise {
             self.renormalise()?;
         }
-        self.store.manifest.capture.finished_unix_s = Some(unix_s());
-        self.store.mark_complete()?;
+        if !self.store.manifest.complete {
+            self.store.manifest.capture.finished_unix_s = Some(unix_s());
+            self.store.mark_complete()?;
+        }
         self.stats.wall_s = start.elapsed().as_secs_f64();
         info!(
             patterns = self.stats.patterns,
@@ -1892,13 +1909,20 @@ impl Session {
         }
         self.store.manifest.capture.dark_noise_dn = self.stats.dark_noise_dn.clone();
         self.store.manifest.capture.noise_floor = self.stats.noise_floor.clone();
-        self.record_progress(None, None)?;
+        self.record_progress(None, None, false)?;
         Ok(summaries)
     }
 
     /// Records that every camera captured `level`: in the store now, or, while
     /// the level is still being written, with it once it is durable.
-    fn record_progress(&mut self, level: Option<u32>, stats: Option<LevelStats>) -> Result<()> {
+    /// `complete`: the capture is complete with this level (its finishing
+    /// time is taken now).
+    fn record_progress(
+        &mut self,
+        level: Option<u32>,
+        stats: Option<LevelStats>,
+        complete: bool,
+    ) -> Result<()> {
         let p = LevelProgress {
             level,
             next_frame_id: self.next_frame_id,
@@ -1906,15 +1930,25 @@ impl Session {
             frames: self.stats.frames,
             stats,
         };
+        if complete {
+            self.store.manifest.capture.finished_unix_s = Some(unix_s());
+        }
         match &mut self.storing {
             Some(s) => {
+                let r = Recorded {
+                    progress: p,
+                    complete,
+                };
                 if let Some(tx) = s.to_job.take() {
-                    let _ = tx.send((p.clone(), self.store.manifest.capture.clone()));
-                    s.sent = Some(p.clone());
+                    let _ = tx.send((r.clone(), self.store.manifest.capture.clone()));
+                    s.sent = Some(r.clone());
                 }
-                s.progress = Some(p);
+                s.progress = Some(r);
             }
-            None => self.store.record_progress(p)?,
+            None => {
+                self.store.manifest.complete = complete;
+                self.store.record_progress(p)?;
+            }
         }
         Ok(())
     }
@@ -1930,11 +1964,15 @@ impl Session {
             .map_err(|_| anyhow!("the store's writing thread panicked"))?;
         let staged = staged?;
         let t = Instant::now();
+        let complete = s.progress.as_ref().is_some_and(|r| r.complete);
+        let progress = s.progress.as_ref().map(|r| r.progress.clone());
         if s.progress == s.sent {
-            self.store.note_levels(&staged, s.progress);
+            self.store.note_levels(&staged, progress);
+            self.store.manifest.complete = complete;
         } else {
             // Progress recorded again after the thread had it: written here.
-            self.store.commit_levels(staged, s.progress)?;
+            self.store.manifest.complete = complete;
+            self.store.commit_levels(staged, progress)?;
         }
         self.ingest.store_s += secs + t.elapsed().as_secs_f64();
         for (agent, level, camera) in s.acks {
@@ -2038,12 +2076,22 @@ impl Session {
                 ),
             }
         }
+        // The level just captured, recorded once the next is planned: when
+        // there is none, the capture is complete with it (unless renormalised
+        // after it).
+        let mut captured: Option<(u32, LevelStats)> = None;
+        let renormalise = self.cfg().capture.renormalise;
         loop {
             let t = Instant::now();
-            let Some(plan) = planner.next_level(&summaries) else {
+            let next = planner.next_level(&summaries);
+            let planned = t.elapsed();
+            if let Some((index, stats)) = captured.take() {
+                let complete = next.is_none() && !renormalise;
+                self.record_progress(Some(index), Some(stats), complete)?;
+            }
+            let Some(plan) = next else {
                 break;
             };
-            let planned = t.elapsed();
             info!(
                 level = plan.index,
                 grid = ?plan.grid,
@@ -2113,7 +2161,7 @@ impl Session {
                 "level stored"
             );
             self.stats.levels.push(stats.clone());
-            self.record_progress(Some(plan.index), Some(stats))?;
+            captured = Some((plan.index, stats));
         }
         Ok(())
     }
@@ -2210,7 +2258,9 @@ impl Session {
         let waited = started.elapsed();
         self.end_sent.clear();
         self.level_log.clear();
-        self.plan = None;
+        // (The capture's last level, as planned: nothing runs after it that
+        // its write could disturb, and the capture's end waits for it.)
+        let last = self.plan.take().is_some_and(|p| p.last);
         // Store every camera's level, then acknowledge it.
         let mut reports: Vec<(String, CameraLevel)> = self
             .level_done
@@ -2221,7 +2271,7 @@ impl Session {
         // Each camera's level as it came in (checked here, so that a bad
         // report stops the capture now): the floodlit image, the entries and
         // the pipeline's state.
-        let mut levels = Vec::with_capacity(reports.len());
+        let mut levels: Vec<CameraLevelIn> = Vec::with_capacity(reports.len());
         for (agent, c) in &reports {
             let flood = self.incoming.remove(&(c.camera, level, FLOOD)).map(|inc| {
                 let mut flood: Vec<Rgb> = vec![[0.0; 3]; inc.entries.len()];
@@ -2265,30 +2315,61 @@ impl Session {
         // and acknowledged once durable (the level before, first).
         self.settle_store()?;
         let mut stager = self.store.stager();
-        let (to_job, from_session) = std::sync::mpsc::channel::<(LevelProgress, CaptureInfo)>();
+        let (to_job, from_session) = std::sync::mpsc::channel::<(Recorded, CaptureInfo)>();
         let job = std::thread::Builder::new()
             .name("store".into())
             .spawn(move || {
-                background_priority();
+                if !last {
+                    background_priority();
+                }
                 let t = Instant::now();
-                let levels: Vec<_> = levels
-                    .into_iter()
-                    .map(|(camera, entries, summary, state, flood)| {
-                        let m = LevelMatrix::from_entries(entries);
-                        (camera, m, summary, state, flood)
-                    })
-                    .collect();
-                let writes: Vec<LevelWrite> = levels
-                    .iter()
-                    .map(|(camera, m, summary, state, flood)| LevelWrite {
-                        camera: *camera,
-                        level,
-                        matrix: m,
-                        checkpoint: Some((summary, state)),
-                        flood: flood.as_deref(),
-                    })
-                    .collect();
-                let staged = stager.stage_levels(&writes).and_then(|staged| {
+                // The cameras' matrices and files, on a thread per core
+                // (spawned from this one, they share its priority): the
+                // capture's last level waits for them, 4-6 ms on one
+                // thread for the orchestration bench's 16 cameras.
+                let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+                let per = levels.len().div_ceil(threads).max(1);
+                let mut chunks: Vec<Vec<_>> = Vec::new();
+                let mut levels = levels.into_iter().peekable();
+                while levels.peek().is_some() {
+                    chunks.push(levels.by_ref().take(per).collect());
+                }
+                let stager_ref = &stager;
+                let stage = move |chunk: Vec<CameraLevelIn>| {
+                    let levels: Vec<_> = chunk
+                        .into_iter()
+                        .map(|(camera, entries, summary, state, flood)| {
+                            let m = LevelMatrix::from_entries(entries);
+                            (camera, m, summary, state, flood)
+                        })
+                        .collect();
+                    let writes: Vec<LevelWrite> = levels
+                        .iter()
+                        .map(|(camera, m, summary, state, flood)| LevelWrite {
+                            camera: *camera,
+                            level,
+                            matrix: m,
+                            checkpoint: Some((summary, state)),
+                            flood: flood.as_deref(),
+                        })
+                        .collect();
+                    stager_ref.stage_levels(&writes)
+                };
+                let staged = std::thread::scope(|s| {
+                    let mut chunks = chunks.into_iter();
+                    let first = chunks.next();
+                    let others: Vec<_> = chunks.map(|c| s.spawn(move || stage(c))).collect();
+                    let mut staged = first.map_or_else(|| stager_ref.stage_levels(&[]), stage);
+                    for h in others {
+                        let more = h.join().expect("a store encoding thread panicked");
+                        staged = staged.and_then(|mut all| {
+                            all.append(more?);
+                            Ok(all)
+                        });
+                    }
+                    staged
+                });
+                let staged = staged.and_then(|staged| {
                     debug!(
                         level,
                         encode_s = t.elapsed().as_secs_f64(),
@@ -2301,9 +2382,10 @@ impl Session {
                 // progress (at once, as a rule: it does so on the level's
                 // return), off the path to the next level's first frame.
                 let staged = staged.and_then(|staged| {
-                    let (progress, capture) = from_session.recv().ok().unzip();
+                    let (recorded, capture) = from_session.recv().ok().unzip();
+                    let complete = recorded.as_ref().is_some_and(|r| r.complete);
                     stager
-                        .commit_levels(&staged, progress, capture)
+                        .commit_levels(&staged, recorded.map(|r| r.progress), capture, complete)
                         .map(|()| staged)
                 });
                 (staged, t.elapsed().as_secs_f64())
