@@ -382,6 +382,11 @@ impl CameraPipeline {
         Ok(())
     }
 
+    /// See [`PixelTracker::decide_ready`].
+    pub fn decide_ready(&mut self, max_pixels: usize) -> Result<bool, String> {
+        Ok(self.tracker()?.decide_ready(max_pixels))
+    }
+
     pub fn end_level(&mut self) -> Result<LevelOutput, String> {
         let Merges { fresh, reused } = self.merges;
         tracing::debug!(

@@ -85,6 +85,11 @@ pub struct Processor {
 /// one).
 const MAX_EARLY_FRAMES: usize = 8;
 
+/// Pixels a camera decides ahead of its level's end at a time, between
+/// frames: a batch holds up a frame that arrives meanwhile by about a
+/// millisecond at 64 candidates a pixel.
+const DECIDE_BATCH: usize = 1024;
+
 /// A camera this agent drives: one sensor, one or more views (sub-views of a
 /// mirror array) that the store keeps as cameras of their own.
 struct Physical {
@@ -172,7 +177,19 @@ impl Processor {
 
     /// Runs until the work channel closes or a step fails.
     pub fn run(mut self, work: mpsc::Receiver<Work>, out: UnboundedSender<Outgoing>) {
-        for w in work {
+        loop {
+            let w = match work.try_recv() {
+                Ok(w) => w,
+                Err(mpsc::TryRecvError::Disconnected) => return,
+                // Nothing queued: the level's pixels whose frames are all in
+                // are decided now, while the cameras expose, rather than all
+                // at its end (the end of a level waits for them).
+                Err(mpsc::TryRecvError::Empty) if self.decide_ahead() => continue,
+                Err(mpsc::TryRecvError::Empty) => match work.recv() {
+                    Ok(w) => w,
+                    Err(_) => return,
+                },
+            };
             let r = match w {
                 Work::Level(plan) => self.begin_level(plan).and_then(|()| {
                     std::mem::take(&mut self.early)
@@ -213,6 +230,17 @@ impl Processor {
                 return;
             }
         }
+    }
+
+    /// A batch of decisions ahead of the level's end, per camera; whether
+    /// more are ready.
+    fn decide_ahead(&mut self) -> bool {
+        let mut more = false;
+        for c in &mut self.cameras {
+            // (Before calibration there is nothing to decide.)
+            more |= c.pipeline.decide_ready(DECIDE_BATCH).unwrap_or(false);
+        }
+        more
     }
 
     /// A frame of a level whose plan is not here yet.

@@ -353,6 +353,23 @@ pub struct AdaptiveTracker {
     /// one before it; set by the pipeline, not part of the saved state).
     #[serde(skip)]
     noise: Option<MeasurementNoise>,
+    /// During a level, decisions as its frames come in: per pixel, how many
+    /// of its candidates' frames are still to be observed (empty between
+    /// levels)...
+    #[serde(skip)]
+    pending: Vec<u32>,
+    /// ...the frames observed since the last [`PixelTracker::decide_ready`],
+    /// and the pixels all of whose frames are in, not yet decided...
+    #[serde(skip)]
+    observed: Vec<u32>,
+    #[serde(skip)]
+    ready: Vec<u32>,
+    /// ...and the pixels decided so far: their outputs, and per pixel its
+    /// place in them (`u32::MAX`: not decided yet).
+    #[serde(skip)]
+    early: Decided,
+    #[serde(skip)]
+    early_at: Vec<u32>,
 }
 
 impl AdaptiveTracker {
@@ -387,6 +404,11 @@ impl AdaptiveTracker {
             prior_offsets: Vec::new(),
             priors: Vec::new(),
             noise: None,
+            pending: Vec::new(),
+            observed: Vec::new(),
+            ready: Vec::new(),
+            early: Decided::default(),
+            early_at: Vec::new(),
         }
     }
 
@@ -580,184 +602,213 @@ impl AdaptiveTracker {
             .collect()
     }
 
-    /// Decides every candidate of every pixel: cull, store, or subdivide;
-    /// `measured(c, k, block)` is what candidate `c` (of pixel `k`, lighting
-    /// `block`) measured.
-    fn decide<M>(&mut self, last: bool, measured: M) -> LevelOutput
-    where
-        M: Fn(usize, usize, u32) -> Rgb + Sync,
+    /// Decides pixel `k`'s candidates into `part` (see [`Self::decide`]).
+    fn decide_pixel<M>(
+        &self,
+        k: usize,
+        last: bool,
+        measured: &M,
+        s: &mut Scratch,
+        part: &mut Decided,
+    ) where
+        M: Fn(usize, usize, u32) -> Rgb,
     {
         let p = self.projector;
         let level = self.level;
         let grid = BlockGrid::Quad { level };
-        let floors = &self.noise_floor;
-        let store_below = self.store_below;
-        let bounds = self.chunk_bounds();
-        struct Part {
-            offsets: Vec<u32>,
-            cand: Vec<u32>,
-            parent_density: Vec<f32>,
-            entries: Vec<TransportEntry>,
-            stored_counts: Vec<u32>,
-            sets: HashSet<Vec<u32>>,
-            subdivided: Vec<u32>,
-            /// (block, value) of every measurement above the floor, for `brightest`.
-            seen: Vec<(u32, f32)>,
-            prior_counts: Vec<u32>,
-            priors: Vec<(u32, Rgb, Rgb)>,
-        }
         let noise = self.noise.as_ref();
-        let has_priors = self.prior_offsets.len() == self.pixels + 1;
-        let parts: Vec<Part> = bounds
+        s.split.clear();
+        s.split_density.clear();
+        let mut stored_here = 0;
+        let (a, b) = (
+            self.cand_offsets[k] as usize,
+            self.cand_offsets[k + 1] as usize,
+        );
+        let floor = self.noise_floor.at(k);
+        s.ms.clear();
+        s.ms.extend((a..b).map(|c| measured(c, k, self.cand[c])));
+        if let Some(noise) = noise {
+            let priors: &[(u32, Rgb, Rgb)] = if self.prior_offsets.len() == self.pixels + 1 {
+                &self.priors[self.prior_offsets[k] as usize..self.prior_offsets[k + 1] as usize]
+            } else {
+                &[]
+            };
+            s.vars.clear();
+            s.vars.extend(s.ms.iter().map(|&m| noise.variances(k, m)));
+            if !priors.is_empty() {
+                combine(
+                    level,
+                    &self.cand[a..b],
+                    priors,
+                    &mut s.ms,
+                    &mut s.vars,
+                    &mut s.groups,
+                    &mut s.sums,
+                );
+            }
+        }
+        let mut split_here = 0u32;
+        for c in a..b {
+            let m = s.ms[c - a];
+            let v = peak(m);
+            if v < floor {
+                continue;
+            }
+            if !last {
+                part.seen.push((self.cand[c], v));
+            }
+            let store = last
+                || self.store_below.is_some_and(|rule| {
+                    v < rule.below_floors * floor
+                        || (v < rule.min_share * self.flood_peak[k] && {
+                            let area = grid.rect(self.cand[c], p).area() as f32;
+                            v < rule.concentration * area * self.parent_density[c]
+                        })
+                });
+            if store {
+                part.entries.push(TransportEntry {
+                    block: self.cand[c],
+                    pixel: k as u32,
+                    rgb: m,
+                });
+                stored_here += 1;
+            } else {
+                s.split.push(self.cand[c]);
+                s.split_density
+                    .push(v / grid.rect(self.cand[c], p).area() as f32);
+                if noise.is_some() {
+                    part.priors.push((self.cand[c], m, s.vars[c - a]));
+                    split_here += 1;
+                }
+            }
+        }
+        part.prior_counts.push(split_here);
+        part.stored_counts.push(stored_here);
+        let start = part.cand.len();
+        s.kids.clear();
+        for (&b, &d) in s.split.iter().zip(&s.split_density) {
+            quad::children(level, b, p, &mut part.cand);
+            s.kids
+                .extend(part.cand.drain(start..).map(|child| (child, d)));
+        }
+        s.kids.sort_unstable_by_key(|x| x.0);
+        for &(child, d) in &s.kids {
+            part.cand.push(child);
+            part.parent_density.push(d);
+        }
+        part.children.push((part.cand.len() - start) as u32);
+        if s.split.len() >= 2 {
+            s.split.sort_unstable();
+            if !part.sets.contains(&s.split) {
+                part.sets.insert(s.split.clone());
+            }
+        }
+        part.subdivided.extend_from_slice(&s.split);
+    }
+
+    /// Decides every candidate of every pixel: cull, store, or subdivide;
+    /// `measured(c, k, block)` is what candidate `c` (of pixel `k`, lighting
+    /// `block`) measured. Pixels decided already during the level
+    /// ([`PixelTracker::decide_ready`]) are taken as they were decided.
+    fn decide<M>(&mut self, last: bool, measured: M) -> LevelOutput
+    where
+        M: Fn(usize, usize, u32) -> Rgb + Sync,
+    {
+        let level = self.level;
+        let grid = BlockGrid::Quad { level };
+        let noise = self.noise.as_ref();
+        let bounds = self.chunk_bounds();
+        let mut early = std::mem::take(&mut self.early);
+        let early_at = std::mem::take(&mut self.early_at);
+        tracing::debug!(
+            level,
+            early = early.children.len(),
+            pixels = self.pixels,
+            "pixels decided during the level (the rest now)"
+        );
+        let decided_early = |k: usize| early_at.get(k).is_some_and(|&i| i != u32::MAX);
+        let parts: Vec<Decided> = bounds
             .par_windows(2)
             .map(|w| {
-                let mut part = Part {
-                    offsets: Vec::with_capacity(w[1] - w[0]),
-                    cand: Vec::new(),
-                    parent_density: Vec::new(),
-                    entries: Vec::new(),
-                    stored_counts: Vec::with_capacity(w[1] - w[0]),
-                    sets: HashSet::new(),
-                    subdivided: Vec::new(),
-                    seen: Vec::new(),
-                    prior_counts: Vec::with_capacity(w[1] - w[0]),
-                    priors: Vec::new(),
-                };
-                let mut split = Vec::new();
-                let mut ms: Vec<Rgb> = Vec::new();
-                let mut vars: Vec<Rgb> = Vec::new();
-                let mut groups: Vec<Option<usize>> = Vec::new();
-                let mut sums: Vec<(Rgb, Rgb)> = Vec::new();
-                let mut split_density = Vec::new();
-                let mut kids: Vec<(u32, f32)> = Vec::new();
+                let mut part = Decided::with_pixels(w[1] - w[0]);
+                let mut scratch = Scratch::default();
                 for k in w[0]..w[1] {
-                    split.clear();
-                    split_density.clear();
-                    let mut stored_here = 0;
-                    let (a, b) = (
-                        self.cand_offsets[k] as usize,
-                        self.cand_offsets[k + 1] as usize,
-                    );
-                    let floor = floors.at(k);
-                    ms.clear();
-                    ms.extend((a..b).map(|c| measured(c, k, self.cand[c])));
-                    if let Some(noise) = noise {
-                        let priors: &[(u32, Rgb, Rgb)] = if has_priors {
-                            &self.priors
-                                [self.prior_offsets[k] as usize..self.prior_offsets[k + 1] as usize]
-                        } else {
-                            &[]
-                        };
-                        vars.clear();
-                        vars.extend(ms.iter().map(|&m| noise.variances(k, m)));
-                        if !priors.is_empty() {
-                            combine(
-                                level,
-                                &self.cand[a..b],
-                                priors,
-                                &mut ms,
-                                &mut vars,
-                                &mut groups,
-                                &mut sums,
-                            );
-                        }
+                    if !decided_early(k) {
+                        self.decide_pixel(k, last, &measured, &mut scratch, &mut part);
                     }
-                    let mut split_here = 0u32;
-                    for c in a..b {
-                        let m = ms[c - a];
-                        let v = peak(m);
-                        if v < floor {
-                            continue;
-                        }
-                        if !last {
-                            part.seen.push((self.cand[c], v));
-                        }
-                        let store = last
-                            || store_below.is_some_and(|rule| {
-                                v < rule.below_floors * floor
-                                    || (v < rule.min_share * self.flood_peak[k] && {
-                                        let area = grid.rect(self.cand[c], p).area() as f32;
-                                        v < rule.concentration * area * self.parent_density[c]
-                                    })
-                            });
-                        if store {
-                            part.entries.push(TransportEntry {
-                                block: self.cand[c],
-                                pixel: k as u32,
-                                rgb: m,
-                            });
-                            stored_here += 1;
-                        } else {
-                            split.push(self.cand[c]);
-                            split_density.push(v / grid.rect(self.cand[c], p).area() as f32);
-                            if noise.is_some() {
-                                part.priors.push((self.cand[c], m, vars[c - a]));
-                                split_here += 1;
-                            }
-                        }
-                    }
-                    part.prior_counts.push(split_here);
-                    part.stored_counts.push(stored_here);
-                    let start = part.cand.len();
-                    kids.clear();
-                    for (&b, &d) in split.iter().zip(&split_density) {
-                        quad::children(level, b, p, &mut part.cand);
-                        kids.extend(part.cand.drain(start..).map(|child| (child, d)));
-                    }
-                    kids.sort_unstable_by_key(|x| x.0);
-                    for &(child, d) in &kids {
-                        part.cand.push(child);
-                        part.parent_density.push(d);
-                    }
-                    part.offsets.push((part.cand.len() - start) as u32);
-                    if split.len() >= 2 {
-                        split.sort_unstable();
-                        if !part.sets.contains(&split) {
-                            part.sets.insert(split.clone());
-                        }
-                    }
-                    part.subdivided.extend_from_slice(&split);
                 }
                 part.subdivided.sort_unstable();
                 part.subdivided.dedup();
                 part
             })
             .collect();
+        // Where each early pixel's outputs begin in `early` (it holds them in
+        // the order they were decided).
+        let mut early_starts = Vec::with_capacity(early.children.len());
+        let (mut c, mut e, mut q) = (0u32, 0u32, 0u32);
+        for i in 0..early.children.len() {
+            early_starts.push((c, e, q));
+            c += early.children[i];
+            e += early.stored_counts[i];
+            q += early.prior_counts[i];
+        }
 
-        // Stitch the chunks together.
+        // Stitch the pixels together, in order: each from its chunk's part,
+        // or from `early`.
+        let total = |f: fn(&Decided) -> usize| parts.iter().map(f).sum::<usize>() + f(&early);
+        let (n_cand, n_entries) = (total(|d| d.cand.len()), total(|d| d.entries.len()));
+        let (n_seen, n_priors) = (total(|d| d.seen.len()), total(|d| d.priors.len()));
         let mut offsets = Vec::with_capacity(self.pixels + 1);
         offsets.push(0u32);
-        let mut cand = Vec::with_capacity(parts.iter().map(|p| p.cand.len()).sum());
+        let mut cand = Vec::with_capacity(n_cand);
         let mut parent_density = Vec::with_capacity(cand.capacity());
-        let mut entries = Vec::with_capacity(parts.iter().map(|p| p.entries.len()).sum());
-        let mut sets: HashSet<Vec<u32>> = HashSet::new();
-        let mut subdivided = Vec::new();
-        let mut seen = Vec::with_capacity(parts.iter().map(|p| p.seen.len()).sum());
+        let mut entries = Vec::with_capacity(n_entries);
+        let mut seen = Vec::with_capacity(n_seen);
+        seen.append(&mut early.seen);
+        let mut sets: HashSet<Vec<u32>> = std::mem::take(&mut early.sets);
+        let mut subdivided = std::mem::take(&mut early.subdivided);
         let mut stored_counts = Vec::with_capacity(self.pixels);
         let mut prior_offsets = Vec::new();
         let mut priors = Vec::new();
-        if noise.is_some() && !last {
+        let with_priors = noise.is_some() && !last;
+        if with_priors {
             prior_offsets.reserve(self.pixels + 1);
             prior_offsets.push(0u32);
-            priors.reserve(parts.iter().map(|p| p.priors.len()).sum());
+            priors.reserve(n_priors);
         }
-        for part in parts {
-            if noise.is_some() && !last {
-                for n in &part.prior_counts {
-                    prior_offsets.push(prior_offsets.last().unwrap() + n);
+        for (w, part) in bounds.windows(2).zip(parts) {
+            let (mut i, mut c, mut e, mut q) = (0usize, 0usize, 0usize, 0usize);
+            for k in w[0]..w[1] {
+                let (d, at, (c0, e0, q0)) = if decided_early(k) {
+                    let j = early_at[k] as usize;
+                    let (c0, e0, q0) = early_starts[j];
+                    (&early, j, (c0 as usize, e0 as usize, q0 as usize))
+                } else {
+                    let r = (&part, i, (c, e, q));
+                    c += part.children[i] as usize;
+                    e += part.stored_counts[i] as usize;
+                    q += part.prior_counts[i] as usize;
+                    i += 1;
+                    r
+                };
+                let (nc, ne, nq) = (
+                    d.children[at] as usize,
+                    d.stored_counts[at] as usize,
+                    d.prior_counts[at] as usize,
+                );
+                offsets.push(offsets.last().unwrap() + nc as u32);
+                cand.extend_from_slice(&d.cand[c0..c0 + nc]);
+                parent_density.extend_from_slice(&d.parent_density[c0..c0 + nc]);
+                entries.extend_from_slice(&d.entries[e0..e0 + ne]);
+                stored_counts.push(ne as u32);
+                if with_priors {
+                    prior_offsets.push(prior_offsets.last().unwrap() + nq as u32);
+                    priors.extend_from_slice(&d.priors[q0..q0 + nq]);
                 }
-                priors.extend_from_slice(&part.priors);
             }
-            for n in part.offsets {
-                offsets.push(offsets.last().unwrap() + n);
-            }
-            cand.extend_from_slice(&part.cand);
-            parent_density.extend_from_slice(&part.parent_density);
-            entries.extend_from_slice(&part.entries);
             sets.extend(part.sets);
             subdivided.extend_from_slice(&part.subdivided);
             seen.extend_from_slice(&part.seen);
-            stored_counts.extend_from_slice(&part.stored_counts);
         }
         subdivided.sort_unstable();
         subdivided.dedup();
@@ -877,6 +928,69 @@ fn brightest_of(subdivided: &[u32], mut seen: Vec<(u32, f32)>) -> Vec<f32> {
     out
 }
 
+/// What decisions produced, per pixel decided in the order decided: its
+/// children (the next level's candidates, with their parent's density), its
+/// stored entries and (with a noise model) its subdivided blocks'
+/// estimates; and, in no order, the conflict sets, the subdivided blocks and
+/// every measurement above the floor.
+#[derive(Default)]
+struct Decided {
+    children: Vec<u32>,
+    cand: Vec<u32>,
+    parent_density: Vec<f32>,
+    entries: Vec<TransportEntry>,
+    stored_counts: Vec<u32>,
+    sets: HashSet<Vec<u32>>,
+    subdivided: Vec<u32>,
+    /// (block, value) of every measurement above the floor, for `brightest`.
+    seen: Vec<(u32, f32)>,
+    prior_counts: Vec<u32>,
+    priors: Vec<(u32, Rgb, Rgb)>,
+}
+
+impl Decided {
+    fn with_pixels(n: usize) -> Self {
+        Decided {
+            children: Vec::with_capacity(n),
+            stored_counts: Vec::with_capacity(n),
+            prior_counts: Vec::with_capacity(n),
+            ..Default::default()
+        }
+    }
+}
+
+/// A pixel's decision's working memory, kept from pixel to pixel.
+#[derive(Default)]
+struct Scratch {
+    split: Vec<u32>,
+    split_density: Vec<f32>,
+    ms: Vec<Rgb>,
+    vars: Vec<Rgb>,
+    groups: Vec<Option<usize>>,
+    sums: Vec<(Rgb, Rgb)>,
+    kids: Vec<(u32, f32)>,
+}
+
+/// What candidate `c` of pixel `k`, lighting `block`, measured in the frame
+/// that lit it (`[0; 3]`: unlit, or its frame never observed).
+fn measured_in<'a>(
+    values: &'a [FrameValues],
+    slot_of: &'a [u32],
+    frame_of_block: &'a [u32],
+) -> impl Fn(usize, usize, u32) -> Rgb + Sync + 'a {
+    move |c, k, block| {
+        let f = frame_of_block
+            .get(block as usize)
+            .copied()
+            .unwrap_or(u32::MAX);
+        match values.get(f as usize) {
+            Some(FrameValues::Image(v)) => v[k],
+            Some(FrameValues::Lit(v)) => v[slot_of[c] as usize],
+            _ => [0.0; 3],
+        }
+    }
+}
+
 /// What one frame measured: its whole image when it lights most pixels
 /// (kept as the merge made it, no copy), else the values of the pixels it
 /// lights, in its slot order.
@@ -934,6 +1048,21 @@ impl PixelTracker for AdaptiveTracker {
             }
         }
         self.index_frames();
+        // Each pixel's candidates lit by a frame of the level; a pixel with
+        // none is ready at once.
+        self.pending = vec![0; self.pixels];
+        for &k in &self.lit_pixels {
+            self.pending[k as usize] += 1;
+        }
+        self.observed.clear();
+        self.ready = (0..self.pixels as u32)
+            .filter(|&k| {
+                self.pending[k as usize] == 0
+                    && self.cand_offsets[k as usize] < self.cand_offsets[k as usize + 1]
+            })
+            .collect();
+        self.early = Decided::default();
+        self.early_at = vec![u32::MAX; self.pixels];
     }
 
     fn observe(&mut self, frame: usize, mut image: Vec<Rgb>) {
@@ -941,6 +1070,9 @@ impl PixelTracker for AdaptiveTracker {
         let Some(&[from, to]) = self.lit_offsets.get(frame..frame + 2) else {
             return; // not a frame of this level: it lights no candidate
         };
+        if !self.pending.is_empty() && matches!(self.values[frame], FrameValues::Missing) {
+            self.observed.push(frame as u32);
+        }
         let lit = &self.lit_pixels[from as usize..to as usize];
         let leaks = &self.leaks[frame];
         // Keeping the image costs at most twice the lit values' memory.
@@ -989,21 +1121,46 @@ impl PixelTracker for AdaptiveTracker {
         Some(self.spare.swap_remove(i))
     }
 
+    fn decide_ready(&mut self, max_pixels: usize) -> bool {
+        if self.pending.is_empty() {
+            return false;
+        }
+        for f in std::mem::take(&mut self.observed) {
+            let (from, to) = (
+                self.lit_offsets[f as usize] as usize,
+                self.lit_offsets[f as usize + 1] as usize,
+            );
+            for &k in &self.lit_pixels[from..to] {
+                let n = &mut self.pending[k as usize];
+                *n -= 1;
+                if *n == 0 {
+                    self.ready.push(k);
+                }
+            }
+        }
+        let take = self.ready.len().min(max_pixels.max(1));
+        let batch: Vec<u32> = self.ready.drain(self.ready.len() - take..).collect();
+        let mut early = std::mem::take(&mut self.early);
+        let mut early_at = std::mem::take(&mut self.early_at);
+        let measured = measured_in(&self.values, &self.slot_of, &self.frame_of_block);
+        let mut scratch = Scratch::default();
+        for &k in &batch {
+            early_at[k as usize] = early.children.len() as u32;
+            self.decide_pixel(k as usize, self.last, &measured, &mut scratch, &mut early);
+        }
+        self.early = early;
+        self.early_at = early_at;
+        !self.ready.is_empty()
+    }
+
     fn end_level(&mut self) -> LevelOutput {
         let values = std::mem::take(&mut self.values);
         let slot_of = std::mem::take(&mut self.slot_of);
         let frame_of_block = std::mem::take(&mut self.frame_of_block);
-        let out = self.decide(self.last, |c, k, block| {
-            let f = frame_of_block
-                .get(block as usize)
-                .copied()
-                .unwrap_or(u32::MAX);
-            match values.get(f as usize) {
-                Some(FrameValues::Image(v)) => v[k],
-                Some(FrameValues::Lit(v)) => v[slot_of[c] as usize],
-                _ => [0.0; 3], // unlit, or its frame never observed
-            }
-        });
+        let out = self.decide(self.last, measured_in(&values, &slot_of, &frame_of_block));
+        self.pending.clear();
+        self.observed.clear();
+        self.ready.clear();
         self.frame_of_block = frame_of_block;
         for v in values {
             if let FrameValues::Image(b) | FrameValues::Lit(b) = v {
@@ -1114,6 +1271,86 @@ mod tests {
                 [v, 0.5 * v, 0.25 * v]
             })
             .collect()
+    }
+
+    /// Pixels decided during a level, in batches of any size between frames
+    /// observed in any order, give the level the output (entries, summary)
+    /// and the state (the next level's candidates and estimates) that
+    /// deciding every pixel at its end gives: over a whole capture of glowing
+    /// light, levels combined with a noise model.
+    #[test]
+    fn deciding_pixels_as_their_frames_come_in_changes_nothing() {
+        use crate::hdr::{DarkReference, MergeParams, RawFrame};
+        let p = ProjectorSize::new(13, 7);
+        let pixels = 40;
+        let rows = glowing_rows(p, pixels, 9);
+        let render = |raster: &[u8]| render(&rows, raster);
+        let response = crate::sim::SensorModel::default().response();
+        let darks: Vec<Vec<RawFrame>> = (0..2)
+            .map(|_| {
+                [1000u32, 4000, 16000]
+                    .iter()
+                    .map(|&e| RawFrame {
+                        exposure_us: e,
+                        gain: 1.0,
+                        data: vec![[64, 64, 64]; pixels],
+                    })
+                    .collect()
+            })
+            .collect();
+        let noise = DarkReference::from_frames(&darks, &response).measurement_noise(
+            1.0,
+            &response,
+            &MergeParams { headroom_dn: 16.0 },
+        );
+        // `batch`: pixels decided after each frame (`None`: none).
+        let run = |batch: Option<usize>| {
+            let rule = StoreRule::threshold(8.0);
+            let mut tracker = AdaptiveTracker::new(p, pixels, 0.01.into(), Some(rule));
+            tracker.set_measurement_noise(noise.clone());
+            let mut planner = AdaptivePlanner::new(p, Colouring::Dsatur);
+            let mut raster = vec![1u8; p.pixels()];
+            let mut summary = tracker.calibrate(&render(&raster)).summary;
+            let mut rng = Rng::new(3);
+            let (mut levels, mut early) = (Vec::new(), Vec::new());
+            while let Some(plan) = planner.next_level(std::slice::from_ref(&summary)) {
+                tracker.begin_level(&plan);
+                let mut order: Vec<usize> = (0..plan.frames.len()).collect();
+                for i in (1..order.len()).rev() {
+                    order.swap(i, (rng.next_u64() % (i as u64 + 1)) as usize);
+                }
+                for f in order {
+                    plan.frames[f].rasterize(p, &mut raster);
+                    tracker.observe(f, render(&raster));
+                    if let Some(b) = batch {
+                        tracker.decide_ready(b);
+                    }
+                }
+                early.push(tracker.early.children.len());
+                let out = tracker.end_level();
+                summary = out.summary.clone();
+                levels.push((out, tracker.save_state()));
+            }
+            (levels, early)
+        };
+        let (at_end, none) = run(None);
+        assert!(at_end.len() >= 3, "{} levels", at_end.len());
+        assert!(none.iter().all(|&n| n == 0));
+        assert!(at_end
+            .iter()
+            .any(|(o, _)| o.entries.as_ref().is_some_and(|e| !e.entries.is_empty())));
+        for batch in [1, 3, usize::MAX] {
+            let (levels, early) = run(Some(batch));
+            // Some pixels of some level decided early; in small batches not
+            // every one (the rest at the end), with no bound every one.
+            assert!(early.iter().any(|&n| n > 0), "batch {batch}: {early:?}");
+            assert_eq!(
+                early.iter().all(|&n| n == pixels),
+                batch == usize::MAX,
+                "batch {batch}: {early:?}"
+            );
+            assert!(levels == at_end, "batch {batch}");
+        }
     }
 
     /// A hand-computed combination: parent 10 (variance 1), children measured

@@ -143,6 +143,14 @@ pub trait PixelTracker: Send {
     /// The HDR measurement of frame `frame` of the current level (the
     /// tracker may keep the image rather than copy what it needs).
     fn observe(&mut self, frame: usize, image: Vec<Rgb>);
+    /// Decides ahead of the level's end (during it, while the cameras
+    /// expose) up to `max_pixels` of the pixels whose frames have all been
+    /// observed; returns whether more are ready. [`Self::end_level`] then
+    /// decides only the rest, to the same output. (A tracker that decides at
+    /// the end only does nothing here.)
+    fn decide_ready(&mut self, _max_pixels: usize) -> bool {
+        false
+    }
     fn end_level(&mut self) -> LevelOutput;
     /// A buffer of one image (one value per pixel) that the tracker no
     /// longer needs, for the next merge to write into.
