@@ -777,6 +777,26 @@ impl AdaptiveTracker {
             priors.reserve(n_priors);
         }
         for (w, part) in bounds.windows(2).zip(parts) {
+            if part.children.len() == w[1] - w[0] {
+                // No pixel of the chunk decided early: the part as it is.
+                for &n in &part.children {
+                    offsets.push(offsets.last().unwrap() + n);
+                }
+                cand.extend_from_slice(&part.cand);
+                parent_density.extend_from_slice(&part.parent_density);
+                entries.extend_from_slice(&part.entries);
+                stored_counts.extend_from_slice(&part.stored_counts);
+                if with_priors {
+                    for &n in &part.prior_counts {
+                        prior_offsets.push(prior_offsets.last().unwrap() + n);
+                    }
+                    priors.extend_from_slice(&part.priors);
+                }
+                sets.extend(part.sets);
+                subdivided.extend_from_slice(&part.subdivided);
+                seen.extend_from_slice(&part.seen);
+                continue;
+            }
             let (mut i, mut c, mut e, mut q) = (0usize, 0usize, 0usize, 0usize);
             for k in w[0]..w[1] {
                 let (d, at, (c0, e0, q0)) = if decided_early(k) {
