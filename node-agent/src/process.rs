@@ -87,8 +87,9 @@ const MAX_EARLY_FRAMES: usize = 8;
 
 /// Pixels a camera decides ahead of its level's end at a time, between
 /// frames: a batch holds up a frame that arrives meanwhile by about a
-/// millisecond at 64 candidates a pixel.
-const DECIDE_BATCH: usize = 1024;
+/// millisecond at 64 candidates a pixel (the agent bench's 640x480 level,
+/// whose end decides 134,400 such pixels in about 1 s).
+const DECIDE_BATCH: usize = 128;
 
 /// A camera this agent drives: one sensor, one or more views (sub-views of a
 /// mirror array) that the store keeps as cameras of their own.
