@@ -753,83 +753,59 @@ impl AdaptiveTracker {
             q += early.prior_counts[i];
         }
 
-        // Stitch the pixels together, in order: each from its chunk's part,
-        // or from `early`.
+        // Stitch the pixels together, in order: each chunk's part in runs of
+        // the pixels it decided, between the ones `early` holds.
         let total = |f: fn(&Decided) -> usize| parts.iter().map(f).sum::<usize>() + f(&early);
-        let (n_cand, n_entries) = (total(|d| d.cand.len()), total(|d| d.entries.len()));
-        let (n_seen, n_priors) = (total(|d| d.seen.len()), total(|d| d.priors.len()));
-        let mut offsets = Vec::with_capacity(self.pixels + 1);
-        offsets.push(0u32);
-        let mut cand = Vec::with_capacity(n_cand);
-        let mut parent_density = Vec::with_capacity(cand.capacity());
-        let mut entries = Vec::with_capacity(n_entries);
-        let mut seen = Vec::with_capacity(n_seen);
+        let with_priors = noise.is_some() && !last;
+        let mut out = Stitched {
+            offsets: Vec::with_capacity(self.pixels + 1),
+            cand: Vec::with_capacity(total(|d| d.cand.len())),
+            parent_density: Vec::with_capacity(total(|d| d.cand.len())),
+            entries: Vec::with_capacity(total(|d| d.entries.len())),
+            stored_counts: Vec::with_capacity(self.pixels),
+            prior_offsets: Vec::new(),
+            priors: Vec::new(),
+            with_priors,
+        };
+        out.offsets.push(0);
+        if with_priors {
+            out.prior_offsets.reserve(self.pixels + 1);
+            out.prior_offsets.push(0);
+            out.priors.reserve(total(|d| d.priors.len()));
+        }
+        let mut seen = Vec::with_capacity(total(|d| d.seen.len()));
         seen.append(&mut early.seen);
         let mut sets: HashSet<Vec<u32>> = std::mem::take(&mut early.sets);
         let mut subdivided = std::mem::take(&mut early.subdivided);
-        let mut stored_counts = Vec::with_capacity(self.pixels);
-        let mut prior_offsets = Vec::new();
-        let mut priors = Vec::new();
-        let with_priors = noise.is_some() && !last;
-        if with_priors {
-            prior_offsets.reserve(self.pixels + 1);
-            prior_offsets.push(0u32);
-            priors.reserve(n_priors);
-        }
         for (w, part) in bounds.windows(2).zip(parts) {
-            if part.children.len() == w[1] - w[0] {
-                // No pixel of the chunk decided early: the part as it is.
-                for &n in &part.children {
-                    offsets.push(offsets.last().unwrap() + n);
-                }
-                cand.extend_from_slice(&part.cand);
-                parent_density.extend_from_slice(&part.parent_density);
-                entries.extend_from_slice(&part.entries);
-                stored_counts.extend_from_slice(&part.stored_counts);
-                if with_priors {
-                    for &n in &part.prior_counts {
-                        prior_offsets.push(prior_offsets.last().unwrap() + n);
-                    }
-                    priors.extend_from_slice(&part.priors);
-                }
-                sets.extend(part.sets);
-                subdivided.extend_from_slice(&part.subdivided);
-                seen.extend_from_slice(&part.seen);
-                continue;
-            }
-            let (mut i, mut c, mut e, mut q) = (0usize, 0usize, 0usize, 0usize);
+            // The part's records not stitched yet, and where their outputs begin.
+            let (mut run, mut at) = (0..0, (0, 0, 0));
             for k in w[0]..w[1] {
-                let (d, at, (c0, e0, q0)) = if decided_early(k) {
+                if decided_early(k) {
+                    at = out.append(&part, run.clone(), at);
+                    run = run.end..run.end;
                     let j = early_at[k] as usize;
-                    let (c0, e0, q0) = early_starts[j];
-                    (&early, j, (c0 as usize, e0 as usize, q0 as usize))
+                    let (c, e, q) = early_starts[j];
+                    out.append(&early, j..j + 1, (c as usize, e as usize, q as usize));
                 } else {
-                    let r = (&part, i, (c, e, q));
-                    c += part.children[i] as usize;
-                    e += part.stored_counts[i] as usize;
-                    q += part.prior_counts[i] as usize;
-                    i += 1;
-                    r
-                };
-                let (nc, ne, nq) = (
-                    d.children[at] as usize,
-                    d.stored_counts[at] as usize,
-                    d.prior_counts[at] as usize,
-                );
-                offsets.push(offsets.last().unwrap() + nc as u32);
-                cand.extend_from_slice(&d.cand[c0..c0 + nc]);
-                parent_density.extend_from_slice(&d.parent_density[c0..c0 + nc]);
-                entries.extend_from_slice(&d.entries[e0..e0 + ne]);
-                stored_counts.push(ne as u32);
-                if with_priors {
-                    prior_offsets.push(prior_offsets.last().unwrap() + nq as u32);
-                    priors.extend_from_slice(&d.priors[q0..q0 + nq]);
+                    run.end += 1;
                 }
             }
+            out.append(&part, run, at);
             sets.extend(part.sets);
             subdivided.extend_from_slice(&part.subdivided);
             seen.extend_from_slice(&part.seen);
         }
+        let Stitched {
+            offsets,
+            cand,
+            parent_density,
+            entries,
+            stored_counts,
+            prior_offsets,
+            priors,
+            ..
+        } = out;
         subdivided.sort_unstable();
         subdivided.dedup();
         let brightest = brightest_of(&subdivided, seen);
@@ -976,6 +952,53 @@ impl Decided {
             prior_counts: Vec::with_capacity(n),
             ..Default::default()
         }
+    }
+}
+
+/// A level's per-pixel outputs, in pixel order, as `decide` stitches them.
+struct Stitched {
+    offsets: Vec<u32>,
+    cand: Vec<u32>,
+    parent_density: Vec<f32>,
+    entries: Vec<TransportEntry>,
+    stored_counts: Vec<u32>,
+    prior_offsets: Vec<u32>,
+    priors: Vec<(u32, Rgb, Rgb)>,
+    with_priors: bool,
+}
+
+impl Stitched {
+    /// Appends the pixels of records `r` of `d`, whose outputs (children,
+    /// entries, estimates) begin at `at` in it; returns where the next
+    /// record's begin.
+    fn append(
+        &mut self,
+        d: &Decided,
+        r: std::ops::Range<usize>,
+        at: (usize, usize, usize),
+    ) -> (usize, usize, usize) {
+        let (c0, e0, q0) = at;
+        let (mut c, mut e, mut q) = at;
+        for i in r.clone() {
+            c += d.children[i] as usize;
+            e += d.stored_counts[i] as usize;
+            q += d.prior_counts[i] as usize;
+            self.offsets
+                .push(c as u32 - c0 as u32 + self.cand.len() as u32);
+            if self.with_priors {
+                self.prior_offsets
+                    .push(q as u32 - q0 as u32 + self.priors.len() as u32);
+            }
+        }
+        self.cand.extend_from_slice(&d.cand[c0..c]);
+        self.parent_density
+            .extend_from_slice(&d.parent_density[c0..c]);
+        self.entries.extend_from_slice(&d.entries[e0..e]);
+        self.stored_counts.extend_from_slice(&d.stored_counts[r]);
+        if self.with_priors {
+            self.priors.extend_from_slice(&d.priors[q0..q]);
+        }
+        (c, e, q)
     }
 }
 
