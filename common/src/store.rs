@@ -71,13 +71,6 @@ impl StagedLevels {
         self.backend.put_many(&files)
     }
 
-    /// Adds `other`'s levels (staged by the same store, say on another
-    /// thread) to these, to be written and committed together.
-    pub fn append(&mut self, mut other: StagedLevels) {
-        self.files.append(&mut other.files);
-        self.stored.append(&mut other.stored);
-    }
-
     /// Bytes of the files.
     pub fn bytes(&self) -> usize {
         self.files.iter().map(|(_, b)| b.len()).sum()

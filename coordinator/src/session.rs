@@ -851,11 +851,6 @@ struct Storing {
     acks: Vec<(String, u32, u32)>,
 }
 
-/// One camera's level as it came in, to be stored: the store camera, the
-/// entries, the summary, the pipeline's state and (calibration) the floodlit
-/// image.
-type CameraLevelIn = (usize, LevelEntries, LevelSummary, Vec<u8>, Option<Vec<Rgb>>);
-
 /// A level's progress entry, and whether the capture is complete with it
 /// (its last level, with nothing to do after it: the manifest that names the
 /// level says so too, one replacement and its fsyncs fewer at the end).
@@ -2271,7 +2266,7 @@ impl Session {
         // Each camera's level as it came in (checked here, so that a bad
         // report stops the capture now): the floodlit image, the entries and
         // the pipeline's state.
-        let mut levels: Vec<CameraLevelIn> = Vec::with_capacity(reports.len());
+        let mut levels = Vec::with_capacity(reports.len());
         for (agent, c) in &reports {
             let flood = self.incoming.remove(&(c.camera, level, FLOOD)).map(|inc| {
                 let mut flood: Vec<Rgb> = vec![[0.0; 3]; inc.entries.len()];
@@ -2323,53 +2318,24 @@ impl Session {
                     background_priority();
                 }
                 let t = Instant::now();
-                // The cameras' matrices and files, on a thread per core
-                // (spawned from this one, they share its priority): the
-                // capture's last level waits for them, 4-6 ms on one
-                // thread for the orchestration bench's 16 cameras.
-                let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
-                let per = levels.len().div_ceil(threads).max(1);
-                let mut chunks: Vec<Vec<_>> = Vec::new();
-                let mut levels = levels.into_iter().peekable();
-                while levels.peek().is_some() {
-                    chunks.push(levels.by_ref().take(per).collect());
-                }
-                let stager_ref = &stager;
-                let stage = move |chunk: Vec<CameraLevelIn>| {
-                    let levels: Vec<_> = chunk
-                        .into_iter()
-                        .map(|(camera, entries, summary, state, flood)| {
-                            let m = LevelMatrix::from_entries(entries);
-                            (camera, m, summary, state, flood)
-                        })
-                        .collect();
-                    let writes: Vec<LevelWrite> = levels
-                        .iter()
-                        .map(|(camera, m, summary, state, flood)| LevelWrite {
-                            camera: *camera,
-                            level,
-                            matrix: m,
-                            checkpoint: Some((summary, state)),
-                            flood: flood.as_deref(),
-                        })
-                        .collect();
-                    stager_ref.stage_levels(&writes)
-                };
-                let staged = std::thread::scope(|s| {
-                    let mut chunks = chunks.into_iter();
-                    let first = chunks.next();
-                    let others: Vec<_> = chunks.map(|c| s.spawn(move || stage(c))).collect();
-                    let mut staged = first.map_or_else(|| stager_ref.stage_levels(&[]), stage);
-                    for h in others {
-                        let more = h.join().expect("a store encoding thread panicked");
-                        staged = staged.and_then(|mut all| {
-                            all.append(more?);
-                            Ok(all)
-                        });
-                    }
-                    staged
-                });
-                let staged = staged.and_then(|staged| {
+                let levels: Vec<_> = levels
+                    .into_iter()
+                    .map(|(camera, entries, summary, state, flood)| {
+                        let m = LevelMatrix::from_entries(entries);
+                        (camera, m, summary, state, flood)
+                    })
+                    .collect();
+                let writes: Vec<LevelWrite> = levels
+                    .iter()
+                    .map(|(camera, m, summary, state, flood)| LevelWrite {
+                        camera: *camera,
+                        level,
+                        matrix: m,
+                        checkpoint: Some((summary, state)),
+                        flood: flood.as_deref(),
+                    })
+                    .collect();
+                let staged = stager.stage_levels(&writes).and_then(|staged| {
                     debug!(
                         level,
                         encode_s = t.elapsed().as_secs_f64(),
