@@ -142,6 +142,23 @@ impl AgentInput {
     }
 }
 
+/// `repeats` dark brackets of `exposures_us` from a sensor of `pixels`
+/// pixels that each read 64 DN in every channel (its bias, no noise).
+pub fn flat_darks(exposures_us: &[u32], pixels: usize, repeats: usize) -> Vec<Vec<RawFrame>> {
+    (0..repeats)
+        .map(|_| {
+            exposures_us
+                .iter()
+                .map(|&e| RawFrame {
+                    exposure_us: e,
+                    gain: 1.0,
+                    data: vec![[64, 64, 64]; pixels],
+                })
+                .collect()
+        })
+        .collect()
+}
+
 pub fn agent_input(w: u32, h: u32) -> AgentInput {
     let pixels = (w * h) as usize;
     let exposures = [1000u32, 4000, 16000, 64000];
@@ -161,19 +178,7 @@ pub fn agent_input(w: u32, h: u32) -> AgentInput {
                 .collect(),
         })
         .collect();
-    let dark_frames: Vec<Vec<RawFrame>> = (0..2)
-        .map(|_| {
-            exposures
-                .iter()
-                .map(|&e| RawFrame {
-                    exposure_us: e,
-                    gain: 1.0,
-                    data: vec![[64, 64, 64]; pixels],
-                })
-                .collect()
-        })
-        .collect();
-    let dark = DarkReference::from_frames(&dark_frames, &response);
+    let dark = DarkReference::from_frames(&flat_darks(&exposures, pixels, 2), &response);
     let params = MergeParams { headroom_dn: 16.0 };
     let flood = merge(&raw, &dark, &response, &params);
     // As the pipeline sets it up: levels combined (`capture.combine_levels`).

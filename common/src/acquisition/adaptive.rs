@@ -1323,24 +1323,13 @@ mod tests {
     /// light, levels combined with a noise model.
     #[test]
     fn deciding_pixels_as_their_frames_come_in_changes_nothing() {
-        use crate::hdr::{DarkReference, MergeParams, RawFrame};
+        use crate::hdr::{DarkReference, MergeParams};
         let p = ProjectorSize::new(13, 7);
         let pixels = 40;
         let rows = glowing_rows(p, pixels, 9);
         let render = |raster: &[u8]| render(&rows, raster);
         let response = crate::sim::SensorModel::default().response();
-        let darks: Vec<Vec<RawFrame>> = (0..2)
-            .map(|_| {
-                [1000u32, 4000, 16000]
-                    .iter()
-                    .map(|&e| RawFrame {
-                        exposure_us: e,
-                        gain: 1.0,
-                        data: vec![[64, 64, 64]; pixels],
-                    })
-                    .collect()
-            })
-            .collect();
+        let darks = crate::benchdata::flat_darks(&[1000, 4000, 16000], pixels, 2);
         let noise = DarkReference::from_frames(&darks, &response).measurement_noise(
             1.0,
             &response,
