@@ -188,12 +188,13 @@ pub struct TimingConfig {
     #[serde(default)]
     pub readout_us: u64,
     /// Spare time after the bracket in the first display windows, for the
-    /// cameras' trigger latency. The coordinator then chooses it from the
-    /// overruns it measures (the slack that minimises the expected time per
-    /// frame, retakes included), widens it at once past the overrun of a
-    /// missed window (up to 50 ms), and never goes below `min_slack_us`.
-    #[serde(default = "default_slack")]
-    pub slack_us: u64,
+    /// cameras' trigger latency (left out: [`Self::initial_slack_us`]). The
+    /// coordinator then chooses it from the overruns it measures (the slack
+    /// that minimises the expected time per frame, retakes included), widens
+    /// it at once past the overrun of a missed window (up to 50 ms), and
+    /// never goes below `min_slack_us`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub slack_us: Option<u64>,
     /// The least slack the coordinator chooses (50 us by default: the choice
     /// already prices every overrun it has seen, and one more beyond them,
     /// against a retake; the floor keeps a margin where none was seen, as
@@ -267,7 +268,7 @@ impl Default for TimingConfig {
             schedule_lead_us: default_lead(),
             settle_us: 0,
             readout_us: 0,
-            slack_us: default_slack(),
+            slack_us: None,
             min_slack_us: default_min_slack(),
             pipeline_depth: default_depth(),
             simulate_exposure_time: false,
@@ -278,6 +279,23 @@ impl Default for TimingConfig {
 }
 
 impl TimingConfig {
+    /// The slack of the first display windows: `slack_us`, or by default
+    /// 2000 us for cameras triggered in software (a thread that wakes for the
+    /// window: late by the host's wake-up latency) and `min_slack_us` for
+    /// simulated cameras triggered on their own clock (`simulated_trigger =
+    /// "scheduled"`), which have no wake-up latency to cover: late only when
+    /// a command reaches them after the window's start, which the schedule's
+    /// lead is for. (At 2000 us, the first nine windows of the orchestration
+    /// bench's capture, before the slack was first chosen, held 18 ms of
+    /// slack.) A device camera is always triggered in software: with one in
+    /// the rig, set `slack_us`.
+    pub fn initial_slack_us(&self) -> u64 {
+        self.slack_us.unwrap_or(match self.simulated_trigger {
+            SimTrigger::Software => default_slack(),
+            SimTrigger::Scheduled => self.min_slack_us,
+        })
+    }
+
     /// The part of a frame's display window before its slack (a window is
     /// this plus the coordinator's current slack): the pattern settling and,
     /// when cameras take real time, the bracket `exposures_us` and its
@@ -1065,6 +1083,23 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("r.toml") && e.contains("hardware"), "{e}");
+    }
+
+    #[test]
+    fn the_first_windows_slack_follows_the_trigger_unless_set() {
+        let mut c = RigConfig::demo();
+        c.timing.min_slack_us = 80;
+        assert_eq!(c.timing.slack_us, None);
+        assert_eq!(c.timing.initial_slack_us(), 2000);
+        c.timing.simulated_trigger = SimTrigger::Scheduled;
+        assert_eq!(c.timing.initial_slack_us(), 80);
+        let text = c.to_toml();
+        assert!(!text.lines().any(|l| l.starts_with("slack_us")), "{text}");
+        let set = text.replace("[timing]\n", "[timing]\nslack_us = 3000\n");
+        let c = RigConfig::parse(&set, Path::new("x")).unwrap();
+        assert_eq!(c.timing.slack_us, Some(3000));
+        assert_eq!(c.timing.initial_slack_us(), 3000);
+        assert!(c.to_toml().lines().any(|l| l == "slack_us = 3000"));
     }
 
     #[test]

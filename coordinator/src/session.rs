@@ -1033,7 +1033,7 @@ impl Session {
         let timing = &shared.cfg.timing;
         // A retake goes at least twice the lead ahead (`schedule`'s lead_shift).
         let slack = crate::slack::Slack::new(
-            timing.slack_us,
+            timing.initial_slack_us(),
             timing.min_slack_us,
             2 * timing.schedule_lead_us,
         );

@@ -30,7 +30,7 @@ fn gige_rig() -> RigConfig {
     cfg.display.watchers = vec![HOST.into()];
     // Trigger latency of the fake cameras (up to a 2 ms polling period) and
     // the GVSP transfer: the window has room for both.
-    cfg.timing.slack_us = 15_000;
+    cfg.timing.slack_us = Some(15_000);
     // Lost frames (and, with four tests' cameras polling on 2 cores, missed
     // windows) are retaken: room for a run of bad luck on one frame.
     cfg.timing.max_retakes = 25;

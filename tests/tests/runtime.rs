@@ -674,7 +674,7 @@ fn a_connected_agents_retake_of_a_frame_in_flight_at_a_loss_is_shown_during_the_
     // while agent-0's 80 ms stall still misses every window in it.
     let mut cfg = real_time_rig(2);
     (cfg.projector.width, cfg.projector.height) = (128, 96);
-    cfg.timing.slack_us = 10_000;
+    cfg.timing.slack_us = Some(10_000);
     cfg.timing.min_slack_us = 10_000;
     cfg.timing.pipeline_depth = 4;
     let rig = Rig::new("pause-retake", cfg);
