@@ -730,6 +730,11 @@ async fn column_streams(
     }
 }
 
+/// Column blobs of up to this many entries are decoded on the stream's task
+/// (about 0.13 ms of a worker at the codec bench's 64M entries a second),
+/// larger ones on the blocking pool.
+const INLINE_DECODE_ENTRIES: u64 = 8192;
+
 /// Reads, checks and decodes one column stream.
 async fn column_stream(
     recv: &mut quinn::RecvStream,
@@ -799,15 +804,23 @@ async fn column_stream(
         .ok_or("a column stream without its blob")?;
     let bytes = blob.len();
     let t = Instant::now();
-    let entries = tokio::task::spawn_blocking(move || column::decode(&blob, &limits))
-        .await
-        .map_err(|e| e.to_string())?
-        .map_err(|e| {
-            format!(
-                "column blob of camera {} level {}: {e}",
-                header.camera, header.level
-            )
-        })?;
+    // A small blob is decoded here: handed to the blocking pool, each of the
+    // 16 agents' level ends waited for a pool thread to be scheduled (their
+    // entries reached the session 2-4 ms after their checkpoints, which came
+    // on the same connection behind them). A large one would hold this worker.
+    let decoded = if header.entries <= INLINE_DECODE_ENTRIES {
+        column::decode(&blob, &limits)
+    } else {
+        tokio::task::spawn_blocking(move || column::decode(&blob, &limits))
+            .await
+            .map_err(|e| e.to_string())?
+    };
+    let entries = decoded.map_err(|e| {
+        format!(
+            "column blob of camera {} level {}: {e}",
+            header.camera, header.level
+        )
+    })?;
     if entries.len() as u64 != header.entries {
         return Err(format!(
             "column blob holds {} entries, its header says {}",
