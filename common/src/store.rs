@@ -868,8 +868,12 @@ fn read_npy<T, const N: usize>(
 /// Writes files by temp file, fsync and rename: every temp file is written,
 /// then all are fsynced (in parallel: concurrent fsyncs share the file
 /// system's journal commits, about ten times fewer waits than one at a time
-/// on ext4), then renamed. On an error the temp files are removed and no file
-/// is replaced.
+/// on ext4), then renamed. The files are created and written on the threads
+/// that fsync them, all before any fsync: on one thread, creating and
+/// writing the orchestration bench's last level (80 files) took about 3 ms of
+/// the 11-14 ms its files took; so, a median 10.3 ms against 11.5 (six
+/// debug-logged captures each). On an error the temp files are removed and
+/// no file is replaced.
 fn write_all_durable(files: &[(PathBuf, &[u8])]) -> Result<(), StoreError> {
     let tmp = |p: &Path| p.with_extension("tmp");
     let cleanup = || {
@@ -877,25 +881,54 @@ fn write_all_durable(files: &[(PathBuf, &[u8])]) -> Result<(), StoreError> {
             let _ = std::fs::remove_file(tmp(p));
         }
     };
-    let mut handles = Vec::with_capacity(files.len());
-    for (path, bytes) in files {
-        let f = std::fs::File::create(tmp(path))
+    let write = |(path, bytes): &(PathBuf, &[u8])| {
+        std::fs::File::create(tmp(path))
             .and_then(|mut f| f.write_all(bytes).map(|()| f))
-            .map_err(|e| serr(path, format!("write failed: {e}")));
-        match f {
-            Ok(f) => handles.push((path, f)),
-            Err(e) => {
-                cleanup();
-                return Err(e);
-            }
-        }
-    }
-    let synced = in_parallel(&handles, |(path, f)| {
-        f.sync_all()
-            .map_err(|e| serr(path, format!("write failed: fsync: {e}")))
-    });
-    drop(handles);
-    if let Err(e) = synced {
+            .map_err(|e| serr(path, format!("write failed: {e}")))
+    };
+    let written = if files.len() <= 1 {
+        files.iter().try_for_each(|file| {
+            write(file)?
+                .sync_all()
+                .map_err(|e| serr(&file.0, format!("write failed: fsync: {e}")))
+        })
+    } else {
+        let per = files.len().div_ceil(IO_THREADS);
+        let chunks: Vec<&[(PathBuf, &[u8])]> = files.chunks(per).collect();
+        let barrier = std::sync::Barrier::new(chunks.len());
+        let failed = std::sync::atomic::AtomicBool::new(false);
+        std::thread::scope(|s| {
+            let workers: Vec<_> = chunks
+                .iter()
+                .map(|chunk| {
+                    let (barrier, failed) = (&barrier, &failed);
+                    s.spawn(move || {
+                        let handles: Result<Vec<std::fs::File>, StoreError> =
+                            chunk.iter().map(write).collect();
+                        if handles.is_err() {
+                            failed.store(true, std::sync::atomic::Ordering::Relaxed);
+                        }
+                        // Every file written before the first fsync.
+                        barrier.wait();
+                        let handles = handles?;
+                        if failed.load(std::sync::atomic::Ordering::Relaxed) {
+                            return Ok(());
+                        }
+                        chunk.iter().zip(&handles).try_for_each(|((path, _), f)| {
+                            f.sync_all()
+                                .map_err(|e| serr(path, format!("write failed: fsync: {e}")))
+                        })
+                    })
+                })
+                .collect();
+            workers
+                .into_iter()
+                .map(|w| w.join().expect("a store writing thread panicked"))
+                .collect::<Result<Vec<()>, _>>()
+                .map(|_| ())
+        })
+    };
+    if let Err(e) = written {
         cleanup();
         return Err(e);
     }
@@ -908,16 +941,18 @@ fn write_all_durable(files: &[(PathBuf, &[u8])]) -> Result<(), StoreError> {
     Ok(())
 }
 
+/// Threads of the store's file writes and fsyncs.
+const IO_THREADS: usize = 8;
+
 /// Runs a blocking I/O job per item on up to eight threads; the first error.
 fn in_parallel<T: Sync>(
     items: &[T],
     job: impl Fn(&T) -> Result<(), StoreError> + Sync,
 ) -> Result<(), StoreError> {
-    const THREADS: usize = 8;
     if items.len() <= 1 {
         return items.iter().try_for_each(&job);
     }
-    let per = items.len().div_ceil(THREADS);
+    let per = items.len().div_ceil(IO_THREADS);
     std::thread::scope(|s| {
         let workers: Vec<_> = items
             .chunks(per)
