@@ -163,6 +163,11 @@ pub struct LevelProgress {
     pub frames: u64,
     /// The level's figures (absent for calibration).
     pub stats: Option<crate::capture::LevelStats>,
+    /// No level is captured after this one: a resumed capture only finishes
+    /// (renormalisation, `complete`). The capture's last level, as planned,
+    /// is stored without checkpoints.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub last: bool,
 }
 
 /// A capture appended to a store.
@@ -1313,6 +1318,7 @@ mod tests {
             patterns: 4,
             frames: 8,
             stats: None,
+            last: false,
         };
         s.commit_levels(staged, Some(progress.clone())).unwrap();
         let mut s = Store::open(&dir).unwrap();
@@ -1386,6 +1392,7 @@ mod tests {
             patterns: 9,
             frames: 30,
             stats: None,
+            last: true,
         };
         assert!(!Store::open(&dir).unwrap().manifest.complete);
         tx.send((progress.clone(), s.manifest.capture.clone()))

@@ -18,7 +18,7 @@ use crate::pattern::Pattern;
 use serde::{de::DeserializeOwned, Deserialize, Serialize};
 
 /// Bumped on every incompatible change; checked at join.
-pub const PROTOCOL_VERSION: u32 = 7;
+pub const PROTOCOL_VERSION: u32 = 8;
 
 /// Largest control-stream message (a level plan of a 4K projector at pixel level
 /// fits with room to spare).

@@ -1136,11 +1136,14 @@ impl Session {
         let history = if self.store.manifest.progress.is_empty() {
             self.store.manifest.capture.started_unix_s = Some(unix_s());
             self.store.manifest.capture.settings = Some(self.cfg().capture.clone());
-            vec![self.calibrate().await?]
+            Some(vec![self.calibrate().await?])
         } else {
             self.restore()?
         };
-        let captured = self.levels(history).await;
+        let captured = match history {
+            Some(history) => self.levels(history).await,
+            None => Ok(()),
+        };
         // The last level's write, or (after an error) whatever was captured
         // whole before it: a resumed capture starts from there.
         let settled = self.settle_store();
@@ -1917,7 +1920,7 @@ impl Session {
         }
         self.store.manifest.capture.dark_noise_dn = self.stats.dark_noise_dn.clone();
         self.store.manifest.capture.noise_floor = self.stats.noise_floor.clone();
-        self.record_progress(None, None, false)?;
+        self.record_progress(None, None, false, false)?;
         Ok(summaries)
     }
 
@@ -1930,6 +1933,7 @@ impl Session {
         level: Option<u32>,
         stats: Option<LevelStats>,
         complete: bool,
+        last: bool,
     ) -> Result<()> {
         let p = LevelProgress {
             level,
@@ -1937,6 +1941,7 @@ impl Session {
             patterns: self.stats.patterns,
             frames: self.stats.frames,
             stats,
+            last,
         };
         if complete {
             self.store.manifest.capture.finished_unix_s = Some(unix_s());
@@ -1994,7 +1999,7 @@ impl Session {
     /// Resuming: the last level every camera stored becomes every agent's
     /// pipeline state again; returns the summaries of every stored level, in
     /// order, for the planner to replay.
-    fn restore(&mut self) -> Result<Vec<Vec<LevelSummary>>> {
+    fn restore(&mut self) -> Result<Option<Vec<Vec<LevelSummary>>>> {
         let progress = self.store.manifest.progress.clone();
         let last = progress.last().expect("resuming after some level");
         info!(
@@ -2003,6 +2008,26 @@ impl Session {
             "resuming after level {:?}",
             last.level
         );
+        self.entries_stored = self
+            .store
+            .manifest
+            .cameras
+            .iter()
+            .flat_map(|c| &c.levels)
+            .map(|l| l.nnz)
+            .sum();
+        self.next_frame_id = last.next_frame_id;
+        self.stats.patterns = last.patterns;
+        self.stats.frames = last.frames;
+        self.stats.levels = progress.iter().filter_map(|p| p.stats.clone()).collect();
+        self.stats.dark_noise_dn = self.store.manifest.capture.dark_noise_dn.clone();
+        self.stats.noise_floor = self.store.manifest.capture.noise_floor.clone();
+        if last.last {
+            // Every level is stored (the last without checkpoints): what
+            // is left is the capture's end.
+            info!("every level is stored: finishing the capture");
+            return Ok(None);
+        }
         let mut history = Vec::new();
         for p in &progress {
             let mut summaries = Vec::new();
@@ -2018,27 +2043,14 @@ impl Session {
         for a in self.agents.values() {
             self.restore_agent(a)?;
         }
-        self.entries_stored = self
-            .store
-            .manifest
-            .cameras
-            .iter()
-            .flat_map(|c| &c.levels)
-            .map(|l| l.nnz)
-            .sum();
-        self.next_frame_id = last.next_frame_id;
-        self.stats.patterns = last.patterns;
-        self.stats.frames = last.frames;
-        self.stats.levels = progress.iter().filter_map(|p| p.stats.clone()).collect();
-        self.stats.dark_noise_dn = self.store.manifest.capture.dark_noise_dn.clone();
-        self.stats.noise_floor = self.store.manifest.capture.noise_floor.clone();
-        Ok(history)
+        Ok(Some(history))
     }
 
     /// Sends an agent its cameras' state after the last stored level (none
     /// before the calibration is stored: it starts afresh).
     fn restore_agent(&self, a: &AgentLink) -> Result<()> {
-        let Some(last) = self.store.manifest.progress.last() else {
+        let Some(last) = self.store.manifest.progress.last().filter(|p| !p.last) else {
+            // (After the last level there is nothing to resume.)
             return Ok(());
         };
         for &c in &a.cameras {
@@ -2095,7 +2107,7 @@ impl Session {
             let planned = t.elapsed();
             if let Some((index, stats)) = captured.take() {
                 let complete = next.is_none() && !renormalise;
-                self.record_progress(Some(index), Some(stats), complete)?;
+                self.record_progress(Some(index), Some(stats), complete, next.is_none())?;
             }
             let Some(plan) = next else {
                 break;
@@ -2206,6 +2218,10 @@ impl Session {
         let started = Instant::now();
         let timeout = Duration::from_secs_f64(self.cfg().network.level_timeout_s);
         let mut deadline = Instant::now() + timeout;
+        // The capture's last level, as planned: no level is captured after
+        // it, so the agents send no pipeline state to resume from (nor is one
+        // stored; `restore`).
+        let last = self.plan.as_ref().is_some_and(|p| p.last);
         loop {
             if !self.away.is_empty() || !self.rejoined.is_empty() {
                 // Wait for the lost agents and show them the level again.
@@ -2233,7 +2249,7 @@ impl Session {
                                     .map_or(0, |i| i.parts.len() as u32)
                             };
                             got(ENTRIES) == c.parts
-                                && got(STATE) == 1
+                                && (last || got(STATE) == 1)
                                 && (c.calibration.is_none() || got(FLOOD) == 1)
                         })
                 })
@@ -2266,9 +2282,9 @@ impl Session {
         let waited = started.elapsed();
         self.end_sent.clear();
         self.level_log.clear();
-        // (The capture's last level, as planned: nothing runs after it that
-        // its write could disturb, and the capture's end waits for it.)
-        let last = self.plan.take().is_some_and(|p| p.last);
+        // (Nothing runs after the last level that its write could disturb,
+        // and the capture's end waits for it.)
+        self.plan = None;
         // Store every camera's level, then acknowledge it.
         let mut reports: Vec<(String, CameraLevel)> = self
             .level_done
@@ -2310,7 +2326,8 @@ impl Session {
                 .incoming
                 .remove(&(c.camera, level, STATE))
                 .and_then(|i| i.state)
-                .expect("checked above");
+                .filter(|_| !last);
+            assert!(last || state.is_some(), "checked above");
             let camera = self.first_camera + c.camera as usize;
             levels.push((camera, entries, c.summary.clone(), state, flood));
         }
@@ -2344,7 +2361,7 @@ impl Session {
                         camera: *camera,
                         level,
                         matrix: m,
-                        checkpoint: Some((summary, state)),
+                        checkpoint: state.as_deref().map(|state| (summary, state)),
                         flood: flood.as_deref(),
                     })
                     .collect();

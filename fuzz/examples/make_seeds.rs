@@ -420,6 +420,7 @@ fn store_seeds(run: &Run, scratch: &Path) -> Vec<(String, Vec<u8>)> {
                 patterns: 4 + l as u64,
                 frames: 8 + 2 * l as u64,
                 stats: (l > 0).then(|| LevelStats::of(plan, 100, 0.25)),
+                last: false,
             })
             .unwrap();
     }

@@ -461,6 +461,11 @@ impl Processor {
 
     fn end_level(&mut self, level: u32, out: &UnboundedSender<Outgoing>) -> Result<(), String> {
         let t = std::time::Instant::now();
+        let last = level != CALIBRATION_LEVEL
+            && self
+                .plan
+                .as_ref()
+                .is_some_and(|p| p.index == level && p.last);
         let mut results = Vec::new();
         for c in &mut self.cameras {
             if level == CALIBRATION_LEVEL {
@@ -533,25 +538,30 @@ impl Processor {
                 );
                 entries = e.len() as u64;
             }
-            let state = self
-                .cameras
-                .iter()
-                .find(|c| c.rig_index == camera)
-                .expect("own camera")
-                .pipeline
-                .checkpoint(level == CALIBRATION_LEVEL)?;
-            let _ = out.send(Outgoing::Columns(
-                ColumnHeader {
-                    session_id: self.session_id,
-                    camera,
-                    level,
-                    content: ColumnContent::State,
-                    part: 0,
-                    parts: 1,
-                    entries: 0,
-                },
-                state,
-            ));
+            // The state to resume from, except after the capture's last level
+            // (none follows it; at 16 agents, a 33 KB checkpoint each that the
+            // capture's end waited for, and 16 files more to make durable).
+            if !last {
+                let state = self
+                    .cameras
+                    .iter()
+                    .find(|c| c.rig_index == camera)
+                    .expect("own camera")
+                    .pipeline
+                    .checkpoint(level == CALIBRATION_LEVEL)?;
+                let _ = out.send(Outgoing::Columns(
+                    ColumnHeader {
+                        session_id: self.session_id,
+                        camera,
+                        level,
+                        content: ColumnContent::State,
+                        part: 0,
+                        parts: 1,
+                        entries: 0,
+                    },
+                    state,
+                ));
+            }
             if level == CALIBRATION_LEVEL {
                 tracing::info!(camera, "calibration captured");
             } else {

@@ -513,6 +513,97 @@ fn a_coordinator_killed_and_resumed_yields_the_uninterrupted_t() {
     e2e::assert_stored_t_is_undisturbed(&rig);
 }
 
+/// The capture's last level is stored without checkpoints (nothing is
+/// resumed after it); with renormalisation, a coordinator stopped after that
+/// level and before the store is complete is resumed only to finish: no frame
+/// is shown again, and the T is the same.
+#[test]
+fn after_the_last_level_a_resumed_capture_only_finishes() {
+    let mut cfg = small_rig(2, (32, 24), (24, 18));
+    cfg.scene.kind = SceneKind::Plane;
+    cfg.capture.renormalise = true;
+    let rig = Rig::new("last-level", cfg);
+    let mut c = rig.start_coordinator();
+    let mut agents: Vec<_> = (0..2)
+        .map(|i| rig.start_agent(&format!("agent-{i}")))
+        .collect();
+    assert!(
+        wait(&mut c, Duration::from_secs(60)).is_some_and(|s| s.success()),
+        "{}",
+        rig.log("coordinator")
+    );
+    for a in &mut agents {
+        assert!(wait(a, Duration::from_secs(10)).is_some_and(|s| s.success()));
+    }
+    let store = Store::open(&rig.store()).unwrap();
+    let done = store.read_transport().unwrap();
+    let last = store.manifest.progress.last().unwrap().clone();
+    assert!(
+        last.last && store.manifest.complete,
+        "{:?}",
+        store.manifest.progress
+    );
+    assert!(store.manifest.progress[..store.manifest.progress.len() - 1]
+        .iter()
+        .all(|p| !p.last));
+    for (i, cam) in store.manifest.cameras.iter().enumerate() {
+        let (final_level, earlier) = cam.levels.split_last().unwrap();
+        assert_eq!(final_level.level, last.level);
+        assert!(!final_level.checkpoint, "camera {i}: {final_level:?}");
+        assert!(!rig
+            .store()
+            .join(&final_level.path)
+            .join("state.bin")
+            .exists());
+        assert!(
+            earlier.iter().all(|l| l.checkpoint),
+            "camera {i}: {earlier:?}"
+        );
+        assert!(store.read_checkpoint(i, last.level).is_err());
+    }
+    // What a crash after the last level's write and before the end leaves.
+    let manifest = rig.store().join("manifest.json");
+    let mut m: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&manifest).unwrap()).unwrap();
+    m["complete"] = serde_json::Value::Bool(false);
+    std::fs::write(&manifest, serde_json::to_vec_pretty(&m).unwrap()).unwrap();
+    let mut c = rig.resume_coordinator();
+    let mut agents: Vec<_> = (0..2)
+        .map(|i| rig.start_agent(&format!("agent-{i}")))
+        .collect();
+    assert!(
+        wait(&mut c, Duration::from_secs(60)).is_some_and(|s| s.success()),
+        "{}",
+        rig.log("coordinator")
+    );
+    for a in &mut agents {
+        assert!(wait(a, Duration::from_secs(10)).is_some_and(|s| s.success()));
+    }
+    let log = rig.log("coordinator");
+    assert!(
+        log.contains("every level is stored: finishing the capture"),
+        "{log}"
+    );
+    let resumed = Store::open(&rig.store()).unwrap();
+    assert!(resumed.manifest.complete);
+    assert_eq!(resumed.manifest.progress.last(), Some(&last));
+    // (Renormalised again: the scale of an already renormalised pixel is 1.)
+    let again = resumed.read_transport().unwrap();
+    for (a, b) in done.cameras.iter().zip(&again.cameras) {
+        for (la, lb) in a.levels.iter().zip(&b.levels) {
+            assert_eq!(la.pixels, lb.pixels);
+            for (va, vb) in la.values.iter().zip(&lb.values) {
+                for ch in 0..3 {
+                    assert!(
+                        (va[ch] - vb[ch]).abs() <= 1e-5 * va[ch].abs().max(1e-6),
+                        "{va:?} {vb:?}"
+                    );
+                }
+            }
+        }
+    }
+}
+
 /// A camera moved to a new pose and captured again is appended to the store
 /// (the paper's gantry, Figure 11): the earlier cameras are untouched, the new
 /// one matches its own ground truth.
