@@ -475,14 +475,28 @@ async fn run_capture(
     let out_tx2 = out_tx.clone();
     std::thread::Builder::new()
         .name("processing".into())
-        .spawn(
-            move || match Processor::new(session_id, &rig2, &cams, values) {
+        .spawn(move || {
+            let run = move || match Processor::new(session_id, &rig2, &cams, values) {
                 Ok(p) => p.run(work_rx, out_tx2),
                 Err(e) => {
                     let _ = out_tx2.send(Outgoing::Failed(e));
                 }
-            },
-        )
+            };
+            // The stage runs on a worker of a rayon pool of its own: its
+            // parallel loops (the HDR merge, the tracker's observations and
+            // decisions) then start on the stage's own thread and reach the
+            // pool's other threads only when they split. Called from outside
+            // a pool, every one of them, however small, was handed to a pool
+            // thread and waited for it to be woken: a few times a frame, more
+            // at a level's end, each two context switches on a busy host.
+            match rayon::ThreadPoolBuilder::new()
+                .thread_name(|i| format!("processing-{i}"))
+                .build()
+            {
+                Ok(pool) => pool.install(run),
+                Err(_) => run(),
+            }
+        })
         .expect("spawn processing thread");
 
     // Outgoing: control messages and column streams, to the writer.
