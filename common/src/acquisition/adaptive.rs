@@ -905,12 +905,27 @@ fn combine(
     }
 }
 
+/// Up to this many measurements, [`brightest_of`] looks each block up
+/// instead of sorting them (the same maxima either way).
+const BRIGHTEST_BY_SEARCH: usize = 1 << 16;
+
 /// The brightest value measured from each block of `subdivided` (sorted),
 /// over every pixel that measured it above the floor, whether it subdivided
 /// the block or stored it there.
 fn brightest_of(subdivided: &[u32], mut seen: Vec<(u32, f32)>) -> Vec<f32> {
-    seen.par_sort_unstable_by_key(|x| x.0);
     let mut out = vec![0.0f32; subdivided.len()];
+    if seen.len() <= BRIGHTEST_BY_SEARCH {
+        // Few: each looked up (a camera of the orchestration bench, 5-12k at
+        // its last levels, each agent at the same moment; sorting them took
+        // a parallel sort's tasks).
+        for &(b, v) in &seen {
+            if let Ok(i) = subdivided.binary_search(&b) {
+                out[i] = out[i].max(v);
+            }
+        }
+        return out;
+    }
+    seen.par_sort_unstable_by_key(|x| x.0);
     let mut j = 0;
     for (b, o) in subdivided.iter().zip(out.iter_mut()) {
         while j < seen.len() && seen[j].0 < *b {
@@ -1222,6 +1237,41 @@ impl PixelTracker for AdaptiveTracker {
 mod tests {
     use super::*;
     use crate::sim::Rng;
+
+    /// Each subdivided block's brightest measurement, looked up (few
+    /// measurements) or sorted (many), against every measurement compared.
+    #[test]
+    fn brightest_of_looks_up_few_and_sorts_many_alike() {
+        let mut rng = Rng::new(5);
+        let subdivided: Vec<u32> = (0..400u32).filter(|b| b % 3 != 1).collect();
+        let seen: Vec<(u32, f32)> = (0..3000)
+            .map(|_| {
+                (
+                    (rng.next_u64() % 420) as u32,
+                    (rng.next_u64() % 1000) as f32 * 0.5,
+                )
+            })
+            .collect();
+        let want: Vec<f32> = subdivided
+            .iter()
+            .map(|&b| {
+                seen.iter()
+                    .filter(|s| s.0 == b)
+                    .map(|s| s.1)
+                    .fold(0.0, f32::max)
+            })
+            .collect();
+        assert!(want.iter().filter(|&&v| v > 0.0).count() > 200);
+        assert_eq!(brightest_of(&subdivided, seen.clone()), want);
+        // Repeated past the lookup's limit (the same maxima), sorted instead.
+        let many: Vec<(u32, f32)> = seen
+            .iter()
+            .cycle()
+            .take(BRIGHTEST_BY_SEARCH + 7)
+            .copied()
+            .collect();
+        assert_eq!(brightest_of(&subdivided, many), want);
+    }
 
     /// The cameras' merged lists keep the same sets, with the same cameras,
     /// in the same order as a hash set of every set seen: sets shared by
