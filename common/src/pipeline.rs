@@ -48,6 +48,7 @@ struct Checkpoint {
     calibration_id: u64,
     /// In the calibration's checkpoint only.
     calibration: Option<Calibrated>,
+    #[serde(with = "crate::wire::bytes")]
     tracker: Vec<u8>,
 }
 
