@@ -492,7 +492,15 @@ pub fn assert_same_transport(t: &Transport, reference: &Transport) {
 /// Runs a whole capture on `rig` with agents `agent-0..agents`: the
 /// coordinator and every agent must exit successfully within 180 s.
 pub fn run_capture(rig: &Rig, agents: usize) {
-    let mut coordinator = rig.start_coordinator();
+    finish_capture(rig, rig.start_coordinator(), agents);
+}
+
+/// `coordinator capture --resume` with `agents` agents, to its end.
+pub fn run_resumed_capture(rig: &Rig, agents: usize) {
+    finish_capture(rig, rig.resume_coordinator(), agents);
+}
+
+fn finish_capture(rig: &Rig, mut coordinator: Child, agents: usize) {
     let mut children: Vec<_> = (0..agents)
         .map(|i| rig.start_agent(&format!("agent-{i}")))
         .collect();

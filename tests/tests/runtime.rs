@@ -523,18 +523,7 @@ fn after_the_last_level_a_resumed_capture_only_finishes() {
     cfg.scene.kind = SceneKind::Plane;
     cfg.capture.renormalise = true;
     let rig = Rig::new("last-level", cfg);
-    let mut c = rig.start_coordinator();
-    let mut agents: Vec<_> = (0..2)
-        .map(|i| rig.start_agent(&format!("agent-{i}")))
-        .collect();
-    assert!(
-        wait(&mut c, Duration::from_secs(60)).is_some_and(|s| s.success()),
-        "{}",
-        rig.log("coordinator")
-    );
-    for a in &mut agents {
-        assert!(wait(a, Duration::from_secs(10)).is_some_and(|s| s.success()));
-    }
+    e2e::run_capture(&rig, 2);
     let store = Store::open(&rig.store()).unwrap();
     let done = store.read_transport().unwrap();
     let last = store.manifest.progress.last().unwrap().clone();
@@ -567,18 +556,7 @@ fn after_the_last_level_a_resumed_capture_only_finishes() {
         serde_json::from_slice(&std::fs::read(&manifest).unwrap()).unwrap();
     m["complete"] = serde_json::Value::Bool(false);
     std::fs::write(&manifest, serde_json::to_vec_pretty(&m).unwrap()).unwrap();
-    let mut c = rig.resume_coordinator();
-    let mut agents: Vec<_> = (0..2)
-        .map(|i| rig.start_agent(&format!("agent-{i}")))
-        .collect();
-    assert!(
-        wait(&mut c, Duration::from_secs(60)).is_some_and(|s| s.success()),
-        "{}",
-        rig.log("coordinator")
-    );
-    for a in &mut agents {
-        assert!(wait(a, Duration::from_secs(10)).is_some_and(|s| s.success()));
-    }
+    e2e::run_resumed_capture(&rig, 2);
     let log = rig.log("coordinator");
     assert!(
         log.contains("every level is stored: finishing the capture"),
@@ -612,18 +590,7 @@ fn a_capture_from_a_new_pose_is_appended_to_the_store() {
     let mut first = small_rig(2, (32, 24), (24, 18));
     first.scene.kind = SceneKind::Plane;
     let rig = Rig::new("append-a", first);
-    let mut c = rig.start_coordinator();
-    let mut agents: Vec<_> = (0..2)
-        .map(|i| rig.start_agent(&format!("agent-{i}")))
-        .collect();
-    assert!(
-        wait(&mut c, Duration::from_secs(60)).is_some_and(|s| s.success()),
-        "{}",
-        rig.log("coordinator")
-    );
-    for a in &mut agents {
-        assert!(wait(a, Duration::from_secs(10)).is_some_and(|s| s.success()));
-    }
+    e2e::run_capture(&rig, 2);
     let before = Store::open(&rig.store()).unwrap().read_transport().unwrap();
 
     let mut moved = rig.cfg.clone();
