@@ -731,8 +731,8 @@ async fn column_streams(
 }
 
 /// Column blobs of up to this many entries are decoded on the stream's task
-/// (about 0.13 ms of a worker at the codec bench's 64M entries a second),
-/// larger ones on the blocking pool.
+/// (under 0.2 ms of a worker at the codec bench's 45-64M entries a second,
+/// derived, not timed here), larger ones on the blocking pool.
 const INLINE_DECODE_ENTRIES: u64 = 8192;
 
 /// Reads, checks and decodes one column stream.
@@ -2322,12 +2322,8 @@ impl Session {
                 grid: inc.grid.unwrap_or(grid),
                 entries: inc.entries,
             };
-            let state = self
-                .incoming
-                .remove(&(c.camera, level, STATE))
-                .and_then(|i| i.state)
-                .filter(|_| !last);
-            assert!(last || state.is_some(), "checked above");
+            let state = self.incoming.remove(&(c.camera, level, STATE));
+            let state = (!last).then(|| state.and_then(|i| i.state).expect("checked above"));
             let camera = self.first_camera + c.camera as usize;
             levels.push((camera, entries, c.summary.clone(), state, flood));
         }
