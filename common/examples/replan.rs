@@ -32,7 +32,14 @@ fn main() -> Result<(), String> {
         width: m.projector.width,
         height: m.projector.height,
     };
-    let levels: Vec<Option<u32>> = m.progress.iter().map(|l| l.level).collect();
+    // (The capture's last level stores no checkpoint: nothing is planned
+    // from it.)
+    let levels: Vec<Option<u32>> = m
+        .progress
+        .iter()
+        .filter(|l| !l.last)
+        .map(|l| l.level)
+        .collect();
     for level in levels {
         let summaries = (0..m.cameras.len())
             .map(|c| store.read_checkpoint(c, level).map(|s| s.0))
