@@ -186,6 +186,12 @@ impl CameraPipeline {
         self.darks.push(frames);
     }
 
+    /// Whether the calibration's dark brackets (`dark_repeats` of them, the
+    /// last frames it shows) are all in: it can be ended.
+    pub fn darks_in(&self) -> bool {
+        self.darks.len() >= self.settings.dark_repeats as usize
+    }
+
     /// Has the tracker combine each level with the one before it, unless the
     /// settings say not to or the sensor is not linear: the
     /// variance model ([`crate::hdr::MeasurementNoise`]) is a linear sensor's,

@@ -361,6 +361,17 @@ impl Processor {
                 self.ended = Some(level);
             }
         }
+        // Likewise the calibration, once every camera has its dark brackets
+        // (the coordinator shows them last, each to an agent until it is
+        // used): its end waited for every agent's report of the last one and
+        // then for the coordinator's word, 2-7 ms at 16 agents.
+        if kind == FrameKind::Dark
+            && self.ended.is_none()
+            && self.cameras.iter().all(|c| c.pipeline.darks_in())
+        {
+            self.end_level(CALIBRATION_LEVEL, out)?;
+            self.ended = Some(CALIBRATION_LEVEL);
+        }
         Ok(())
     }
 
@@ -712,6 +723,78 @@ mod tests {
         let (out, mut got) = tokio::sync::mpsc::unbounded_channel();
         p.run(rx, out);
         std::iter::from_fn(|| got.try_recv().ok()).collect()
+    }
+
+    fn calibration_frame(kind: FrameKind, frame_id: u64, exposures: &[u32]) -> Work {
+        let pattern = match kind {
+            FrameKind::Flood => Pattern::Flood,
+            _ => Pattern::Dark,
+        };
+        Work::Frame {
+            schedule: FrameSchedule {
+                frame_id,
+                attempt: 0,
+                kind,
+                pattern: Some(pattern),
+                exposures_us: exposures.to_vec(),
+                gain: 1.0,
+                display_start_ns: 0,
+                window_ns: 50_000_000,
+            },
+            exposures: Vec::new(),
+            pixels: vec![Pixels::Simulated],
+        }
+    }
+
+    #[test]
+    fn the_calibration_ends_by_itself_with_its_last_dark_bracket() {
+        let rig = RigConfig::demo();
+        let bracket = rig.capture.bracket.exposures_us.clone();
+        let repeats = rig.capture.dark_repeats as u64;
+        assert!(repeats >= 2, "the demo rig takes {repeats} dark brackets");
+        let work = |darks: u64| -> Vec<Work> {
+            std::iter::once(calibration_frame(FrameKind::Flood, 0, &bracket))
+                .chain((1..=darks).map(|i| calibration_frame(FrameKind::Dark, i, &bracket)))
+                .collect()
+        };
+        let ended = |out: &[Outgoing]| {
+            out.iter()
+                .filter(|o| {
+                    matches!(
+                        o,
+                        Outgoing::Control(AgentMessage::LevelDone {
+                            level: CALIBRATION_LEVEL,
+                            ..
+                        })
+                    )
+                })
+                .count()
+        };
+        let sent = |out: &[Outgoing], content: ColumnContent| {
+            out.iter()
+                .filter(|o| matches!(o, Outgoing::Columns(h, _) if h.content == content))
+                .count()
+        };
+        // A dark bracket short: the frames' reports alone.
+        let out = run(work(repeats - 1));
+        assert_eq!(ended(&out), 0);
+        assert_eq!(sent(&out, ColumnContent::Flood), 0);
+        // The last one ends it: the floodlit image, the state and the report.
+        let out = run(work(repeats));
+        assert_eq!(ended(&out), 1);
+        assert_eq!(sent(&out, ColumnContent::Flood), 1);
+        assert_eq!(sent(&out, ColumnContent::State), 1);
+        assert!(!out.iter().any(|o| matches!(o, Outgoing::Failed(_))));
+        // Once: the coordinator's end of it, after them, asks for nothing.
+        let mut w = work(repeats);
+        w.push(Work::EndLevel(CALIBRATION_LEVEL));
+        assert_eq!(ended(&run(w)), 1);
+        // The same calibration ended by the coordinator sends the same.
+        let mut w = work(repeats - 1);
+        w.push(Work::EndLevel(CALIBRATION_LEVEL));
+        let by_word = run(w);
+        assert_eq!(ended(&by_word), 1);
+        assert_eq!(sent(&by_word, ColumnContent::Flood), 1);
     }
 
     #[test]
