@@ -372,6 +372,31 @@ pub struct AdaptiveTracker {
     early_at: Vec<u32>,
 }
 
+/// [`AdaptiveTracker`]'s saved fields, in its order (the same encoding),
+/// with the candidates and their parents' densities left empty where they
+/// follow from the priors: a third of the state sent at the orchestration
+/// bench's large level ends (4872 of each in a camera's 88.8 KB).
+#[derive(serde::Serialize)]
+struct SavedState<'a> {
+    projector: &'a ProjectorSize,
+    pixels: usize,
+    noise_floor: &'a NoiseFloor,
+    store_below: &'a Option<StoreRule>,
+    flood_peak: &'a [f32],
+    parent_density: &'a [f32],
+    level: u8,
+    cand_offsets: &'a [u32],
+    cand: &'a [u32],
+    frame_of_block: &'a [u32],
+    frames: &'a [Pattern],
+    last: bool,
+    stored_offsets: &'a [u32],
+    stored: &'a [(u8, u32, Rgb)],
+    leak_correction: bool,
+    prior_offsets: &'a [u32],
+    priors: &'a [(u32, Rgb, Rgb)],
+}
+
 impl AdaptiveTracker {
     pub fn new(
         projector: ProjectorSize,
@@ -410,6 +435,82 @@ impl AdaptiveTracker {
             early: Decided::default(),
             early_at: Vec::new(),
         }
+    }
+
+    /// Whether the candidates and their parents' densities follow from the
+    /// priors: between levels, when every subdivided block kept its prior
+    /// (the levels are combined), each pixel's candidates are its priors'
+    /// children and a candidate's parent density its prior's peak over the
+    /// prior's area, as [`Self::decide_pixel`] made them.
+    fn candidates_follow_from_priors(&self) -> bool {
+        self.prior_offsets.len() == self.pixels + 1
+            && self.cand_offsets.len() == self.pixels + 1
+            && !self.cand.is_empty()
+            && self
+                .candidates_of_priors()
+                .is_some_and(|(cand, density)| cand == self.cand && density == self.parent_density)
+    }
+
+    /// Each pixel's candidates as [`Self::decide_pixel`] makes them from the
+    /// blocks it subdivided (here its priors, in the order they were
+    /// decided), with their parents' densities; `None` where the counts
+    /// differ from `cand_offsets` (or the offsets, the level or a block do
+    /// not fit: a restored state is checked, not trusted).
+    fn candidates_of_priors(&self) -> Option<(Vec<u32>, Vec<f32>)> {
+        let p = self.projector;
+        let level = self.level;
+        if level >= p.finest_level() {
+            return None;
+        }
+        let grid = BlockGrid::Quad { level };
+        let ids = grid.id_count(p);
+        let total = *self.cand_offsets.last()? as usize;
+        let (mut cand, mut density) = (Vec::with_capacity(total), Vec::with_capacity(total));
+        let mut kids: Vec<(u32, f32)> = Vec::new();
+        let mut children = Vec::new();
+        for k in 0..self.pixels {
+            let (a, b) = (self.prior_offsets[k], self.prior_offsets[k + 1]);
+            let priors = self.priors.get(a as usize..b as usize)?;
+            kids.clear();
+            for &(b, m, _) in priors {
+                if u64::from(b) >= ids {
+                    return None;
+                }
+                let d = peak(m) / grid.rect(b, p).area() as f32;
+                children.clear();
+                quad::children(level, b, p, &mut children);
+                kids.extend(children.iter().map(|&c| (c, d)));
+            }
+            kids.sort_unstable_by_key(|x| x.0);
+            let want = self.cand_offsets[k + 1].checked_sub(self.cand_offsets[k])?;
+            if kids.len() != want as usize {
+                return None;
+            }
+            cand.extend(kids.iter().map(|x| x.0));
+            density.extend(kids.iter().map(|x| x.1));
+        }
+        Some((cand, density))
+    }
+
+    /// Rebuilds a restored state's candidates from its priors (a state saved
+    /// without them, [`Self::candidates_follow_from_priors`]).
+    fn candidates_from_priors(&mut self) -> Result<(), String> {
+        if self.prior_offsets.len() != self.pixels + 1
+            || self.cand_offsets.len() != self.pixels + 1
+            || !self.cand.is_empty()
+        {
+            return Err(format!(
+                "tracker state: {} candidates for {} listed, and no priors to rebuild them from",
+                self.cand.len(),
+                self.cand_offsets.last().unwrap_or(&0)
+            ));
+        }
+        let (cand, density) = self.candidates_of_priors().ok_or_else(|| {
+            "tracker state: its priors' children do not match its candidate counts".to_string()
+        })?;
+        self.cand = cand;
+        self.parent_density = density;
+        Ok(())
     }
 
     /// Builds the level's frame-by-frame bookkeeping from `frame_of_block`:
@@ -1060,10 +1161,33 @@ enum FrameValues {
 
 impl PixelTracker for AdaptiveTracker {
     fn save_state(&self) -> Vec<u8> {
-        super::save(self)
+        let derived = self.candidates_follow_from_priors();
+        super::save(&SavedState {
+            projector: &self.projector,
+            pixels: self.pixels,
+            noise_floor: &self.noise_floor,
+            store_below: &self.store_below,
+            flood_peak: &self.flood_peak,
+            parent_density: if derived { &[] } else { &self.parent_density },
+            level: self.level,
+            cand_offsets: &self.cand_offsets,
+            cand: if derived { &[] } else { &self.cand },
+            frame_of_block: &self.frame_of_block,
+            frames: &self.frames,
+            last: self.last,
+            stored_offsets: &self.stored_offsets,
+            stored: &self.stored,
+            leak_correction: self.leak_correction,
+            prior_offsets: &self.prior_offsets,
+            priors: &self.priors,
+        })
     }
     fn load_state(&mut self, state: &[u8]) -> Result<(), String> {
         *self = super::load(state)?;
+        let candidates = *self.cand_offsets.last().unwrap_or(&0) as usize;
+        if self.cand.len() != candidates {
+            self.candidates_from_priors()?;
+        }
         self.index_frames();
         Ok(())
     }
@@ -1433,6 +1557,82 @@ mod tests {
             );
             assert!(levels == at_end, "batch {batch}");
         }
+    }
+
+    #[test]
+    fn a_saved_state_leaves_out_the_candidates_its_priors_give_and_restores_them() {
+        use crate::hdr::{DarkReference, MergeParams};
+        let p = ProjectorSize::new(13, 7);
+        let pixels = 40;
+        let rows = glowing_rows(p, pixels, 9);
+        let render = |raster: &[u8]| render(&rows, raster);
+        let response = crate::sim::SensorModel::default().response();
+        let darks = crate::benchdata::flat_darks(&[1000, 4000, 16000], pixels, 2);
+        let noise = DarkReference::from_frames(&darks, &response).measurement_noise(
+            1.0,
+            &response,
+            &MergeParams { headroom_dn: 16.0 },
+        );
+        for combined in [true, false] {
+            let rule = StoreRule::threshold(8.0);
+            let mut tracker = AdaptiveTracker::new(p, pixels, 0.01.into(), Some(rule));
+            if combined {
+                tracker.set_measurement_noise(noise.clone());
+            }
+            let mut planner = AdaptivePlanner::new(p, Colouring::Dsatur);
+            let mut raster = vec![1u8; p.pixels()];
+            let mut summary = tracker.calibrate(&render(&raster)).summary;
+            // The state between levels (the calibration first): without the
+            // candidates where its priors give them (the levels combined),
+            // else the whole state in the derived encoding (the mirror's
+            // fields in its order); restored the same either way.
+            let mut lean = 0;
+            let mut check = |tracker: &AdaptiveTracker, what: &str| {
+                let state = tracker.save_state();
+                let full = super::super::save(tracker);
+                if combined && !tracker.cand.is_empty() {
+                    // At least the densities' 4 bytes a candidate fewer.
+                    assert!(state.len() + 4 * tracker.cand.len() <= full.len(), "{what}");
+                    lean += 1;
+                } else {
+                    assert_eq!(state, full, "{what}");
+                }
+                let mut restored = AdaptiveTracker::new(p, pixels, 0.01.into(), Some(rule));
+                restored.load_state(&state).unwrap();
+                assert_eq!(restored.cand_offsets, tracker.cand_offsets, "{what}");
+                assert_eq!(restored.cand, tracker.cand, "{what}");
+                assert_eq!(restored.parent_density, tracker.parent_density, "{what}");
+                assert_eq!(restored.priors, tracker.priors, "{what}");
+                assert_eq!(restored.save_state(), state, "{what}");
+            };
+            check(&tracker, "the calibration");
+            while let Some(plan) = planner.next_level(std::slice::from_ref(&summary)) {
+                tracker.begin_level(&plan);
+                for (f, frame) in plan.frames.iter().enumerate() {
+                    frame.rasterize(p, &mut raster);
+                    tracker.observe(f, render(&raster));
+                }
+                summary = tracker.end_level().summary;
+                if !plan.last {
+                    check(&tracker, &format!("level {}", plan.index));
+                }
+            }
+            assert_eq!(
+                lean > 0,
+                combined,
+                "combined {combined}: {lean} lean states"
+            );
+        }
+        // A state whose candidates are gone and whose priors cannot give
+        // them back is refused, naming why.
+        let mut t = AdaptiveTracker::new(p, pixels, 0.01.into(), None);
+        t.calibrate(&vec![[1.0; 3]; pixels]);
+        t.cand.clear();
+        let state = super::super::save(&t);
+        let err = AdaptiveTracker::new(p, pixels, 0.01.into(), None)
+            .load_state(&state)
+            .unwrap_err();
+        assert!(err.contains("tracker state"), "{err}");
     }
 
     /// A hand-computed combination: parent 10 (variance 1), children measured
