@@ -1490,18 +1490,13 @@ mod tests {
             .collect()
     }
 
-    /// Pixels decided during a level, in batches of any size between frames
-    /// observed in any order, give the level the output (entries, summary)
-    /// and the state (the next level's candidates and estimates) that
-    /// deciding every pixel at its end gives: over a whole capture of glowing
-    /// light, levels combined with a noise model.
-    #[test]
-    fn deciding_pixels_as_their_frames_come_in_changes_nothing() {
+    /// Glowing light on a 13x7 projector seen by 40 pixels, and a linear
+    /// sensor's measurement noise from flat darks: the scene of the tests
+    /// whose levels are combined.
+    fn glowing_with_noise() -> (ProjectorSize, usize, Vec<Vec<f32>>, MeasurementNoise) {
         use crate::hdr::{DarkReference, MergeParams};
         let p = ProjectorSize::new(13, 7);
         let pixels = 40;
-        let rows = glowing_rows(p, pixels, 9);
-        let render = |raster: &[u8]| render(&rows, raster);
         let response = crate::sim::SensorModel::default().response();
         let darks = crate::benchdata::flat_darks(&[1000, 4000, 16000], pixels, 2);
         let noise = DarkReference::from_frames(&darks, &response).measurement_noise(
@@ -1509,6 +1504,18 @@ mod tests {
             &response,
             &MergeParams { headroom_dn: 16.0 },
         );
+        (p, pixels, glowing_rows(p, pixels, 9), noise)
+    }
+
+    /// Pixels decided during a level, in batches of any size between frames
+    /// observed in any order, give the level the output (entries, summary)
+    /// and the state (the next level's candidates and estimates) that
+    /// deciding every pixel at its end gives: over a whole capture of glowing
+    /// light, levels combined with a noise model.
+    #[test]
+    fn deciding_pixels_as_their_frames_come_in_changes_nothing() {
+        let (p, pixels, rows, noise) = glowing_with_noise();
+        let render = |raster: &[u8]| render(&rows, raster);
         // `batch`: pixels decided after each frame (`None`: none).
         let run = |batch: Option<usize>| {
             let rule = StoreRule::threshold(8.0);
@@ -1561,18 +1568,8 @@ mod tests {
 
     #[test]
     fn a_saved_state_leaves_out_the_candidates_its_priors_give_and_restores_them() {
-        use crate::hdr::{DarkReference, MergeParams};
-        let p = ProjectorSize::new(13, 7);
-        let pixels = 40;
-        let rows = glowing_rows(p, pixels, 9);
+        let (p, pixels, rows, noise) = glowing_with_noise();
         let render = |raster: &[u8]| render(&rows, raster);
-        let response = crate::sim::SensorModel::default().response();
-        let darks = crate::benchdata::flat_darks(&[1000, 4000, 16000], pixels, 2);
-        let noise = DarkReference::from_frames(&darks, &response).measurement_noise(
-            1.0,
-            &response,
-            &MergeParams { headroom_dn: 16.0 },
-        );
         for combined in [true, false] {
             let rule = StoreRule::threshold(8.0);
             let mut tracker = AdaptiveTracker::new(p, pixels, 0.01.into(), Some(rule));
