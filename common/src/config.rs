@@ -288,8 +288,9 @@ impl TimingConfig {
     /// lead is for. (At 2000 us, the first nine windows of the orchestration
     /// bench's capture, before the slack was first chosen, held 18 ms of
     /// slack; most were calibration steps followed by a pause, where the
-    /// slack only moved time from the window into the pause.) A device camera is always triggered in software: with one in
-    /// the rig, set `slack_us`.
+    /// slack only moved time from the window into the pause.) A device
+    /// camera is always triggered in software: with one in the rig, set
+    /// `slack_us`.
     pub fn initial_slack_us(&self) -> u64 {
         self.slack_us.unwrap_or(match self.simulated_trigger {
             SimTrigger::Software => default_slack(),

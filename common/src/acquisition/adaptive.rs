@@ -469,8 +469,8 @@ impl AdaptiveTracker {
         let mut kids: Vec<(u32, f32)> = Vec::new();
         let mut children = Vec::new();
         for k in 0..self.pixels {
-            let (a, b) = (self.prior_offsets[k], self.prior_offsets[k + 1]);
-            let priors = self.priors.get(a as usize..b as usize)?;
+            let (from, to) = (self.prior_offsets[k], self.prior_offsets[k + 1]);
+            let priors = self.priors.get(from as usize..to as usize)?;
             kids.clear();
             for &(b, m, _) in priors {
                 if u64::from(b) >= ids {
@@ -500,7 +500,7 @@ impl AdaptiveTracker {
             || !self.cand.is_empty()
         {
             return Err(format!(
-                "tracker state: {} candidates for {} listed, and no priors to rebuild them from",
+                "tracker state: {} candidates saved for {} listed, which its priors cannot rebuild",
                 self.cand.len(),
                 self.cand_offsets.last().unwrap_or(&0)
             ));
