@@ -364,7 +364,8 @@ impl Processor {
         // Likewise the calibration, once every camera has its dark brackets
         // (the coordinator shows them last, each to an agent until it is
         // used): its end waited for every agent's report of the last one and
-        // then for the coordinator's word, 2-7 ms at 16 agents.
+        // then for the coordinator's word (at 16 agents the calibration's end
+        // took 12.6-15.1 ms against 15.4-17.5, three pairs).
         if kind == FrameKind::Dark
             && self.ended.is_none()
             && self.cameras.iter().all(|c| c.pipeline.darks_in())
